@@ -1,0 +1,113 @@
+//! Blosc1 chunk decoding for HDF5 filter 32001 (DSEC's Blosc + zstd, also lz4).
+//!
+//! Hand-written because no Rust crate decodes Blosc1 frames in pure Rust (the `blosc` crate
+//! binds c-blosc, which would bring a C build and a system library); the codecs underneath are
+//! the well-kept `zstd` and `lz4_flex` crates. Layout per c-blosc `blosc/blosc.c` (`blosc_d`):
+//! a 16-byte header, `nblocks` i32 block offsets, then per block one stream (or `typesize`
+//! split streams) each prefixed by its i32 compressed size. Every offset and length is checked
+//! against the input before use.
+
+/// Decodes one Blosc1 frame.
+pub(crate) fn decode(src: &[u8]) -> Result<Vec<u8>, String> {
+    if src.len() < 16 {
+        return Err(format!("blosc frame of {} bytes is shorter than its 16-byte header", src.len()));
+    }
+    let rd = |o: usize| -> Result<usize, String> {
+        src.get(o..o + 4)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+            .ok_or_else(|| format!("blosc offset {o} beyond the {}-byte frame", src.len()))
+    };
+    let version = src[0];
+    let flags = src[2];
+    let typesize = (src[3] as usize).max(1);
+    let (nbytes, blocksize, cbytes) = (rd(4)?, rd(8)?, rd(12)?);
+    if version == 0 || version > 4 {
+        return Err(format!("blosc format version {version} is not Blosc1"));
+    }
+    if cbytes > src.len() {
+        return Err(format!("blosc frame claims {cbytes} bytes, has {}", src.len()));
+    }
+    // c-blosc refuses buffers over 2 GiB; a chunk this large is corrupt.
+    if nbytes > (1 << 31) {
+        return Err(format!("blosc frame claims {nbytes} decompressed bytes"));
+    }
+    if flags & 0x02 != 0 {
+        return src.get(16..16 + nbytes).map(<[u8]>::to_vec).ok_or_else(|| "truncated memcpy'd blosc frame".to_string());
+    }
+    if nbytes == 0 {
+        return Ok(Vec::new());
+    }
+    if blocksize == 0 || blocksize > nbytes.max(1).next_power_of_two().max(1 << 16) * 2 && blocksize > nbytes {
+        return Err(format!("blosc block size {blocksize} is impossible for {nbytes} bytes"));
+    }
+    if flags & 0x04 != 0 {
+        return Err("blosc bit-shuffle is not supported (only byte shuffle)".into());
+    }
+    let codec = (flags & 0xe0) >> 5;
+    let dont_split = flags & 0x10 != 0;
+    let doshuffle = flags & 0x01 != 0 && typesize > 1;
+    let nblocks = nbytes.div_ceil(blocksize);
+    let mut out = vec![0u8; nbytes];
+    let mut tmp = vec![0u8; blocksize];
+    for b in 0..nblocks {
+        let bsize = if b == nblocks - 1 && nbytes % blocksize != 0 { nbytes % blocksize } else { blocksize };
+        let leftover = bsize != blocksize;
+        let nsplits = if !dont_split && !leftover && typesize <= 16 && blocksize / typesize >= 128 { typesize } else { 1 };
+        let neblock = bsize / nsplits;
+        let mut p = rd(16 + 4 * b)?;
+        for s in 0..nsplits {
+            let cb = rd(p)?;
+            p += 4;
+            let csrc = src.get(p..p + cb).ok_or_else(|| format!("blosc block {b} stream {s} runs past the frame"))?;
+            let dst = &mut tmp[s * neblock..(s + 1) * neblock];
+            if cb == neblock {
+                dst.copy_from_slice(csrc);
+            } else {
+                let n = match codec {
+                    1 => lz4_flex::block::decompress_into(csrc, dst).map_err(|e| format!("blosc lz4 block {b}: {e}"))?,
+                    4 => zstd::bulk::decompress_to_buffer(csrc, dst).map_err(|e| format!("blosc zstd block {b}: {e}"))?,
+                    0 => return Err("blosc codec blosclz is not supported (lz4 and zstd are)".into()),
+                    2 => return Err("blosc codec snappy is not supported (lz4 and zstd are)".into()),
+                    3 => return Err("blosc codec zlib is not supported (lz4 and zstd are)".into()),
+                    c => return Err(format!("unknown blosc codec {c}")),
+                };
+                if n != neblock {
+                    return Err(format!("blosc block {b} decoded to {n} bytes, expected {neblock}"));
+                }
+            }
+            p += cb;
+        }
+        let o = &mut out[b * blocksize..b * blocksize + bsize];
+        if doshuffle {
+            let ne = bsize / typesize;
+            for i in 0..ne {
+                for j in 0..typesize {
+                    o[i * typesize + j] = tmp[j * ne + i];
+                }
+            }
+            o[ne * typesize..].copy_from_slice(&tmp[ne * typesize..bsize]);
+        } else {
+            o.copy_from_slice(&tmp[..bsize]);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn garbage_frames_error_without_panicking() {
+        let mut frame = vec![2u8, 1, 0x91, 8];
+        frame.extend_from_slice(&800u32.to_le_bytes());
+        frame.extend_from_slice(&800u32.to_le_bytes());
+        frame.extend_from_slice(&40u32.to_le_bytes());
+        frame.extend_from_slice(&[0xff; 24]);
+        assert!(decode(&frame).is_err());
+        assert!(decode(&frame[..10]).is_err());
+        for cut in 0..frame.len() {
+            let _ = decode(&frame[..cut]);
+        }
+    }
+}

@@ -1,0 +1,324 @@
+//! HDF5 event layouts: DSEC (`/events/{x,y,p,t}` + `ms_to_idx` + `t_offset`, Blosc-compressed),
+//! MVSEC (`/davis/left/events`, f64 N x 4: x, y, t s, p ±1) and Monash/E2VID
+//! (`/events/{xs,ys,ts,ps}`). Read through the pure-Rust `hdf5-reader` crate (no libhdf5), with
+//! Blosc registered as filter 32001; datasets are read in slices so memory stays bounded.
+
+use std::path::{Path, PathBuf};
+
+use hdf5_reader::datatype_api::H5Type;
+use hdf5_reader::messages::datatype::Datatype;
+use hdf5_reader::{ByteOrder, Dataset, Hdf5File, SliceInfo, SliceInfoElem};
+
+use super::{DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo};
+
+/// Blosc's registered HDF5 filter id.
+const FILTER_BLOSC: u16 = 32001;
+
+fn open_file(path: &Path) -> Result<Hdf5File> {
+    let mut registry = hdf5_reader::FilterRegistry::new();
+    registry.register(
+        FILTER_BLOSC,
+        Box::new(|_f, data, _es| super::blosc::decode(data).map_err(hdf5_reader::error::Error::FilterError)),
+    );
+    let options = hdf5_reader::OpenOptions::default().with_filter_registry(registry);
+    Hdf5File::open_with_options(path, options).map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: "/".into(), why: e.to_string() })
+}
+
+fn has(file: &Hdf5File, name: &str) -> bool {
+    file.dataset(name).is_ok()
+}
+
+/// Tells DSEC, MVSEC and Monash layouts apart by their dataset names.
+pub(crate) fn detect_layout(path: &Path) -> Result<Format> {
+    let file = open_file(path)?;
+    if has(&file, "events/xs") && has(&file, "events/ts") {
+        return Ok(Format::Monash);
+    }
+    if has(&file, "events/x") && has(&file, "events/t") {
+        return Ok(Format::Dsec);
+    }
+    if has(&file, "davis/left/events") || has(&file, "davis/right/events") {
+        return Ok(Format::Mvsec);
+    }
+    let members = file.root_group().and_then(|g| g.member_names()).map(|(g, d)| [g, d].concat()).unwrap_or_default();
+    Err(EventError::UnknownFormat {
+        path: path.to_path_buf(),
+        why: format!("HDF5 file without a known event layout (DSEC /events/x, MVSEC /davis/left/events, Monash /events/xs); top level has {members:?}"),
+    })
+}
+
+/// Any integer dataset element, widened to i64 (DSEC writers use u16/u32/u64/i64 freely; HDF5
+/// booleans are 1-byte enums).
+#[derive(Clone, Copy, Debug, Default)]
+struct AnyInt(i64);
+
+/// Any numeric dataset element as f64.
+#[derive(Clone, Copy, Debug, Default)]
+struct AnyFloat(f64);
+
+fn le_bytes(bytes: &[u8], size: usize, order: ByteOrder) -> hdf5_reader::error::Result<[u8; 8]> {
+    let src = bytes
+        .get(..size)
+        .ok_or_else(|| hdf5_reader::error::Error::InvalidData(format!("expected {size} bytes, got {}", bytes.len())))?;
+    let mut b = [0u8; 8];
+    b[..size].copy_from_slice(src);
+    if order == ByteOrder::BigEndian {
+        b[..size].reverse();
+    }
+    Ok(b)
+}
+
+fn int_value(bytes: &[u8], dtype: &Datatype) -> hdf5_reader::error::Result<Option<i64>> {
+    Ok(match dtype {
+        Datatype::FixedPoint { size, signed, byte_order } if *size as usize <= 8 => {
+            let size = *size as usize;
+            let b = le_bytes(bytes, size, *byte_order)?;
+            let raw = u64::from_le_bytes(b);
+            Some(if *signed && size < 8 {
+                let shift = 64 - 8 * size as u32;
+                ((raw << shift) as i64) >> shift
+            } else {
+                raw as i64
+            })
+        }
+        Datatype::Enum { base, .. } => int_value(bytes, base)?,
+        _ => None,
+    })
+}
+
+fn float_value(bytes: &[u8], dtype: &Datatype) -> hdf5_reader::error::Result<Option<f64>> {
+    Ok(match dtype {
+        Datatype::FloatingPoint { size: 4, byte_order } => {
+            let b = le_bytes(bytes, 4, *byte_order)?;
+            Some(f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64)
+        }
+        Datatype::FloatingPoint { size: 8, byte_order } => Some(f64::from_le_bytes(le_bytes(bytes, 8, *byte_order)?)),
+        other => int_value(bytes, other)?.map(|v| v as f64),
+    })
+}
+
+fn mismatch(expected: &str, dtype: &Datatype) -> hdf5_reader::error::Error {
+    hdf5_reader::error::Error::TypeMismatch { expected: expected.into(), actual: format!("{dtype:?}") }
+}
+
+fn dtype_size(dtype: &Datatype) -> usize {
+    match dtype {
+        Datatype::FixedPoint { size, .. } | Datatype::FloatingPoint { size, .. } => *size as usize,
+        Datatype::Enum { base, .. } => dtype_size(base),
+        _ => 0,
+    }
+}
+
+impl H5Type for AnyInt {
+    fn hdf5_type() -> Datatype {
+        i64::hdf5_type()
+    }
+    fn from_bytes(bytes: &[u8], dtype: &Datatype) -> hdf5_reader::error::Result<Self> {
+        int_value(bytes, dtype)?.map(AnyInt).ok_or_else(|| mismatch("an integer", dtype))
+    }
+    fn element_size(dtype: &Datatype) -> usize {
+        dtype_size(dtype)
+    }
+}
+
+impl H5Type for AnyFloat {
+    fn hdf5_type() -> Datatype {
+        f64::hdf5_type()
+    }
+    fn from_bytes(bytes: &[u8], dtype: &Datatype) -> hdf5_reader::error::Result<Self> {
+        float_value(bytes, dtype)?.map(AnyFloat).ok_or_else(|| mismatch("a number", dtype))
+    }
+    fn element_size(dtype: &Datatype) -> usize {
+        dtype_size(dtype)
+    }
+}
+
+/// Rows read per slice.
+const SLICE_ROWS: u64 = 1 << 18;
+
+/// One event column: a 1-D dataset, or column `col` of an N x 4 dataset.
+struct Column {
+    dataset: Dataset,
+    name: String,
+    col: Option<u64>,
+}
+
+impl Column {
+    fn read_int(&self, path: &Path, start: u64, end: u64) -> Result<Vec<i64>> {
+        let sel = self.selection(start, end);
+        let arr = self.dataset.read_slice::<AnyInt>(&sel).map_err(|e| self.err(path, e))?;
+        Ok(arr.iter().map(|v| v.0).collect())
+    }
+
+    fn read_float(&self, path: &Path, start: u64, end: u64) -> Result<Vec<f64>> {
+        let sel = self.selection(start, end);
+        let arr = self.dataset.read_slice::<AnyFloat>(&sel).map_err(|e| self.err(path, e))?;
+        Ok(arr.iter().map(|v| v.0).collect())
+    }
+
+    fn is_float(&self) -> bool {
+        matches!(self.dataset.dtype(), Datatype::FloatingPoint { .. })
+    }
+
+    fn selection(&self, start: u64, end: u64) -> SliceInfo {
+        let mut selections = vec![SliceInfoElem::Slice { start, end, step: 1 }];
+        if let Some(c) = self.col {
+            selections.push(SliceInfoElem::Index(c));
+        }
+        SliceInfo { selections }
+    }
+
+    fn err(&self, path: &Path, e: hdf5_reader::error::Error) -> EventError {
+        let why = e.to_string();
+        let hint = if why.contains("32001") || why.to_ascii_lowercase().contains("filter") {
+            " (the dataset's compression filter is not available; evrecon decodes Blosc with lz4 or zstd)"
+        } else {
+            ""
+        };
+        EventError::Hdf5 { path: path.to_path_buf(), dataset: self.name.clone(), why: format!("{why}{hint}") }
+    }
+}
+
+struct Hdf5Decoder {
+    path: PathBuf,
+    format: Format,
+    /// t, x, y, p.
+    cols: [Column; 4],
+    len: u64,
+    pos: u64,
+    /// Added to every time value (DSEC `t_offset`), in microseconds.
+    t_offset: i64,
+    /// Time column in seconds (float) rather than microseconds.
+    t_seconds: bool,
+    /// DSEC `ms_to_idx`, for seeking (small: 8 bytes per millisecond of recording).
+    ms_to_idx: Option<Vec<i64>>,
+    stats: DecodeStats,
+}
+
+pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn Decoder>)> {
+    let file = open_file(path)?;
+    let dataset = |name: &str| -> Result<Dataset> {
+        file.dataset(name).map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: name.into(), why: e.to_string() })
+    };
+    let mut metadata = Vec::new();
+    let mut geometry = None;
+    let mut t_offset = 0i64;
+    let mut ms_to_idx = None;
+    let cols: [Column; 4] = match format {
+        Format::Dsec => {
+            let c = |n: &str| -> Result<Column> { Ok(Column { dataset: dataset(n)?, name: format!("/{n}"), col: None }) };
+            let cols = [c("events/t")?, c("events/x")?, c("events/y")?, c("events/p")?];
+            if let Ok(ds) = file.dataset("t_offset") {
+                let v = ds.read_array::<AnyInt>().map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: "/t_offset".into(), why: e.to_string() })?;
+                t_offset = v.iter().next().map(|v| v.0).unwrap_or(0);
+                metadata.push(("t_offset".to_string(), t_offset.to_string()));
+            }
+            if let Ok(ds) = file.dataset("ms_to_idx") {
+                let n = ds.shape().first().copied().unwrap_or(0);
+                // 8 bytes a millisecond: a 1-hour recording is 29 MB, fine to hold.
+                if n <= 1 << 24 {
+                    let v = ds.read_array::<AnyInt>().map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: "/ms_to_idx".into(), why: e.to_string() })?;
+                    ms_to_idx = Some(v.iter().map(|v| v.0).collect());
+                }
+            }
+            geometry = Some(Geometry { width: 640, height: 480 });
+            metadata.push(("geometry_source".into(), "DSEC Prophesee Gen3.1 sensor (640x480)".into()));
+            cols
+        }
+        Format::Mvsec => {
+            let name = if has(&file, "davis/left/events") { "davis/left/events" } else { "davis/right/events" };
+            let ds = dataset(name)?;
+            if ds.shape().len() != 2 || ds.shape()[1] < 4 {
+                return Err(EventError::Hdf5 { path: path.to_path_buf(), dataset: format!("/{name}"), why: format!("shape {:?}, expected [N, 4] (x, y, t, p)", ds.shape()) });
+            }
+            let c = |k: u64| Column { dataset: ds.clone(), name: format!("/{name}[:, {k}]"), col: Some(k) };
+            geometry = Some(Geometry { width: 346, height: 260 });
+            metadata.push(("camera".into(), name.to_string()));
+            [c(2), c(0), c(1), c(3)]
+        }
+        Format::Monash => {
+            let c = |n: &str| -> Result<Column> { Ok(Column { dataset: dataset(n)?, name: format!("/{n}"), col: None }) };
+            if let Ok(root) = file.root_group() {
+                if let Ok(attr) = root.attribute("sensor_resolution") {
+                    if let Ok(v) = attr.read_1d::<i64>().or_else(|_| attr.read_1d::<i32>().map(|v| v.into_iter().map(i64::from).collect())) {
+                        if let [h, w] = v[..] {
+                            geometry = Geometry::checked(w.max(0) as u64, h.max(0) as u64);
+                        }
+                    }
+                }
+            }
+            [c("events/ts")?, c("events/xs")?, c("events/ys")?, c("events/ps")?]
+        }
+        _ => unreachable!("hdf5::open called for {format}"),
+    };
+    let len = cols[0].dataset.shape().first().copied().unwrap_or(0);
+    for c in &cols[1..] {
+        let n = c.dataset.shape().first().copied().unwrap_or(0);
+        if n != len {
+            return Err(EventError::Hdf5 { path: path.to_path_buf(), dataset: c.name.clone(), why: format!("{n} rows but {} has {len}", cols[0].name) });
+        }
+    }
+    let t_seconds = cols[0].is_float();
+    metadata.push(("events".into(), len.to_string()));
+    let info = StreamInfo { path: path.to_path_buf(), format, geometry, metadata };
+    Ok((
+        info,
+        Box::new(Hdf5Decoder { path: path.to_path_buf(), format, cols, len, pos: 0, t_offset, t_seconds, ms_to_idx, stats: DecodeStats::default() }),
+    ))
+}
+
+impl Decoder for Hdf5Decoder {
+    fn decode(&mut self, out: &mut EventBatch, max: usize) -> Result<bool> {
+        if self.pos >= self.len {
+            return Ok(false);
+        }
+        let end = (self.pos + SLICE_ROWS.min(max as u64)).min(self.len);
+        let (start, path) = (self.pos, self.path.clone());
+        let t: Vec<i64> = if self.t_seconds {
+            self.cols[0].read_float(&path, start, end)?.into_iter().map(|s| (s * 1e6).round() as i64).collect()
+        } else {
+            self.cols[0].read_int(&path, start, end)?
+        };
+        let read_coord = |c: &Column| -> Result<Vec<i64>> {
+            if c.is_float() { Ok(c.read_float(&path, start, end)?.into_iter().map(|v| v as i64).collect()) } else { c.read_int(&path, start, end) }
+        };
+        let x = read_coord(&self.cols[1])?;
+        let y = read_coord(&self.cols[2])?;
+        let p: Vec<u8> = if self.cols[3].is_float() {
+            self.cols[3].read_float(&path, start, end)?.into_iter().map(|v| (v > 0.0) as u8).collect()
+        } else {
+            self.cols[3].read_int(&path, start, end)?.into_iter().map(|v| (v > 0) as u8).collect()
+        };
+        let n = (end - start) as usize;
+        if t.len() != n || x.len() != n || y.len() != n || p.len() != n {
+            return Err(EventError::Corrupt { path, format: self.format, location: format!("rows {start}..{end}"), why: "columns returned different lengths".into() });
+        }
+        for i in 0..n {
+            let (xi, yi) = (x[i], y[i]);
+            if !(0..u16::MAX as i64).contains(&xi) || !(0..u16::MAX as i64).contains(&yi) {
+                self.stats.outside_sensor += 1;
+                continue;
+            }
+            out.push(t[i] + self.t_offset, xi as u16, yi as u16, p[i]);
+        }
+        self.pos = end;
+        Ok(true)
+    }
+
+    fn stats(&self) -> DecodeStats {
+        self.stats
+    }
+
+    /// DSEC: `ms_to_idx[ms]` is the first event with `t >= ms * 1000` (file clock), so seeking
+    /// needs one index lookup and a short forward scan of at most a millisecond.
+    fn seek_index(&mut self, t_us: i64) -> Result<bool> {
+        let Some(idx) = &self.ms_to_idx else { return Ok(false) };
+        let rel = t_us - self.t_offset;
+        let ms = rel.div_euclid(1000).max(0) as usize;
+        self.pos = match idx.get(ms) {
+            Some(&i) => (i.max(0) as u64).min(self.len),
+            None => self.len,
+        };
+        Ok(true)
+    }
+}

@@ -1,0 +1,4 @@
+//! evrecon-core: event formats, streaming windows, event frames, calibration and camera
+//! models — the parts of evrecon every other crate builds on. No CLI, no terminal.
+
+pub mod events;
