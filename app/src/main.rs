@@ -1,1 +1,107 @@
-fn main() {}
+//! `evrecon`: event-camera recordings to 3D. This binary only parses flags, wires the library
+//! stages together and prints; the work lives in evrecon-core / -recon / -export.
+
+mod cli;
+mod frames;
+mod inspect;
+mod output;
+mod progress;
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+use cli::{Cli, Command};
+
+/// Exit code for bad input or usage (unreadable/invalid files, wrong flags).
+const EXIT_BAD_INPUT: u8 = 2;
+/// Exit code for internal failures (bugs, disk full, ...).
+const EXIT_INTERNAL: u8 = 1;
+
+/// An error the user can fix (bad input or usage): exit code 2.
+#[derive(Debug)]
+pub struct UserError(pub String);
+
+impl std::fmt::Display for UserError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for UserError {}
+
+/// Shorthand for failing with a [`UserError`].
+pub fn user_error(msg: impl Into<String>) -> anyhow::Error {
+    anyhow::Error::new(UserError(msg.into()))
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() { ExitCode::from(EXIT_BAD_INPUT) } else { ExitCode::SUCCESS };
+        }
+    };
+    init_logging(cli.quiet, cli.verbose);
+    match try_main(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("evrecon: error: {}", chain(&err));
+            ExitCode::from(exit_code(&err))
+        }
+    }
+}
+
+fn try_main(cli: Cli) -> anyhow::Result<()> {
+    let quiet = cli.quiet;
+    match cli.command {
+        Command::Inspect(args) => inspect::inspect(args, quiet),
+        Command::Frames(args) => frames::frames(args, quiet),
+    }
+}
+
+/// Input errors from the libraries are the user's to fix; everything else is internal.
+fn exit_code(err: &anyhow::Error) -> u8 {
+    for cause in err.chain() {
+        if cause.is::<UserError>()
+            || cause.is::<evrecon_core::events::EventError>()
+            || cause.is::<evrecon_core::calib::CalibError>()
+        {
+            return match cause.downcast_ref::<evrecon_core::events::EventError>() {
+                Some(evrecon_core::events::EventError::Io { source, .. })
+                    if !matches!(source.kind(), std::io::ErrorKind::NotFound | std::io::ErrorKind::PermissionDenied) =>
+                {
+                    EXIT_INTERNAL
+                }
+                _ => EXIT_BAD_INPUT,
+            };
+        }
+    }
+    EXIT_INTERNAL
+}
+
+fn chain(err: &anyhow::Error) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    for cause in err.chain() {
+        let s = cause.to_string();
+        if !parts.iter().any(|p| p.contains(&s)) {
+            parts.push(s);
+        }
+    }
+    parts.join(": ")
+}
+
+fn init_logging(quiet: bool, verbose: u8) {
+    let default = if quiet {
+        "error"
+    } else {
+        match verbose {
+            0 => "warn",
+            1 => "info",
+            _ => "debug",
+        }
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_env("EVRECON_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+}

@@ -2,3 +2,6 @@
 //! models — the parts of evrecon every other crate builds on. No CLI, no terminal.
 
 pub mod events;
+pub mod calib;
+pub mod repr;
+pub mod tensor_file;

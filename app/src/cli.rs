@@ -1,0 +1,129 @@
+//! Every flag of every subcommand, defined once; the doc comments are the `--help` text.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+/// Event-camera recordings to 3D with EventVGGT: depth, camera poses, fused point clouds and
+/// meshes, written as files other tools open. Runs offline, with no screen.
+#[derive(Debug, Parser)]
+#[command(name = "evrecon", version, propagate_version = true)]
+pub struct Cli {
+    /// Print nothing but errors (no progress bars, no summary).
+    #[arg(long, short, global = true)]
+    pub quiet: bool,
+    /// More log output (-v info, -vv debug); EVRECON_LOG overrides.
+    #[arg(long, short, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Describe a recording: format, sensor size, event count, time span, polarity counts,
+    /// event rate, and everything the decoder skipped.
+    Inspect(InspectArgs),
+    /// Cut a recording into time windows and write each as an event frame: PNGs to look at
+    /// and one safetensors file of model input.
+    Frames(FramesArgs),
+}
+
+/// How to read a recording (shared by every subcommand that reads one).
+#[derive(Debug, Args, Clone)]
+pub struct InputArgs {
+    /// The recording (EVT3/EVT2 .raw, .dat, .aedat4, .aedat, DSEC/MVSEC/Monash .h5,
+    /// .txt/.csv, N-MNIST .bin, .npy/.npz).
+    pub file: PathBuf,
+    /// Force the format instead of detecting it: evt3, evt2, dat, aedat4, aedat2, dsec, mvsec,
+    /// monash, text, nmnist, npy, npz.
+    #[arg(long)]
+    pub format: Option<String>,
+    /// Sensor size WIDTHxHEIGHT, for files that do not store it (or to override the header).
+    #[arg(long)]
+    pub geometry: Option<String>,
+    /// Column order of text files: auto (from a header row, else t x y p), txyp, xytp, xypt.
+    #[arg(long, default_value = "auto")]
+    pub columns: String,
+    /// Time unit of text files: auto (seconds if the value has a decimal point), s, us, ns.
+    #[arg(long, default_value = "auto")]
+    pub time_unit: String,
+}
+
+/// `evrecon inspect`.
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    #[command(flatten)]
+    pub input: InputArgs,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `evrecon frames`.
+#[derive(Debug, Args)]
+pub struct FramesArgs {
+    #[command(flatten)]
+    pub input: InputArgs,
+    /// Output folder (must not exist unless --force): frames/NNNNNN.png and frames.safetensors.
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Window length in milliseconds.
+    #[arg(long, default_value_t = 50.0)]
+    pub window_ms: f64,
+    /// Event representation: tencode (from the 5-bin voxel grid; the model's input),
+    /// tencode-raw, voxel (5 bins), histogram, stacked.
+    #[arg(long, default_value = "tencode")]
+    pub repr: String,
+    /// Calibration file (ECD calib.txt, DSEC cam_to_cam.yaml, Kalibr yaml, evrecon TOML):
+    /// events are undistorted through a lookup table before binning.
+    #[arg(long)]
+    pub calib: Option<PathBuf>,
+    /// Frame size WIDTHxHEIGHT (e.g. 504x252, multiples of 14 for the network): the sensor is
+    /// resized to cover it and centre-cropped. Default: the sensor size.
+    #[arg(long)]
+    pub resolution: Option<String>,
+    /// Windows ending at these timestamps (a text file, one time in microseconds per line,
+    /// first column), instead of back-to-back windows.
+    #[arg(long)]
+    pub frame_times: Option<PathBuf>,
+    /// Start time in microseconds (absolute, as the file's clock).
+    #[arg(long)]
+    pub t_start: Option<i64>,
+    /// End time in microseconds (exclusive).
+    #[arg(long)]
+    pub t_end: Option<i64>,
+    /// Skip the PNGs (write only the safetensors file).
+    #[arg(long)]
+    pub no_png: bool,
+    /// Replace the output folder if it exists.
+    #[arg(long)]
+    pub force: bool,
+}
+
+impl InputArgs {
+    /// The library's open options for these flags.
+    pub fn open_options(&self) -> anyhow::Result<evrecon_core::events::OpenOptions> {
+        use evrecon_core::events::{ColumnOrder, Format, Geometry, OpenOptions, TextOptions, TimeUnit};
+        let names = || Format::ALL.map(|f| f.name()).join(", ");
+        let format = match &self.format {
+            Some(f) => Some(Format::from_name(f).ok_or_else(|| crate::user_error(format!("unknown --format {f:?}; use one of {}", names())))?),
+            None => None,
+        };
+        let geometry = match &self.geometry {
+            Some(g) => Some(Geometry::parse(g).ok_or_else(|| crate::user_error(format!("--geometry {g:?} is not WIDTHxHEIGHT")))?),
+            None => None,
+        };
+        let columns = ColumnOrder::from_name(&self.columns)
+            .ok_or_else(|| crate::user_error(format!("--columns {:?}: use auto, txyp, xytp or xypt", self.columns)))?;
+        let time_unit = TimeUnit::from_name(&self.time_unit)
+            .ok_or_else(|| crate::user_error(format!("--time-unit {:?}: use auto, s, us or ns", self.time_unit)))?;
+        Ok(OpenOptions { format, geometry, text: TextOptions { columns, time_unit }, ..OpenOptions::default() })
+    }
+
+    /// Opens the recording.
+    pub fn open(&self) -> anyhow::Result<evrecon_core::events::EventStream> {
+        Ok(evrecon_core::events::open_with(&self.file, &self.open_options()?)?)
+    }
+}
