@@ -7,7 +7,7 @@ use std::fs::File;
 use std::io::{Seek, SeekFrom};
 use std::path::Path;
 
-use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, Result};
+use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result};
 
 const TIME_HIGH_LOOP: i64 = 1 << 34;
 const LOOP_THRESHOLD: i64 = (TIME_HIGH_LOOP - 64) - 10 * 64;
@@ -76,8 +76,11 @@ impl Decoder for Evt2Decoder {
             let avail = self.input.fill(4)?;
             if avail < 4 {
                 if avail > 0 {
-                    self.state.stats.corrupt_words += 1;
-                    self.input.consume(avail);
+                    return Err(EventError::Truncated {
+                        path: self.input.path().to_path_buf(),
+                        format: Format::Evt2,
+                        why: format!("the file ends inside a 32-bit word at byte {}", self.input.offset()),
+                    });
                 }
                 break;
             }

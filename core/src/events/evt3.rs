@@ -10,7 +10,7 @@ use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
 use std::path::Path;
 
-use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, Result};
+use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result};
 
 const TIME_LOOP: i64 = 1 << 24;
 /// OpenEB counts a loop when the new time base is below the previous one by at least this.
@@ -123,9 +123,11 @@ impl Decoder for Evt3Decoder {
             let avail = self.input.fill(2)?;
             if avail < 2 {
                 if avail == 1 {
-                    // A dangling half word at the end of the file.
-                    self.state.stats.corrupt_words += 1;
-                    self.input.consume(1);
+                    return Err(EventError::Truncated {
+                        path: self.input.path().to_path_buf(),
+                        format: Format::Evt3,
+                        why: format!("the file ends inside a 16-bit word at byte {}", self.input.offset()),
+                    });
                 }
                 break;
             }

@@ -682,6 +682,10 @@ impl ChunkReader {
         Ok(self.end - self.start)
     }
 
+    pub(crate) fn path(&self) -> &Path {
+        &self.path
+    }
+
     pub(crate) fn at_eof(&self) -> bool {
         self.eof && self.start == self.end
     }

@@ -1,0 +1,219 @@
+//! Bad input gets a typed error naming the file — never a panic, never an unbounded
+//! allocation. Hand-made broken files for each failure the brief lists, then property tests
+//! that throw truncations, byte flips and random payloads at every decoder.
+
+use std::path::{Path, PathBuf};
+
+use evrecon_core::events::{self, EventBatch, EventError, Evt3Writer, Format, OpenOptions};
+use proptest::prelude::*;
+
+fn shared() -> PathBuf {
+    let dir = std::env::var_os("EVRECON_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+    assert!(dir.join("data").is_dir(), "the shared test data is missing: expected {}/data", dir.display());
+    dir
+}
+
+fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+fn decode(path: &Path) -> Result<EventBatch, EventError> {
+    events::open(path)?.read_all()
+}
+
+fn decode_as(path: &Path, format: Format) -> Result<EventBatch, EventError> {
+    events::open_with(path, &OpenOptions { format: Some(format), ..Default::default() })?.read_all()
+}
+
+fn err_text(r: Result<EventBatch, EventError>) -> String {
+    match r {
+        Ok(b) => panic!("expected an error, got {} events", b.len()),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn empty_file() {
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["empty.raw", "empty.txt", "empty"] {
+        let p = write(dir.path(), name, b"");
+        let e = err_text(decode(&p));
+        assert!(e.contains(name) && e.contains("empty"), "{e}");
+    }
+}
+
+#[test]
+fn wrong_magic() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "fake.aedat4", b"#!AER-DAT9.9\r\nxxxxxxxxxxxxxxxxxxxxxxxx");
+    let e = err_text(decode(&p));
+    assert!(e.contains("fake.aedat4") && e.contains("magic"), "{e}");
+    let p = write(dir.path(), "fake.npy", b"\x93NUMPX\x01\x00\x10\x00{'descr': '<f8'}");
+    let e = err_text(decode(&p));
+    assert!(e.contains("fake.npy") && e.contains("magic"), "{e}");
+    let p = write(dir.path(), "noheader.raw", &[0x12, 0x80, 0x34, 0x60]);
+    let e = err_text(decode(&p));
+    assert!(e.contains("noheader.raw") && e.contains("--format"), "{e}");
+}
+
+#[test]
+fn absurd_geometry() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "huge.raw", b"% evt 3.0\n% geometry 100000x100000\n\x00\x80");
+    let e = err_text(decode(&p));
+    assert!(e.contains("huge.raw") && e.contains("geometry"), "{e}");
+    let p = write(dir.path(), "huge.txt", b"100000 100000\n0.1 1 2 1\n");
+    let e = err_text(decode(&p));
+    assert!(e.contains("huge.txt") && e.contains("100000x100000"), "{e}");
+}
+
+#[test]
+fn events_outside_the_sensor_are_dropped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "ev.txt", b"% geometry 10x10\n1 1 1 1\n2 15 1 0\n3 1 10 1\n4 9 9 0\n");
+    let mut s = events::open(&p).unwrap();
+    let all = s.read_all().unwrap();
+    assert_eq!(all.t, vec![1, 4]);
+    assert_eq!(s.stats().outside_sensor, 2);
+}
+
+#[test]
+fn time_going_backwards() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "back.txt", b"1.0 1 1 1\n2.0 1 1 1\n0.5 1 1 0\n");
+    let e = err_text(decode(&p));
+    assert!(e.contains("back.txt") && e.contains("event 2") && e.contains("not in time order"), "{e}");
+    // Jitter below the tolerance is kept and counted (EVT3 TIME_LOW interleaving).
+    let p = write(dir.path(), "jitter.txt", b"1000 1 1 1\n1010 1 1 1\n1005 1 1 0\n");
+    let mut s = events::open(&p).unwrap();
+    assert_eq!(s.read_all().unwrap().len(), 3);
+    assert_eq!(s.stats().out_of_order, 1);
+}
+
+#[test]
+fn truncated_files_name_the_offset() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = shared().join("data");
+    let cases = [
+        ("expelliarmus/evt3_sample.raw", 166 + 1001, "byte"),
+        ("faery/evt2.raw", 166 + 4003, "byte"),
+        ("tonic/sample_ncars.dat", 95 + 8 * 10 + 3, "byte"),
+        ("tonic/sample.aedat4", 500_000, "byte"),
+        ("tonic/sample_nmnist.bin", 5 * 100 + 2, "5-byte"),
+        ("expelliarmus/evt3_sample.npy", 100_000, "records"),
+    ];
+    for (rel, cut, needle) in cases {
+        let bytes = std::fs::read(data.join(rel)).unwrap();
+        let name = rel.rsplit('/').next().unwrap();
+        let p = write(dir.path(), name, &bytes[..cut]);
+        let e = err_text(decode(&p));
+        assert!(e.contains(name) && e.contains("truncated") && e.contains(needle), "{rel}: {e}");
+    }
+}
+
+#[test]
+fn broken_hdf5_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = std::fs::read(shared().join("data/derived/dsec_layout_blosc_zstd_from_faery_evt2.h5")).unwrap();
+    let p = write(dir.path(), "cut.h5", &bytes[..bytes.len() / 2]);
+    let e = err_text(decode(&p));
+    assert!(e.contains("cut.h5"), "{e}");
+}
+
+#[test]
+fn evt3_writer_round_trips() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("w.raw");
+    let mut batch = EventBatch::default();
+    // Spans several 24-bit loops (16.7 s each) with gaps, vectorisable runs and single events.
+    let mut t = 5i64;
+    for i in 0..20_000u32 {
+        t += [1, 0, 0, 37, 4095, 4096, 70_000, 2_000_000][(i % 8) as usize];
+        let x = ((i * 7) % 600) as u16;
+        batch.push(t, x, (i % 480) as u16, (i % 3 == 0) as u8);
+        if i % 5 == 0 {
+            batch.push(t, x + 1, (i % 480) as u16, (i % 3 == 0) as u8);
+        }
+    }
+    let mut w = Evt3Writer::new(std::fs::File::create(&p).unwrap(), 640, 480).unwrap();
+    w.write_batch(&batch).unwrap();
+    w.finish().unwrap();
+    let mut s = events::open(&p).unwrap();
+    assert_eq!(s.info().format, Format::Evt3);
+    assert_eq!(s.info().geometry.unwrap().to_string(), "640x480");
+    let back = s.read_all().unwrap();
+    // Same events; within one timestamp and row the writer may reorder by x (vector runs).
+    let key = |b: &EventBatch| {
+        let mut v: Vec<_> = (0..b.len()).map(|i| (b.t[i], b.y[i], b.x[i], b.p[i])).collect();
+        v.sort();
+        v
+    };
+    assert_eq!(key(&back), key(&batch));
+}
+
+fn fixtures() -> Vec<(PathBuf, Format)> {
+    let d = shared().join("data");
+    vec![
+        (d.join("expelliarmus/evt3_sample.raw"), Format::Evt3),
+        (d.join("faery/evt2.raw"), Format::Evt2),
+        (d.join("tonic/sample_ncars.dat"), Format::Dat),
+        (d.join("tonic/sample.aedat4"), Format::Aedat4),
+        (d.join("tonic/sample_nmnist.bin"), Format::Nmnist),
+        (d.join("tub-rip-ecd-rotation/boxes_rotation/events.txt"), Format::Text),
+        (d.join("derived/dsec_layout_blosc_zstd_from_faery_evt2.h5"), Format::Dsec),
+        (d.join("derived/mvsec_layout_from_ecd_shapes_rotation.hdf5"), Format::Mvsec),
+        (d.join("derived/monash_layout_from_ecd_shapes_rotation.h5"), Format::Monash),
+        (d.join("expelliarmus/evt3_sample.npy"), Format::Npy),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, .. ProptestConfig::default() })]
+
+    /// Any prefix and any handful of flipped bytes of a real file: an error or events, no panic.
+    #[test]
+    fn mutated_real_files_never_panic(which in 0usize..10, cut in 0.0f64..1.0, flips in proptest::collection::vec((0.0f64..1.0, any::<u8>()), 0..8)) {
+        let (path, format) = fixtures()[which].clone();
+        let mut bytes = std::fs::read(&path).unwrap();
+        // Keep files small enough to decode quickly.
+        let keep = ((bytes.len() as f64 * cut) as usize).min(300_000).max(1);
+        bytes.truncate(if format == Format::Dsec || format == Format::Mvsec || format == Format::Monash { bytes.len() } else { keep });
+        for (pos, val) in flips {
+            let i = (pos * bytes.len() as f64) as usize % bytes.len();
+            bytes[i] ^= val;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(dir.path(), path.file_name().unwrap().to_str().unwrap(), &bytes);
+        let sniffed = decode(&p);
+        let forced = decode_as(&p, format);
+        for r in [sniffed, forced] {
+            if let Err(e) = r {
+                prop_assert!(e.to_string().contains(p.file_name().unwrap().to_str().unwrap()), "error does not name the file: {e}");
+            }
+        }
+    }
+
+    /// Random payloads behind each format's header.
+    #[test]
+    fn random_payloads_never_panic(which in 0usize..8, payload in proptest::collection::vec(any::<u8>(), 0..4096)) {
+        let (name, header): (&str, &[u8]) = [
+            ("a.raw", &b"% evt 3.0\n% geometry 640x480\n"[..]),
+            ("b.raw", b"% evt 2.0\n% geometry 640x480\n"),
+            ("c.dat", b"% Data file containing Event2D events.\n% Version 2\n\x00\x08"),
+            ("d.aedat4", b"#!AER-DAT4.0\r\n"),
+            ("e.aedat", b"#!AER-DAT2.0\r\n# AEChip: eu.seebetter.ini.chips.davis.Davis346red\r\n"),
+            ("f.bin", b""),
+            ("g.npy", b"\x93NUMPY\x01\x00"),
+            ("h.txt", b"% geometry 64x48\n"),
+        ][which];
+        let mut bytes = header.to_vec();
+        bytes.extend_from_slice(&payload);
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(dir.path(), name, &bytes);
+        let _ = decode(&p);
+    }
+}
