@@ -5,8 +5,6 @@
 //! The default model input ([`Representation::Tencode`]) is Tencode computed from the
 //! 5-bin voxel grid: `3 x H x W` in `[0, 1]`.
 
-use std::collections::VecDeque;
-
 use crate::events::{EventBatch, EventStream, Result};
 
 /// Number of temporal bins of the voxel grid EventVGGT's lineage uses.
@@ -191,36 +189,63 @@ impl FrameBuilder {
         FrameBuilder { representation, map, dropped_outside: 0 }
     }
 
-    /// Bins `events[range]` of a window `[t_start_us, t_end_us)` into a frame.
+    /// Bins the events of a window `[t_start_us, t_end_us)` into a frame. Time is normalised
+    /// over the window's first and last event (as E2Depth and DepthAnyEvent do).
     pub fn build(&mut self, events: &EventBatch, t_start_us: i64, t_end_us: i64) -> EventFrame {
         let (h, w) = (self.map.height, self.map.width);
-        let mut idx = Vec::with_capacity(events.len());
-        let mut t = Vec::with_capacity(events.len());
-        let mut p = Vec::with_capacity(events.len());
-        for i in 0..events.len() {
-            match self.map.map(events.x[i], events.y[i]) {
-                Some(k) => {
-                    idx.push(k as u32);
-                    t.push(events.t[i]);
-                    p.push(events.p[i]);
-                }
-                None => self.dropped_outside += 1,
-            }
-        }
+        let pixels = h * w;
+        let mut mapped = 0usize;
         let data = match self.representation {
             Representation::Tencode { bins } => {
-                let voxel = voxel_grid(&idx, &t, &p, bins, h * w);
-                tencode_from_voxel(&voxel, bins, h * w)
+                let voxel = self.voxel(events, bins, &mut mapped);
+                tencode_from_voxel(&voxel, bins, pixels)
             }
-            Representation::TencodeRaw => tencode_from_events(&idx, &t, &p, h * w),
             Representation::Voxel { bins } => {
-                let mut v = voxel_grid(&idx, &t, &p, bins, h * w);
+                let mut v = self.voxel(events, bins, &mut mapped);
                 normalize_nonzero(&mut v);
                 v
             }
-            Representation::Histogram => histogram(&idx, &p, h * w),
-            Representation::StackedHistogram { bins } => stacked_histogram(&idx, &t, &p, bins, h * w),
+            Representation::TencodeRaw => {
+                let mut out = vec![0f32; 3 * pixels];
+                if let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) {
+                    let scale = if t1 > t0 { 1.0 / (t1 - t0) as f64 } else { 0.0 };
+                    for i in 0..events.len() {
+                        let Some(px) = self.map.map(events.x[i], events.y[i]) else { continue };
+                        mapped += 1;
+                        let on = events.p[i] == 1;
+                        out[px] = on as u8 as f32;
+                        out[pixels + px] = (1.0 - (events.t[i] - t0) as f64 * scale) as f32;
+                        out[2 * pixels + px] = (!on) as u8 as f32;
+                    }
+                }
+                out
+            }
+            Representation::Histogram => {
+                let mut out = vec![0f32; 2 * pixels];
+                for i in 0..events.len() {
+                    let Some(px) = self.map.map(events.x[i], events.y[i]) else { continue };
+                    mapped += 1;
+                    let c = &mut out[(events.p[i] as usize & 1) * pixels + px];
+                    *c = (*c + 1.0).min(200.0);
+                }
+                out
+            }
+            Representation::StackedHistogram { bins } => {
+                let mut out = vec![0f32; 2 * bins * pixels];
+                if let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) {
+                    let dt = (t1 - t0 + 1) as f64;
+                    for i in 0..events.len() {
+                        let Some(px) = self.map.map(events.x[i], events.y[i]) else { continue };
+                        mapped += 1;
+                        let b = ((((events.t[i] - t0) as f64 / dt) * bins as f64) as usize).min(bins - 1);
+                        let c = &mut out[(2 * b + (events.p[i] as usize & 1)) * pixels + px];
+                        *c = (*c + 1.0).min(10.0);
+                    }
+                }
+                out
+            }
         };
+        self.dropped_outside += (events.len() - mapped) as u64;
         EventFrame {
             data,
             channels: self.representation.channels(),
@@ -228,37 +253,54 @@ impl FrameBuilder {
             width: w,
             t_start_us,
             t_end_us,
-            events: idx.len(),
+            events: mapped,
             representation: self.representation,
         }
     }
-}
 
-/// The E2Depth voxel grid (§1), unnormalised: `bins x pixels`, bilinear in time between the
-/// window's first and last event, polarity ±1. `idx` are frame pixel indices.
-pub fn voxel_grid(idx: &[u32], t: &[i64], p: &[u8], bins: usize, pixels: usize) -> Vec<f32> {
-    let mut v = vec![0f32; bins * pixels];
-    if idx.is_empty() || bins == 0 {
-        return v;
+    /// The unnormalised E2Depth voxel grid (§1) of a window (`bins x pixels`, bilinear in time
+    /// between the first and last event, polarity ±1).
+    pub fn voxel_grid(&self, events: &EventBatch, bins: usize) -> Vec<f32> {
+        self.voxel(events, bins, &mut 0)
     }
-    let t0 = t[0];
-    let dt = (t[t.len() - 1] - t0).max(1) as f64;
-    let scale = (bins - 1) as f64 / dt;
-    for k in 0..idx.len() {
-        let tau = (t[k] - t0) as f64 * scale;
-        let i = tau.floor();
-        let d = (tau - i) as f32;
-        let i = i as usize;
-        let s = if p[k] == 1 { 1.0f32 } else { -1.0 };
-        let px = idx[k] as usize;
-        if i < bins {
-            v[i * pixels + px] += s * (1.0 - d);
+
+    /// The raw voxel grid of a window, through the pixel map, in one pass over the events.
+    fn voxel(&self, events: &EventBatch, bins: usize, mapped: &mut usize) -> Vec<f32> {
+        let pixels = self.map.height * self.map.width;
+        let mut v = vec![0f32; bins * pixels];
+        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return v };
+        if bins == 0 {
+            return v;
         }
-        if i + 1 < bins {
-            v[(i + 1) * pixels + px] += s * d;
+        // f32 is exact here: offsets within a window are far below 2^24 us.
+        let scale = ((bins - 1) as f64 / (t1 - t0).max(1) as f64) as f32;
+        let (lut, sw, sh) = (&self.map.lut[..], self.map.src_width, self.map.src_height);
+        let mut count = 0usize;
+        for i in 0..events.len() {
+            let (x, y) = (events.x[i] as usize, events.y[i] as usize);
+            if x >= sw || y >= sh {
+                continue;
+            }
+            let px = lut[y * sw + x];
+            if px == u32::MAX {
+                continue;
+            }
+            count += 1;
+            let tau = (events.t[i] - t0) as f32 * scale;
+            let b = tau as usize; // tau >= 0, so truncation is floor
+            let d = tau - b as f32;
+            let s = if events.p[i] == 1 { 1.0f32 } else { -1.0 };
+            let px = px as usize;
+            if b + 1 < bins {
+                v[b * pixels + px] += s * (1.0 - d);
+                v[(b + 1) * pixels + px] += s * d;
+            } else if b < bins {
+                v[b * pixels + px] += s * (1.0 - d);
+            }
         }
+        *mapped = count;
+        v
     }
-    v
 }
 
 /// Normalises the non-zero cells to zero mean and unit (population) standard deviation;
@@ -288,26 +330,6 @@ pub fn normalize_nonzero(v: &mut [f32]) {
     }
 }
 
-/// Tencode from raw events (§2a), divided by 255: in time order the last event at a pixel
-/// wins; R = p, G = 1 - normalised time, B = 1 - p.
-pub fn tencode_from_events(idx: &[u32], t: &[i64], p: &[u8], pixels: usize) -> Vec<f32> {
-    let mut out = vec![0f32; 3 * pixels];
-    if idx.is_empty() {
-        return out;
-    }
-    let t0 = t[0];
-    let dt = (t[t.len() - 1] - t0) as f64;
-    for k in 0..idx.len() {
-        let tn = if dt > 0.0 { (t[k] - t0) as f64 / dt } else { 0.0 };
-        let px = idx[k] as usize;
-        let on = p[k] == 1;
-        out[px] = if on { 1.0 } else { 0.0 };
-        out[pixels + px] = (255.0 * (1.0 - tn) / 255.0) as f32;
-        out[2 * pixels + px] = if on { 0.0 } else { 1.0 };
-    }
-    out
-}
-
 /// Tencode from a `bins`-bin voxel grid (§2b), divided by 255: later bins overwrite; a
 /// positive cell gives (1, g_i, 0), a negative one (0, g_i, 1), g_i = 1 - i/(bins-1).
 pub fn tencode_from_voxel(voxel: &[f32], bins: usize, pixels: usize) -> Vec<f32> {
@@ -326,33 +348,6 @@ pub fn tencode_from_voxel(voxel: &[f32], bins: usize, pixels: usize) -> Vec<f32>
                 out[2 * pixels + px] = 1.0;
             }
         }
-    }
-    out
-}
-
-/// Per-polarity counts, channel 0 = OFF, channel 1 = ON, clipped at 200 (DepthAnyEvent).
-pub fn histogram(idx: &[u32], p: &[u8], pixels: usize) -> Vec<f32> {
-    let mut out = vec![0f32; 2 * pixels];
-    for k in 0..idx.len() {
-        let c = &mut out[(p[k] as usize & 1) * pixels + idx[k] as usize];
-        *c = (*c + 1.0).min(200.0);
-    }
-    out
-}
-
-/// RVT-style stacked histogram: per bin (nearest, on the window's event time span) OFF and ON
-/// counts, `2 * bins` channels, clipped at 10.
-pub fn stacked_histogram(idx: &[u32], t: &[i64], p: &[u8], bins: usize, pixels: usize) -> Vec<f32> {
-    let mut out = vec![0f32; 2 * bins * pixels];
-    if idx.is_empty() || bins == 0 {
-        return out;
-    }
-    let t0 = t[0];
-    let dt = (t[t.len() - 1] - t0 + 1) as f64;
-    for k in 0..idx.len() {
-        let b = (((t[k] - t0) as f64 / dt) * bins as f64) as usize;
-        let c = &mut out[(2 * b.min(bins - 1) + (p[k] as usize & 1)) * pixels + idx[k] as usize];
-        *c = (*c + 1.0).min(10.0);
     }
     out
 }
@@ -397,21 +392,26 @@ pub struct Windows {
     stream: EventStream,
     schedule: WindowSchedule,
     next_index: usize,
-    buffer: VecDeque<(i64, u16, u16, u8)>,
+    /// Buffered events; those before `head` are consumed.
+    buffer: EventBatch,
+    head: usize,
     batch: EventBatch,
     exhausted: bool,
-    started: bool,
 }
 
 impl Windows {
     /// Windows of `stream` per `schedule`.
     pub fn new(stream: EventStream, schedule: WindowSchedule) -> Self {
-        Windows { stream, schedule, next_index: 0, buffer: VecDeque::new(), batch: EventBatch::default(), exhausted: false, started: false }
+        Windows { stream, schedule, next_index: 0, buffer: EventBatch::default(), head: 0, batch: EventBatch::default(), exhausted: false }
     }
 
     /// The underlying stream (for its info and stats).
     pub fn stream(&self) -> &EventStream {
         &self.stream
+    }
+
+    fn last_buffered(&self) -> Option<i64> {
+        (self.buffer.len() > self.head).then(|| self.buffer.t[self.buffer.len() - 1])
     }
 
     fn bounds(&mut self, index: usize) -> Result<Option<(i64, i64)>> {
@@ -422,10 +422,11 @@ impl Windows {
                     Some(s) => *s,
                     None => {
                         // Start at the first event: look at it without consuming it.
-                        if !self.fill_until(i64::MIN + 1)? && self.buffer.is_empty() {
+                        self.fill_until(i64::MIN + 1)?;
+                        if self.buffer.len() <= self.head {
                             return Ok(None);
                         }
-                        let Some(&(t, ..)) = self.buffer.front() else { return Ok(None) };
+                        let t = self.buffer.t[self.head];
                         self.schedule = WindowSchedule::FixedRate { length_us: length, start_us: Some(t), end_us: end };
                         t
                     }
@@ -436,7 +437,7 @@ impl Windows {
                 }
                 let b = a + length;
                 // After the stream ends, stop once no buffered event is left to place.
-                if self.exhausted && self.buffer.back().is_none_or(|&(t, ..)| t < a) {
+                if self.exhausted && self.last_buffered().is_none_or(|t| t < a) {
                     return Ok(None);
                 }
                 Ok(Some((a, end.map_or(b, |e| b.min(e)))))
@@ -447,43 +448,48 @@ impl Windows {
         }
     }
 
-    /// Reads batches until the buffer holds an event at or after `t`; false at the end.
-    fn fill_until(&mut self, t: i64) -> Result<bool> {
-        while !self.exhausted && self.buffer.back().is_none_or(|&(bt, ..)| bt < t) {
+    /// Reads batches until the buffer holds an event at or after `t` (or the stream ends).
+    fn fill_until(&mut self, t: i64) -> Result<()> {
+        while !self.exhausted && self.last_buffered().is_none_or(|bt| bt < t) {
             if !self.stream.next_batch(&mut self.batch)? {
                 self.exhausted = true;
                 break;
             }
-            let b = &self.batch;
-            self.buffer.extend((0..b.len()).map(|i| (b.t[i], b.x[i], b.y[i], b.p[i])));
+            self.compact();
+            self.buffer.extend_from(&self.batch, 0..self.batch.len());
         }
-        Ok(!self.exhausted)
+        Ok(())
+    }
+
+    /// Forgets consumed events once they are the larger part of the buffer.
+    fn compact(&mut self) {
+        if self.head > 0 && self.head * 2 >= self.buffer.len() {
+            let rest = self.head..self.buffer.len();
+            let mut kept = EventBatch::with_capacity(rest.len() + self.batch.len());
+            kept.extend_from(&self.buffer, rest);
+            self.buffer = kept;
+            self.head = 0;
+        }
+    }
+
+    fn skip_before(&mut self, a: i64) {
+        let t = &self.buffer.t[self.head..];
+        self.head += t.partition_point(|&x| x < a);
     }
 
     /// The next window, or `None` after the last.
     pub fn next_window(&mut self) -> Result<Option<Window>> {
         let index = self.next_index;
         let Some((a, b)) = self.bounds(index)? else { return Ok(None) };
-        if !self.started {
-            self.started = true;
-        }
         self.fill_until(b)?;
-        while self.buffer.front().is_some_and(|&(t, ..)| t < a) {
-            self.buffer.pop_front();
-        }
-        let mut events = EventBatch::default();
-        for &(t, x, y, p) in self.buffer.iter() {
-            if t >= b {
-                break;
-            }
-            events.push(t, x, y, p);
-        }
+        self.skip_before(a);
+        let end = self.head + self.buffer.t[self.head..].partition_point(|&x| x < b);
+        let mut events = EventBatch::with_capacity(end - self.head);
+        events.extend_from(&self.buffer, self.head..end);
         self.next_index += 1;
         // Drop what no later window can use.
         let next_start = self.bounds(self.next_index)?.map(|(a2, _)| a2).unwrap_or(b);
-        while self.buffer.front().is_some_and(|&(t, ..)| t < next_start) {
-            self.buffer.pop_front();
-        }
+        self.skip_before(next_start);
         Ok(Some(Window { index, t_start_us: a, t_end_us: b, events }))
     }
 }
@@ -500,10 +506,18 @@ impl Iterator for Windows {
 mod tests {
     use super::*;
 
-    /// The test vector of event-representation.md: H=2, W=3, B=5.
-    fn vector() -> (Vec<u32>, Vec<i64>, Vec<u8>) {
-        // (t, x, y, p): (0,0,0,1), (10,1,0,0), (25,0,0,1), (40,2,1,1); pixel = y*3 + x.
-        (vec![0, 1, 0, 5], vec![0, 10, 25, 40], vec![1, 0, 1, 1])
+    /// The test vector of event-representation.md: H=2, W=3, B=5, events (t, x, y, p):
+    /// (0,0,0,1), (10,1,0,0), (25,0,0,1), (40,2,1,1).
+    fn vector() -> EventBatch {
+        let mut b = EventBatch::default();
+        for (t, x, y, p) in [(0, 0, 0, 1), (10, 1, 0, 0), (25, 0, 0, 1), (40, 2, 1, 1)] {
+            b.push(t, x, y, p);
+        }
+        b
+    }
+
+    fn frame(repr: Representation) -> Vec<f32> {
+        FrameBuilder::new(repr, PixelMap::identity(3, 2)).build(&vector(), 0, 50).data
     }
 
     fn close(a: &[f32], b: &[f32], tol: f32) {
@@ -515,16 +529,15 @@ mod tests {
 
     #[test]
     fn voxel_grid_matches_the_test_vector() {
-        let (idx, t, p) = vector();
-        let mut v = voxel_grid(&idx, &t, &p, 5, 6);
+        let raw = FrameBuilder::new(Representation::Voxel { bins: 5 }, PixelMap::identity(3, 2)).voxel_grid(&vector(), 5);
         let mut want = vec![0f32; 30];
         want[0] = 1.0; // V[0,0,0]
         want[6 + 1] = -1.0; // V[1,0,1]
         want[12] = 0.5; // V[2,0,0]
         want[18] = 0.5; // V[3,0,0]
         want[24 + 5] = 1.0; // V[4,1,2]
-        close(&v, &want, 1e-6);
-        normalize_nonzero(&mut v);
+        close(&raw, &want, 1e-6);
+        let v = frame(Representation::Voxel { bins: 5 });
         for (i, w) in [(0, 0.816497), (7, -1.905159), (12, 0.136083), (18, 0.136083), (29, 0.816497)] {
             assert!((v[i] - w).abs() < 1e-5, "cell {i}: {} vs {w}", v[i]);
         }
@@ -533,8 +546,7 @@ mod tests {
 
     #[test]
     fn tencode_from_events_matches_the_test_vector() {
-        let (idx, t, p) = vector();
-        let out = tencode_from_events(&idx, &t, &p, 6);
+        let out = frame(Representation::TencodeRaw);
         close(&out[0..6], &[1., 0., 0., 0., 0., 1.], 1e-6);
         close(&out[6..12], &[0.375, 0.75, 0., 0., 0., 0.], 1e-6);
         close(&out[12..18], &[0., 1., 0., 0., 0., 0.], 1e-6);
@@ -542,9 +554,7 @@ mod tests {
 
     #[test]
     fn tencode_from_voxel_matches_the_test_vector() {
-        let (idx, t, p) = vector();
-        let v = voxel_grid(&idx, &t, &p, 5, 6);
-        let out = tencode_from_voxel(&v, 5, 6);
+        let out = frame(Representation::Tencode { bins: 5 });
         close(&out[0..6], &[1., 0., 0., 0., 0., 1.], 1e-6);
         close(&out[6..12], &[0.25, 0.75, 0., 0., 0., 0.], 1e-6);
         close(&out[12..18], &[0., 1., 0., 0., 0., 0.], 1e-6);
@@ -552,12 +562,36 @@ mod tests {
 
     #[test]
     fn histograms_count_and_clip() {
-        let idx = vec![0u32; 300];
-        let p = vec![1u8; 300];
-        let t: Vec<i64> = (0..300).collect();
-        let h = histogram(&idx, &p, 2);
+        let mut b = EventBatch::default();
+        for t in 0..300 {
+            b.push(t, 0, 0, 1);
+        }
+        let h = FrameBuilder::new(Representation::Histogram, PixelMap::identity(2, 1)).build(&b, 0, 300).data;
         assert_eq!(h, vec![0., 0., 200., 0.]);
-        let s = stacked_histogram(&idx, &t, &p, 5, 1);
+        let s = FrameBuilder::new(Representation::StackedHistogram { bins: 5 }, PixelMap::identity(1, 1)).build(&b, 0, 300).data;
         assert_eq!(s, vec![0., 10., 0., 10., 0., 10., 0., 10., 0., 10.]);
+    }
+
+    #[test]
+    fn windows_cover_the_stream_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.txt");
+        let lines: String = (0..1000).map(|i| format!("{} {} 0 1\n", i * 137, i % 7)).collect();
+        std::fs::write(&path, format!("% geometry 8x1\n{lines}")).unwrap();
+        let stream = crate::events::open(&path).unwrap();
+        let windows: Vec<Window> = Windows::new(stream, WindowSchedule::FixedRate { length_us: 5000, start_us: None, end_us: None })
+            .collect::<Result<_>>()
+            .unwrap();
+        assert_eq!(windows.iter().map(|w| w.events.len()).sum::<usize>(), 1000);
+        assert_eq!(windows.len(), (999 * 137) / 5000 + 1);
+        for w in &windows {
+            assert!(w.events.t.iter().all(|&t| t >= w.t_start_us && t < w.t_end_us));
+        }
+        // Overlapping windows ending at frame times share events.
+        let stream = crate::events::open(&path).unwrap();
+        let schedule = WindowSchedule::EndingAt { length_us: 10_000, frame_times_us: vec![10_000, 15_000, 20_000] };
+        let w: Vec<Window> = Windows::new(stream, schedule).collect::<Result<_>>().unwrap();
+        let count = |a: i64, b: i64| (0..1000).filter(|i| (a..b).contains(&(i * 137))).count();
+        assert_eq!(w.iter().map(|w| w.events.len()).collect::<Vec<_>>(), vec![count(0, 10_000), count(5000, 15_000), count(10_000, 20_000)]);
     }
 }

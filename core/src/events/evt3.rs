@@ -52,22 +52,60 @@ impl Evt3Decoder {
 }
 
 impl Evt3State {
-    /// Decodes complete words of `bytes` until `max` events were appended; returns the number of
-    /// bytes consumed.
+    /// Decodes complete words of `bytes` into the output slices (which have room for `cap`
+    /// events plus one vector word's 12) until `cap` events were written; returns
+    /// (bytes consumed, events written).
     #[inline(never)]
-    fn decode_words(&mut self, bytes: &[u8], out: &mut EventBatch, max: usize) -> usize {
-        let target = out.len() + max;
-        let mut i = 0;
-        let n = bytes.len() & !1;
+    fn decode_words(&mut self, bytes: &[u8], ot: &mut [i64], ox: &mut [u16], oy: &mut [u16], op: &mut [u8], cap: usize) -> (usize, usize) {
         let (mut t, mut y, mut base_x, mut vpol) = (self.t, self.y, self.base_x, self.vect_pol);
-        while i < n {
-            if out.len() >= target {
+        let mut k = 0usize;
+        let mut used = 0usize;
+        let ot = &mut ot[..cap + 12];
+        let ox = &mut ox[..cap + 12];
+        let oy = &mut oy[..cap + 12];
+        let op = &mut op[..cap + 12];
+        for word in bytes.chunks_exact(2) {
+            if k >= cap {
                 break;
             }
-            let w = u16::from_le_bytes([bytes[i], bytes[i + 1]]);
-            i += 2;
+            used += 2;
+            let w = u16::from_le_bytes([word[0], word[1]]);
             let payload = w & 0x0FFF;
             match w >> 12 {
+                0x4 | 0x5 => {
+                    let (mut mask, width) = if w >> 12 == 0x4 { (payload as u32, 12) } else { ((payload & 0xFF) as u32, 8) };
+                    if self.have_time {
+                        while mask != 0 {
+                            let bit = mask.trailing_zeros() as u16;
+                            ot[k] = t;
+                            ox[k] = base_x + bit;
+                            oy[k] = y;
+                            op[k] = vpol;
+                            k += 1;
+                            mask &= mask - 1;
+                        }
+                    } else {
+                        self.stats.before_first_time += mask.count_ones() as u64;
+                    }
+                    base_x += width;
+                }
+                0x6 => t = self.time_base + payload as i64,
+                0x0 => y = payload & 0x07FF,
+                0x2 => {
+                    if self.have_time {
+                        ot[k] = t;
+                        ox[k] = payload & 0x07FF;
+                        oy[k] = y;
+                        op[k] = (payload >> 11) as u8;
+                        k += 1;
+                    } else {
+                        self.stats.before_first_time += 1;
+                    }
+                }
+                0x3 => {
+                    base_x = payload & 0x07FF;
+                    vpol = (payload >> 11) as u8;
+                }
                 0x8 => {
                     let mut base = ((payload as i64) << 12) + self.loops * TIME_LOOP;
                     if self.have_time && self.time_base > base && self.time_base - base >= LOOP_THRESHOLD {
@@ -78,32 +116,6 @@ impl Evt3State {
                     self.have_time = true;
                     t = base;
                 }
-                0x6 => t = self.time_base + payload as i64,
-                0x0 => y = payload & 0x07FF,
-                0x2 => {
-                    if self.have_time {
-                        out.push(t, payload & 0x07FF, y, (payload >> 11) as u8);
-                    } else {
-                        self.stats.before_first_time += 1;
-                    }
-                }
-                0x3 => {
-                    base_x = payload & 0x07FF;
-                    vpol = (payload >> 11) as u8;
-                }
-                0x4 | 0x5 => {
-                    let (mut mask, width) = if w >> 12 == 0x4 { (payload as u32, 12) } else { ((payload & 0xFF) as u32, 8) };
-                    if self.have_time {
-                        while mask != 0 {
-                            let bit = mask.trailing_zeros() as u16;
-                            out.push(t, base_x + bit, y, vpol);
-                            mask &= mask - 1;
-                        }
-                    } else {
-                        self.stats.before_first_time += mask.count_ones() as u64;
-                    }
-                    base_x += width;
-                }
                 0xA | 0xD | 0xE | 0x7 | 0xF => self.stats.other_records += 1,
                 _ => self.stats.corrupt_words += 1,
             }
@@ -112,17 +124,26 @@ impl Evt3State {
         self.y = y;
         self.base_x = base_x;
         self.vect_pol = vpol;
-        i
+        (used, k)
     }
 }
 
 impl Decoder for Evt3Decoder {
     fn decode(&mut self, out: &mut EventBatch, max: usize) -> Result<bool> {
         let start = out.len();
-        while out.len() - start < max {
+        // Write straight into the batch's columns: sized for the budget (+12 for one vector
+        // word), truncated to what was produced.
+        let room = start + max + 12;
+        out.t.resize(room, 0);
+        out.x.resize(room, 0);
+        out.y.resize(room, 0);
+        out.p.resize(room, 0);
+        let mut len = start;
+        while len - start < max {
             let avail = self.input.fill(2)?;
             if avail < 2 {
                 if avail == 1 {
+                    out.truncate(len);
                     return Err(EventError::Truncated {
                         path: self.input.path().to_path_buf(),
                         format: Format::Evt3,
@@ -131,15 +152,20 @@ impl Decoder for Evt3Decoder {
                 }
                 break;
             }
-            // Vectors emit up to 12 events per word; leave room so one call never overshoots.
-            let budget = (max - (out.len() - start)).saturating_sub(12).max(1);
-            let used = self.state.decode_words(self.input.available(), out, budget);
+            let cap = max - (len - start);
+            let (used, made) = self.state.decode_words(
+                self.input.available(),
+                &mut out.t[len..],
+                &mut out.x[len..],
+                &mut out.y[len..],
+                &mut out.p[len..],
+                cap,
+            );
+            len += made;
             self.input.consume(used);
-            if used == 0 {
-                break;
-            }
         }
-        Ok(out.len() > start || !self.input.at_eof())
+        out.truncate(len);
+        Ok(len > start || !self.input.at_eof())
     }
 
     fn stats(&self) -> DecodeStats {

@@ -80,6 +80,14 @@ impl EventBatch {
         self.p.clear();
     }
 
+    /// Keeps the first `n` events.
+    pub fn truncate(&mut self, n: usize) {
+        self.x.truncate(n);
+        self.y.truncate(n);
+        self.t.truncate(n);
+        self.p.truncate(n);
+    }
+
     /// Appends one event.
     #[inline]
     pub fn push(&mut self, t: i64, x: u16, y: u16, p: u8) {
@@ -388,7 +396,6 @@ pub struct EventStream {
     outside_sensor: u64,
     out_of_order: u64,
     seek_to: Option<i64>,
-    scratch: EventBatch,
 }
 
 impl fmt::Debug for EventStream {
@@ -430,11 +437,10 @@ impl EventStream {
     pub fn next_batch(&mut self, out: &mut EventBatch) -> Result<bool> {
         out.clear();
         loop {
-            self.scratch.clear();
-            if !self.decoder.decode(&mut self.scratch, self.batch_events)? {
-                return Ok(!out.is_empty());
+            if !self.decoder.decode(out, self.batch_events)? {
+                return Ok(false);
             }
-            self.check_and_move(out)?;
+            self.check_in_place(out)?;
             if !out.is_empty() {
                 return Ok(true);
             }
@@ -451,18 +457,36 @@ impl EventStream {
         Ok(all)
     }
 
-    fn check_and_move(&mut self, out: &mut EventBatch) -> Result<()> {
-        let src = &self.scratch;
+    /// Validates a decoded batch: time order within the jitter tolerance, coordinates inside
+    /// the sensor, the pending seek. The common case (all fine) is one read-only pass; only
+    /// batches with something to drop are compacted.
+    fn check_in_place(&mut self, out: &mut EventBatch) -> Result<()> {
         let (w, h) = match self.info.geometry {
             Some(g) => (g.width, g.height),
             None => (u16::MAX, u16::MAX),
         };
-        out.t.reserve(src.len());
-        out.x.reserve(src.len());
-        out.y.reserve(src.len());
-        out.p.reserve(src.len());
-        for i in 0..src.len() {
-            let t = src.t[i];
+        let n = out.len();
+        let mut max_t = self.max_t;
+        let mut clean = self.seek_to.is_none();
+        if clean {
+            for i in 0..n {
+                let t = out.t[i];
+                let ok = t >= max_t && out.x[i] < w && out.y[i] < h;
+                max_t = max_t.max(t);
+                if !ok {
+                    clean = false;
+                    break;
+                }
+            }
+        }
+        if clean {
+            self.max_t = max_t;
+            self.emitted += n as u64;
+            return Ok(());
+        }
+        let mut k = 0;
+        for i in 0..n {
+            let t = out.t[i];
             if let Some(start) = self.seek_to {
                 if t < start {
                     continue;
@@ -473,7 +497,7 @@ impl EventStream {
                 if self.max_t - t > self.tolerance_us {
                     return Err(EventError::NonMonotonic {
                         path: self.info.path.clone(),
-                        index: self.emitted + out.len() as u64,
+                        index: self.emitted + k as u64,
                         t_us: t,
                         previous_us: self.max_t,
                         tolerance_us: self.tolerance_us,
@@ -483,14 +507,19 @@ impl EventStream {
             } else {
                 self.max_t = t;
             }
-            let (x, y) = (src.x[i], src.y[i]);
+            let (x, y, p) = (out.x[i], out.y[i], out.p[i]);
             if x >= w || y >= h {
                 self.outside_sensor += 1;
                 continue;
             }
-            out.push(t, x, y, src.p[i]);
+            out.t[k] = t;
+            out.x[k] = x;
+            out.y[k] = y;
+            out.p[k] = p;
+            k += 1;
         }
-        self.emitted += out.len() as u64;
+        out.truncate(k);
+        self.emitted += k as u64;
         Ok(())
     }
 }
@@ -544,7 +573,6 @@ pub fn open_with(path: impl AsRef<Path>, options: &OpenOptions) -> Result<EventS
         outside_sensor: 0,
         out_of_order: 0,
         seek_to: None,
-        scratch: EventBatch::with_capacity(options.batch_events.max(1)),
     })
 }
 
