@@ -328,7 +328,7 @@ impl InputMapping {
                 }
             }
         }
-        PixelMap { src_width: sw, src_height: sh, width: self.width as usize, height: self.height as usize, lut }
+        PixelMap::from_lut(sw, sh, self.width as usize, self.height as usize, lut)
     }
 }
 

@@ -152,12 +152,25 @@ pub struct PixelMap {
     /// For each sensor pixel `y * src_width + x`, the frame pixel index, or `u32::MAX` if it
     /// falls outside the frame.
     pub lut: Vec<u32>,
+    /// Set by [`PixelMap::identity`]: lets binning skip the table.
+    identity: bool,
 }
 
 impl PixelMap {
+    /// A map from a lookup table (see `calib::InputMapping::pixel_map`).
+    pub fn from_lut(src_width: usize, src_height: usize, width: usize, height: usize, lut: Vec<u32>) -> Self {
+        assert_eq!(lut.len(), src_width * src_height, "one entry per sensor pixel");
+        PixelMap { src_width, src_height, width, height, lut, identity: false }
+    }
+
     /// The identity map of a `width x height` sensor.
     pub fn identity(width: usize, height: usize) -> Self {
-        PixelMap { src_width: width, src_height: height, width, height, lut: (0..(width * height) as u32).collect() }
+        PixelMap { src_width: width, src_height: height, width, height, lut: (0..(width * height) as u32).collect(), identity: true }
+    }
+
+    /// Whether this is the identity map (no undistortion, crop or resize).
+    pub fn is_identity(&self) -> bool {
+        self.identity
     }
 
     /// The frame pixel of a sensor pixel, if it lands inside the frame.
@@ -181,12 +194,15 @@ pub struct FrameBuilder {
     pub map: PixelMap,
     /// Events dropped because their pixel maps outside the frame (cropped or undistorted away).
     pub dropped_outside: u64,
+    /// Reused voxel buffer for Tencode (fresh allocations of tens of MB per frame cost page
+    /// faults that dominate small windows).
+    scratch: Vec<f32>,
 }
 
 impl FrameBuilder {
     /// A builder for `representation` through `map`.
     pub fn new(representation: Representation, map: PixelMap) -> Self {
-        FrameBuilder { representation, map, dropped_outside: 0 }
+        FrameBuilder { representation, map, dropped_outside: 0, scratch: Vec::new() }
     }
 
     /// Bins the events of a window `[t_start_us, t_end_us)` into a frame. Time is normalised
@@ -197,8 +213,11 @@ impl FrameBuilder {
         let mut mapped = 0usize;
         let data = match self.representation {
             Representation::Tencode { bins } => {
-                let voxel = self.voxel(events, bins, &mut mapped);
-                tencode_from_voxel(&voxel, bins, pixels)
+                let mut voxel = std::mem::take(&mut self.scratch);
+                self.voxel_into(events, bins, &mut mapped, &mut voxel);
+                let out = tencode_from_voxel(&voxel, bins, pixels);
+                self.scratch = voxel;
+                out
             }
             Representation::Voxel { bins } => {
                 let mut v = self.voxel(events, bins, &mut mapped);
@@ -266,40 +285,54 @@ impl FrameBuilder {
 
     /// The raw voxel grid of a window, through the pixel map, in one pass over the events.
     fn voxel(&self, events: &EventBatch, bins: usize, mapped: &mut usize) -> Vec<f32> {
+        let mut v = Vec::new();
+        self.voxel_into(events, bins, mapped, &mut v);
+        v
+    }
+
+    /// [`FrameBuilder::voxel`] into a reused buffer.
+    fn voxel_into(&self, events: &EventBatch, bins: usize, mapped: &mut usize, v: &mut Vec<f32>) {
         let pixels = self.map.height * self.map.width;
-        let mut v = vec![0f32; bins * pixels];
-        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return v };
+        v.clear();
+        v.resize(bins * pixels, 0.0);
+        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return };
         if bins == 0 {
-            return v;
+            return;
         }
         // f32 is exact here: offsets within a window are far below 2^24 us.
         let scale = ((bins - 1) as f64 / (t1 - t0).max(1) as f64) as f32;
-        let (lut, sw, sh) = (&self.map.lut[..], self.map.src_width, self.map.src_height);
         let mut count = 0usize;
-        for i in 0..events.len() {
-            let (x, y) = (events.x[i] as usize, events.y[i] as usize);
-            if x >= sw || y >= sh {
-                continue;
-            }
-            let px = lut[y * sw + x];
-            if px == u32::MAX {
-                continue;
-            }
-            count += 1;
-            let tau = (events.t[i] - t0) as f32 * scale;
+        let mut add = |px: usize, t: i64, p: u8| {
+            let tau = (t - t0) as f32 * scale;
             let b = tau as usize; // tau >= 0, so truncation is floor
             let d = tau - b as f32;
-            let s = if events.p[i] == 1 { 1.0f32 } else { -1.0 };
-            let px = px as usize;
+            let s = if p == 1 { 1.0f32 } else { -1.0 };
             if b + 1 < bins {
                 v[b * pixels + px] += s * (1.0 - d);
                 v[(b + 1) * pixels + px] += s * d;
             } else if b < bins {
                 v[b * pixels + px] += s * (1.0 - d);
             }
+        };
+        let (sw, sh) = (self.map.src_width, self.map.src_height);
+        if self.map.is_identity() {
+            // No table lookup: one random access per event fewer.
+            for i in 0..events.len() {
+                let (x, y) = (events.x[i] as usize, events.y[i] as usize);
+                if x < sw && y < sh {
+                    count += 1;
+                    add(y * sw + x, events.t[i], events.p[i]);
+                }
+            }
+        } else {
+            for i in 0..events.len() {
+                if let Some(px) = self.map.map(events.x[i], events.y[i]) {
+                    count += 1;
+                    add(px, events.t[i], events.p[i]);
+                }
+            }
         }
         *mapped = count;
-        v
     }
 }
 
