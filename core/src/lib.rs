@@ -5,3 +5,4 @@ pub mod events;
 pub mod calib;
 pub mod repr;
 pub mod tensor_file;
+pub mod model;

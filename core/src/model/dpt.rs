@@ -1,0 +1,217 @@
+//! DPT dense heads (depth and point maps): four aggregator layers projected, resized to a
+//! pyramid, fused by RefineNet blocks, upsampled to the input size; sin/cos position
+//! embeddings added at two places; activations exp / inv_log and confidence 1 + exp.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, VarBuilder};
+
+use super::config::DptConfig;
+use super::layers::LayerNorm;
+
+fn conv(i: usize, o: usize, k: usize, stride: usize, padding: usize, bias: bool, vb: VarBuilder) -> Result<Conv2d> {
+    let cfg = Conv2dConfig { stride, padding, ..Default::default() };
+    if bias { candle_nn::conv2d(i, o, k, cfg, vb) } else { candle_nn::conv2d_no_bias(i, o, k, cfg, vb) }
+}
+
+/// `RCU(x) = relu(x) + conv2(relu(conv1(relu(x))))`: the reference's in-place ReLU overwrites
+/// x before the residual add.
+struct ResidualConvUnit {
+    conv1: Conv2d,
+    conv2: Conv2d,
+}
+
+impl ResidualConvUnit {
+    fn new(f: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { conv1: conv(f, f, 3, 1, 1, true, vb.pp("conv1"))?, conv2: conv(f, f, 3, 1, 1, true, vb.pp("conv2"))? })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let r = x.relu()?;
+        let y = self.conv2.forward(&self.conv1.forward(&r)?.relu()?)?;
+        r + y
+    }
+}
+
+struct FeatureFusionBlock {
+    res_conf_unit1: Option<ResidualConvUnit>,
+    res_conf_unit2: ResidualConvUnit,
+    out_conv: Conv2d,
+}
+
+impl FeatureFusionBlock {
+    fn new(f: usize, has_residual: bool, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            res_conf_unit1: if has_residual { Some(ResidualConvUnit::new(f, vb.pp("resConfUnit1"))?) } else { None },
+            res_conf_unit2: ResidualConvUnit::new(f, vb.pp("resConfUnit2"))?,
+            out_conv: conv(f, f, 1, 1, 0, true, vb.pp("out_conv"))?,
+        })
+    }
+
+    fn forward(&self, x0: &Tensor, x1: Option<&Tensor>, size: Option<(usize, usize)>) -> Result<Tensor> {
+        let mut y = x0.clone();
+        if let (Some(rcu), Some(x1)) = (&self.res_conf_unit1, x1) {
+            y = (y + rcu.forward(x1)?)?;
+        }
+        let y = self.res_conf_unit2.forward(&y)?;
+        let (_, _, h, w) = y.dims4()?;
+        let (th, tw) = size.unwrap_or((2 * h, 2 * w));
+        let y = y.upsample_bilinear2d(th, tw, true)?;
+        self.out_conv.forward(&y)
+    }
+}
+
+/// The sin/cos UV embedding of `create_uv_grid` + `position_grid_to_embed`, times 0.1:
+/// [1, C, h, w] for a map of h x w cells of an image with aspect `aspect` = W / H.
+fn pos_embed(h: usize, w: usize, c: usize, aspect: f64, dev: &candle_core::Device) -> Result<Tensor> {
+    let diag = (aspect * aspect + 1.0).sqrt();
+    let (sx, sy) = (aspect / diag, 1.0 / diag);
+    // float32 linspace as the reference builds it, then float64 for the trigonometry.
+    let lin = |n: usize, span: f64| -> Vec<f64> {
+        let start = (-span * (n as f64 - 1.0) / n as f64) as f32;
+        let end = (span * (n as f64 - 1.0) / n as f64) as f32;
+        if n == 1 {
+            return vec![start as f64];
+        }
+        let step = (end - start) / (n as f32 - 1.0);
+        (0..n)
+            .map(|i| {
+                // torch.linspace fills the first half from start and the second from end.
+                let v = if i < n / 2 { start + step * i as f32 } else { end - step * (n - 1 - i) as f32 };
+                v as f64
+            })
+            .collect()
+    };
+    let xs = lin(w, sx);
+    let ys = lin(h, sy);
+    let q = c / 4;
+    let omega: Vec<f64> = (0..q).map(|k| 1.0 / 100f64.powf(k as f64 / (c as f64 / 4.0))).collect();
+    let mut data = vec![0f32; c * h * w];
+    for i in 0..h {
+        for j in 0..w {
+            let (x, y) = (xs[j], ys[i]);
+            for k in 0..q {
+                let (ax, ay) = (x * omega[k], y * omega[k]);
+                let px = i * w + j;
+                data[k * h * w + px] = ax.sin() as f32 * 0.1;
+                data[(q + k) * h * w + px] = ax.cos() as f32 * 0.1;
+                data[(2 * q + k) * h * w + px] = ay.sin() as f32 * 0.1;
+                data[(3 * q + k) * h * w + px] = ay.cos() as f32 * 0.1;
+            }
+        }
+    }
+    Tensor::from_vec(data, (1, c, h, w), dev)
+}
+
+enum Resize {
+    Up(ConvTranspose2d),
+    Identity,
+    Down(Conv2d),
+}
+
+/// A DPT head.
+pub struct DptHead {
+    norm: LayerNorm,
+    projects: Vec<Conv2d>,
+    resize: Vec<Resize>,
+    layer_rn: Vec<Conv2d>,
+    refinenet: Vec<FeatureFusionBlock>,
+    output_conv1: Conv2d,
+    output_conv2_0: Conv2d,
+    output_conv2_2: Conv2d,
+    cfg: DptConfig,
+    patch: usize,
+}
+
+/// The activated outputs of a DPT head.
+pub struct DptOutput {
+    /// Prediction [N, H, W, output_dim - 1].
+    pub value: Tensor,
+    /// Confidence [N, H, W].
+    pub conf: Tensor,
+}
+
+impl DptHead {
+    /// Loads `depth_head.*` or `point_head.*`.
+    pub fn new(cfg: &DptConfig, dim_in: usize, patch: usize, vb: VarBuilder) -> Result<Self> {
+        let oc = cfg.out_channels;
+        let f = cfg.features;
+        let projects = (0..4).map(|k| conv(dim_in, oc[k], 1, 1, 0, true, vb.pp("projects").pp(k))).collect::<Result<Vec<_>>>()?;
+        let rl = vb.pp("resize_layers");
+        let up = |k: usize, s: usize| -> Result<Resize> {
+            let c = ConvTranspose2dConfig { stride: s, ..Default::default() };
+            Ok(Resize::Up(candle_nn::conv_transpose2d(oc[k], oc[k], s, c, rl.pp(k))?))
+        };
+        let resize = vec![up(0, 4)?, up(1, 2)?, Resize::Identity, Resize::Down(conv(oc[3], oc[3], 3, 2, 1, true, rl.pp(3))?)];
+        let sc = vb.pp("scratch");
+        let layer_rn = (0..4).map(|k| conv(oc[k], f, 3, 1, 1, false, sc.pp(format!("layer{}_rn", k + 1)))).collect::<Result<Vec<_>>>()?;
+        let refinenet = (0..4).map(|k| FeatureFusionBlock::new(f, k != 3, sc.pp(format!("refinenet{}", k + 1)))).collect::<Result<Vec<_>>>()?;
+        let oc2 = sc.pp("output_conv2");
+        Ok(Self {
+            norm: LayerNorm::new(dim_in, 1e-5, vb.pp("norm"))?,
+            projects,
+            resize,
+            layer_rn,
+            refinenet,
+            output_conv1: conv(f, f / 2, 3, 1, 1, true, sc.pp("output_conv1"))?,
+            output_conv2_0: conv(f / 2, 32, 3, 1, 1, true, oc2.pp(0))?,
+            output_conv2_2: conv(32, cfg.output_dim, 1, 1, 0, true, oc2.pp(2))?,
+            cfg: cfg.clone(),
+            patch,
+        })
+    }
+
+    /// Runs the head on frames `[s0, s0 + n)` of the layers: each [B, S, P', 2C]. The image is
+    /// `hh x ww` pixels. Returns activations for B * n frames.
+    pub fn forward(&self, layers: &[Option<Tensor>], patch_start: usize, hh: usize, ww: usize, s0: usize, n: usize) -> Result<DptOutput> {
+        let (h, w) = (hh / self.patch, ww / self.patch);
+        let aspect = ww as f64 / hh as f64;
+        let mut feats = Vec::with_capacity(4);
+        for k in 0..4 {
+            let l = self.cfg.intermediate_layer_idx[k];
+            let t = layers[l].as_ref().ok_or_else(|| candle_core::Error::Msg(format!("aggregator layer {l} was not kept")))?;
+            let (b, _, pp, c) = t.dims4()?;
+            let x = t.narrow(1, s0, n)?.narrow(2, patch_start, pp - patch_start)?.reshape((b * n, h * w, c))?;
+            let x = self.norm.forward(&x.contiguous()?)?;
+            let x = x.transpose(1, 2)?.reshape((b * n, c, h, w))?;
+            let mut x = self.projects[k].forward(&x)?;
+            if self.cfg.pos_embed {
+                x = x.broadcast_add(&pos_embed(h, w, self.cfg.out_channels[k], aspect, x.device())?)?;
+            }
+            let x = match &self.resize[k] {
+                Resize::Up(c) => c.forward(&x)?,
+                Resize::Identity => x,
+                Resize::Down(c) => c.forward(&x)?,
+            };
+            feats.push(self.layer_rn[k].forward(&x)?);
+        }
+        let size = |t: &Tensor| -> Result<(usize, usize)> { Ok((t.dim(2)?, t.dim(3)?)) };
+        let y = self.refinenet[3].forward(&feats[3], None, Some(size(&feats[2])?))?;
+        let y = self.refinenet[2].forward(&y, Some(&feats[2]), Some(size(&feats[1])?))?;
+        let y = self.refinenet[1].forward(&y, Some(&feats[1]), Some(size(&feats[0])?))?;
+        let y = self.refinenet[0].forward(&y, Some(&feats[0]), None)?;
+        let y = self.output_conv1.forward(&y)?;
+        let (oh, ow) = (h * self.patch / self.cfg.down_ratio, w * self.patch / self.cfg.down_ratio);
+        let mut y = y.upsample_bilinear2d(oh, ow, true)?;
+        if self.cfg.pos_embed {
+            y = y.broadcast_add(&pos_embed(oh, ow, self.cfg.features / 2, aspect, y.device())?)?;
+        }
+        let y = self.output_conv2_2.forward(&self.output_conv2_0.forward(&y)?.relu()?)?; // (N, out, H, W)
+        let y = y.permute((0, 2, 3, 1))?; // (N, H, W, out)
+        let od = self.cfg.output_dim;
+        let v = y.narrow(D::Minus1, 0, od - 1)?;
+        let conf = y.narrow(D::Minus1, od - 1, 1)?.squeeze(D::Minus1)?;
+        let value = match self.cfg.activation.as_str() {
+            "exp" => v.exp()?,
+            "inv_log" => (v.sign()? * (v.abs()?.exp()? - 1.0)?)?,
+            "linear" => v,
+            "relu" => v.relu()?,
+            other => candle_core::bail!("DPT activation {other:?} is not supported"),
+        };
+        let conf = match self.cfg.conf_activation.as_str() {
+            "expp1" => (conf.exp()? + 1.0)?,
+            "expp0" => conf.exp()?,
+            other => candle_core::bail!("DPT confidence activation {other:?} is not supported"),
+        };
+        Ok(DptOutput { value: value.contiguous()?, conf: conf.contiguous()? })
+    }
+}

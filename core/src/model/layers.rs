@@ -1,0 +1,333 @@
+//! Transformer building blocks shared by the DINOv2 patch embed, the aggregator and the camera
+//! trunk: Linear (with optional unmerged LoRA), LayerNorm, MLP, attention (QK-norm, 2D RoPE,
+//! query-tiled so long global sequences never materialise all score matrices), LayerScale and
+//! the pre-norm block. Module and key names follow the reference exactly.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+use super::weights::LoraPair;
+
+/// A Linear layer, `y = x W^T + b`, optionally with an unmerged LoRA `+ s (x A^T) B^T`.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    /// [out, in].
+    pub weight: Tensor,
+    /// [out].
+    pub bias: Option<Tensor>,
+    /// LoRA kept beside the weight (training / adapter switching).
+    pub lora: Option<LoraPair>,
+}
+
+impl Linear {
+    /// Loads `weight` [out, in] and, if `bias`, `bias` [out] under `vb`.
+    pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get((out_dim, in_dim), "weight")?;
+        let bias = if bias { Some(vb.get(out_dim, "bias")?) } else { None };
+        Ok(Linear { weight, bias, lora: None })
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // (..., in) -> (..., out), flattening leading dims for one matmul.
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().unwrap();
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = x.reshape((rows, in_dim))?;
+        let mut y = x2.matmul(&self.weight.t()?)?;
+        if let Some(l) = &self.lora {
+            let low = x2.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
+            y = (y + (low * l.scale)?)?;
+        }
+        if let Some(b) = &self.bias {
+            y = y.broadcast_add(b)?;
+        }
+        let mut out = dims;
+        *out.last_mut().unwrap() = self.weight.dim(0)?;
+        y.reshape(out)
+    }
+}
+
+/// LayerNorm over the last dimension, with or without affine parameters.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Option<Tensor>,
+    bias: Option<Tensor>,
+    eps: f64,
+    dim: usize,
+}
+
+impl LayerNorm {
+    /// Affine LayerNorm (`weight`, `bias`).
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(LayerNorm { weight: Some(vb.get(dim, "weight")?), bias: Some(vb.get(dim, "bias")?), eps, dim })
+    }
+
+    /// LayerNorm without parameters.
+    pub fn no_affine(dim: usize, eps: f64) -> Self {
+        LayerNorm { weight: None, bias: None, eps, dim }
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let (Some(w), Some(b)) = (&self.weight, &self.bias) {
+            if x.dtype() == DType::F32 && x.is_contiguous() {
+                return candle_nn::ops::layer_norm(x, w, b, self.eps as f32);
+            }
+        }
+        debug_assert_eq!(x.dim(D::Minus1)?, self.dim);
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        let mut y = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        if let (Some(w), Some(b)) = (&self.weight, &self.bias) {
+            y = y.broadcast_mul(w)?.broadcast_add(b)?;
+        }
+        Ok(y)
+    }
+}
+
+/// `fc1` -> exact GELU -> `fc2`.
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    /// First Linear.
+    pub fc1: Linear,
+    /// Second Linear.
+    pub fc2: Linear,
+}
+
+impl Mlp {
+    /// Loads `fc1` [hidden, dim] and `fc2` [out, hidden].
+    pub fn new(dim: usize, hidden: usize, out: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        Ok(Mlp { fc1: Linear::new(dim, hidden, bias, vb.pp("fc1"))?, fc2: Linear::new(hidden, out, bias, vb.pp("fc2"))? })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// cos/sin tables of 2D RoPE for a sequence of (y, x) positions.
+#[derive(Clone, Debug)]
+pub struct Rope2d {
+    /// [N, head_dim/2] for the y half and the x half: cos.
+    cos_y: Tensor,
+    sin_y: Tensor,
+    cos_x: Tensor,
+    sin_x: Tensor,
+}
+
+impl Rope2d {
+    /// Tables for integer positions `(y, x)` of every token, head dimension `head_dim`,
+    /// frequencies `base^(-4k/head_dim)` (rotate-half pairs within each half).
+    pub fn new(positions: &[(u32, u32)], head_dim: usize, base: f64, device: &candle_core::Device) -> Result<Self> {
+        let half = head_dim / 2;
+        let q = half / 2;
+        // f32 tables as the reference builds them: inv_freq in f32, angle cast before cos/sin.
+        let inv: Vec<f32> = (0..q).map(|k| (1.0 / base.powf((2 * k) as f64 / half as f64)) as f32).collect();
+        let table = |pick: fn(&(u32, u32)) -> u32| -> Result<(Tensor, Tensor)> {
+            let mut c = Vec::with_capacity(positions.len() * half);
+            let mut s = Vec::with_capacity(positions.len() * half);
+            for p in positions {
+                let pos = pick(p) as f32;
+                for rep in 0..2 {
+                    let _ = rep;
+                    for f in &inv {
+                        let a = pos * f;
+                        c.push(a.cos());
+                        s.push(a.sin());
+                    }
+                }
+            }
+            Ok((Tensor::from_vec(c, (positions.len(), half), device)?, Tensor::from_vec(s, (positions.len(), half), device)?))
+        };
+        let (cos_y, sin_y) = table(|p| p.0)?;
+        let (cos_x, sin_x) = table(|p| p.1)?;
+        Ok(Rope2d { cos_y, sin_y, cos_x, sin_x })
+    }
+
+    /// The tables for `times` repetitions of the sequence (global attention over frames).
+    pub fn repeat(&self, times: usize) -> Result<Self> {
+        let r = |t: &Tensor| t.repeat((times, 1));
+        Ok(Rope2d { cos_y: r(&self.cos_y)?, sin_y: r(&self.sin_y)?, cos_x: r(&self.cos_x)?, sin_x: r(&self.sin_x)? })
+    }
+
+    fn rotate(u: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+        // u: (B, H, N, m); rotate-half pairs (j, j + m/2).
+        let m = u.dim(D::Minus1)?;
+        let a = u.narrow(D::Minus1, 0, m / 2)?;
+        let b = u.narrow(D::Minus1, m / 2, m / 2)?;
+        let rot = Tensor::cat(&[&b.neg()?, &a], D::Minus1)?;
+        u.broadcast_mul(cos)?.add(&rot.broadcast_mul(sin)?)
+    }
+
+    /// Applies the rotation to q or k of shape (B, H, N, head_dim): y on the first half, x on
+    /// the second.
+    pub fn apply(&self, t: &Tensor) -> Result<Tensor> {
+        let d = t.dim(D::Minus1)?;
+        let y = Self::rotate(&t.narrow(D::Minus1, 0, d / 2)?, &self.cos_y, &self.sin_y)?;
+        let x = Self::rotate(&t.narrow(D::Minus1, d / 2, d / 2)?, &self.cos_x, &self.sin_x)?;
+        Tensor::cat(&[&y, &x], D::Minus1)
+    }
+}
+
+/// Rows of queries processed at once: bounds the score matrix of one head to
+/// `QUERY_TILE x N` floats (15,672 tokens -> 64 MB at 1024 rows).
+pub const QUERY_TILE: usize = 1024;
+
+/// Softmax attention `softmax(q k^T / sqrt(d)) v` for (B, H, N, D) tensors, computed in query
+/// tiles per (batch, head) so memory stays `O(tile x N)` instead of `O(H x N^2)`.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let (b, h, n, d) = q.dims4()?;
+    let scale = 1.0 / (d as f64).sqrt();
+    let q = (q * scale)?;
+    if n <= QUERY_TILE {
+        let s = q.matmul(&k.t()?.contiguous()?)?;
+        let p = candle_nn::ops::softmax_last_dim(&s)?;
+        return p.matmul(v);
+    }
+    let kt = k.t()?.contiguous()?;
+    let mut heads = Vec::with_capacity(b * h);
+    for bi in 0..b {
+        for hi in 0..h {
+            let qh = q.narrow(0, bi, 1)?.narrow(1, hi, 1)?.squeeze(0)?.squeeze(0)?; // (N, D)
+            let kh = kt.narrow(0, bi, 1)?.narrow(1, hi, 1)?.squeeze(0)?.squeeze(0)?; // (D, N)
+            let vh = v.narrow(0, bi, 1)?.narrow(1, hi, 1)?.squeeze(0)?.squeeze(0)?.contiguous()?; // (N, D)
+            let mut tiles = Vec::with_capacity(n.div_ceil(QUERY_TILE));
+            let mut start = 0;
+            while start < n {
+                let len = QUERY_TILE.min(n - start);
+                let s = qh.narrow(0, start, len)?.contiguous()?.matmul(&kh)?; // (tile, N)
+                let p = candle_nn::ops::softmax_last_dim(&s)?;
+                tiles.push(p.matmul(&vh)?);
+                start += len;
+            }
+            heads.push(Tensor::cat(&tiles, 0)?);
+        }
+    }
+    Tensor::stack(&heads, 0)?.reshape((b, h, n, d))
+}
+
+/// Multi-head self-attention with fused `qkv`, optional per-head QK LayerNorm and RoPE.
+#[derive(Clone, Debug)]
+pub struct Attention {
+    /// Fused [q | k | v] projection.
+    pub qkv: Linear,
+    /// Output projection.
+    pub proj: Linear,
+    q_norm: Option<LayerNorm>,
+    k_norm: Option<LayerNorm>,
+    num_heads: usize,
+}
+
+impl Attention {
+    /// Loads `qkv`, `proj` and (with `qk_norm`) `q_norm`/`k_norm` (eps 1e-5).
+    pub fn new(dim: usize, num_heads: usize, qkv_bias: bool, proj_bias: bool, qk_norm: bool, vb: VarBuilder) -> Result<Self> {
+        let head_dim = dim / num_heads;
+        let (q_norm, k_norm) = if qk_norm {
+            (Some(LayerNorm::new(head_dim, 1e-5, vb.pp("q_norm"))?), Some(LayerNorm::new(head_dim, 1e-5, vb.pp("k_norm"))?))
+        } else {
+            (None, None)
+        };
+        Ok(Attention {
+            qkv: Linear::new(dim, 3 * dim, qkv_bias, vb.pp("qkv"))?,
+            proj: Linear::new(dim, dim, proj_bias, vb.pp("proj"))?,
+            q_norm,
+            k_norm,
+            num_heads,
+        })
+    }
+
+    /// x: (B, N, C) -> (B, N, C).
+    pub fn forward(&self, x: &Tensor, rope: Option<&Rope2d>) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let h = self.num_heads;
+        let qkv = self.qkv.forward(x)?.reshape((b, n, 3, h, c / h))?.permute((2, 0, 3, 1, 4))?; // (3, B, H, N, D)
+        let mut q = qkv.get(0)?.contiguous()?;
+        let mut k = qkv.get(1)?.contiguous()?;
+        let v = qkv.get(2)?.contiguous()?;
+        if let (Some(qn), Some(kn)) = (&self.q_norm, &self.k_norm) {
+            q = qn.forward(&q)?;
+            k = kn.forward(&k)?;
+        }
+        if let Some(r) = rope {
+            q = r.apply(&q)?;
+            k = r.apply(&k)?;
+        }
+        let o = attention(&q, &k, &v)?; // (B, H, N, D)
+        let o = o.transpose(1, 2)?.reshape((b, n, c))?;
+        self.proj.forward(&o)
+    }
+}
+
+/// Pre-norm transformer block with LayerScale:
+/// `x += ls1 * attn(norm1(x)); x += ls2 * mlp(norm2(x))`.
+#[derive(Clone, Debug)]
+pub struct Block {
+    norm1: LayerNorm,
+    /// Attention.
+    pub attn: Attention,
+    ls1: Tensor,
+    norm2: LayerNorm,
+    /// MLP.
+    pub mlp: Mlp,
+    ls2: Tensor,
+}
+
+/// Sizes and switches of one [`Block`].
+#[derive(Clone, Copy, Debug)]
+pub struct BlockSpec {
+    /// Token width.
+    pub dim: usize,
+    /// Heads.
+    pub num_heads: usize,
+    /// MLP ratio.
+    pub mlp_ratio: f64,
+    /// Biases on qkv.
+    pub qkv_bias: bool,
+    /// Bias on proj.
+    pub proj_bias: bool,
+    /// Biases on the MLP.
+    pub ffn_bias: bool,
+    /// QK-norm.
+    pub qk_norm: bool,
+    /// LayerNorm eps (DINO 1e-6, others 1e-5).
+    pub eps: f64,
+}
+
+impl Block {
+    /// Loads `norm1`, `attn`, `ls1.gamma`, `norm2`, `mlp`, `ls2.gamma`.
+    pub fn new(s: BlockSpec, vb: VarBuilder) -> Result<Self> {
+        let hidden = (s.dim as f64 * s.mlp_ratio) as usize;
+        Ok(Block {
+            norm1: LayerNorm::new(s.dim, s.eps, vb.pp("norm1"))?,
+            attn: Attention::new(s.dim, s.num_heads, s.qkv_bias, s.proj_bias, s.qk_norm, vb.pp("attn"))?,
+            ls1: vb.pp("ls1").get(s.dim, "gamma")?,
+            norm2: LayerNorm::new(s.dim, s.eps, vb.pp("norm2"))?,
+            mlp: Mlp::new(s.dim, hidden, s.dim, s.ffn_bias, vb.pp("mlp"))?,
+            ls2: vb.pp("ls2").get(s.dim, "gamma")?,
+        })
+    }
+
+    /// x: (B, N, C).
+    pub fn forward(&self, x: &Tensor, rope: Option<&Rope2d>) -> Result<Tensor> {
+        let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
+        let x = (x + a.broadcast_mul(&self.ls1)?)?;
+        let m = self.mlp.forward(&self.norm2.forward(&x)?)?;
+        x + m.broadcast_mul(&self.ls2)?
+    }
+
+    /// Every Linear of the block (attention and MLP), for LoRA.
+    pub fn linears_mut(&mut self) -> [(&'static str, &mut Linear); 4] {
+        [
+            ("attn.qkv", &mut self.attn.qkv),
+            ("attn.proj", &mut self.attn.proj),
+            ("mlp.fc1", &mut self.mlp.fc1),
+            ("mlp.fc2", &mut self.mlp.fc2),
+        ]
+    }
+}

@@ -1,0 +1,214 @@
+//! The VGGT / EventVGGT network in candle: DINOv2 patch embed, alternating frame/global
+//! attention, camera head and DPT depth/point heads, loading the reference checkpoint layout
+//! (VGGT-1B) and PEFT LoRA adapters (EventVGGT). The track head is not ported (it needs query
+//! points and is not used for reconstruction).
+//!
+//! Module names mirror the checkpoint keys (`aggregator.frame_blocks.3.attn.qkv`), so the
+//! loader is the architecture.
+
+pub mod aggregator;
+pub mod camera_head;
+pub mod config;
+pub mod dino;
+pub mod dpt;
+pub mod geometry;
+pub mod layers;
+pub mod preprocess;
+pub mod weights;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+
+pub use config::VggtConfig;
+pub use weights::{Checkpoint, LoraAdapter, LoraMode, WeightError};
+
+use aggregator::{Aggregator, AggregatorOutput};
+use camera_head::CameraHead;
+use dpt::DptHead;
+
+/// What went wrong running the network.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// Loading failed.
+    #[error(transparent)]
+    Weights(#[from] WeightError),
+    /// The input cannot be run.
+    #[error("bad network input: {0}")]
+    Input(String),
+    /// The config is inconsistent.
+    #[error("{path}: {why}")]
+    Config {
+        /// The config file.
+        path: PathBuf,
+        /// What is wrong.
+        why: String,
+    },
+    /// candle failed.
+    #[error("network: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// Everything one forward pass predicts, batch first, as the reference returns it.
+pub struct Predictions {
+    /// Pose encoding of every camera-head iteration, each [B, S, 9]; the last is `pose_enc`.
+    pub pose_enc_list: Vec<Tensor>,
+    /// Depth [B, S, H, W, 1].
+    pub depth: Tensor,
+    /// Depth confidence [B, S, H, W].
+    pub depth_conf: Tensor,
+    /// Point map [B, S, H, W, 3].
+    pub world_points: Tensor,
+    /// Point-map confidence [B, S, H, W].
+    pub world_points_conf: Tensor,
+    /// The aggregator's outputs (layers kept as asked).
+    pub aggregated: AggregatorOutput,
+}
+
+impl Predictions {
+    /// The last camera-head iteration [B, S, 9].
+    pub fn pose_enc(&self) -> &Tensor {
+        self.pose_enc_list.last().expect("at least one iteration")
+    }
+}
+
+/// The network.
+pub struct Vggt {
+    /// Sizes.
+    pub config: VggtConfig,
+    /// Aggregator.
+    pub aggregator: Aggregator,
+    /// Camera head.
+    pub camera_head: CameraHead,
+    /// Depth head.
+    pub depth_head: DptHead,
+    /// Point head.
+    pub point_head: DptHead,
+    device: Device,
+}
+
+/// File names of a model directory.
+pub const CONFIG_FILE: &str = "config.json";
+/// See [`CONFIG_FILE`].
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+/// See [`CONFIG_FILE`].
+pub const ADAPTER_FILE: &str = "adapter_model.safetensors";
+
+impl Vggt {
+    /// Builds the network from a checkpoint; fails with every key problem at once.
+    pub fn new(config: VggtConfig, checkpoint: &Checkpoint, device: &Device) -> Result<Self, ModelError> {
+        config.validate().map_err(|why| ModelError::Config { path: checkpoint.path().to_path_buf(), why })?;
+        let vb = checkpoint.var_builder(DType::F32, device);
+        let dim_in = 2 * config.embed_dim;
+        let build = || -> candle_core::Result<Self> {
+            Ok(Vggt {
+                aggregator: Aggregator::new(&config, vb.pp("aggregator"))?,
+                camera_head: CameraHead::new(&config, vb.pp("camera_head"))?,
+                depth_head: DptHead::new(&config.depth_head, dim_in, config.patch_size, vb.pp("depth_head"))?,
+                point_head: DptHead::new(&config.point_head, dim_in, config.patch_size, vb.pp("point_head"))?,
+                config: config.clone(),
+                device: device.clone(),
+            })
+        };
+        let mut model = build()?;
+        checkpoint.finish()?;
+        if let Some(adapter) = checkpoint.separate_lora() {
+            model.attach_lora(adapter);
+        }
+        Ok(model)
+    }
+
+    /// Loads a model directory: `config.json` + `weights.safetensors` (or `weights.pt`)
+    /// [+ `adapter_model.safetensors` with `adapter_config.json`, merged].
+    pub fn load_dir(dir: &Path, device: &Device) -> Result<Self, ModelError> {
+        let cfg_path = dir.join(CONFIG_FILE);
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| ModelError::Config {
+            path: cfg_path.clone(),
+            why: format!("{e}; a model directory holds config.json and weights.safetensors"),
+        })?;
+        let config: VggtConfig = serde_json::from_str(&text)
+            .map_err(|e| ModelError::Config { path: cfg_path.clone(), why: format!("not a VGGT config: {e}") })?;
+        let weights = [WEIGHTS_FILE, "model.safetensors", "weights.pt", "model.pt"]
+            .iter()
+            .map(|n| dir.join(n))
+            .find(|p| p.exists())
+            .ok_or_else(|| ModelError::Config { path: dir.to_path_buf(), why: format!("no {WEIGHTS_FILE} (or model.safetensors / model.pt) in the model directory") })?;
+        let mut ckpt = Checkpoint::open(&weights)?;
+        let adapter = dir.join(ADAPTER_FILE);
+        if adapter.exists() {
+            ckpt = ckpt.with_lora(LoraAdapter::load(&adapter, device)?, LoraMode::Merge);
+        }
+        Self::new(config, &ckpt, device)
+    }
+
+    fn attach_lora(&mut self, adapter: &LoraAdapter) {
+        let attach = |prefix: String, blocks: &mut Vec<layers::Block>| {
+            for (i, b) in blocks.iter_mut().enumerate() {
+                for (name, lin) in b.linears_mut() {
+                    if let Some(pair) = adapter.pairs.get(&format!("{prefix}.{i}.{name}.weight")) {
+                        lin.lora = Some(pair.clone());
+                    }
+                }
+            }
+        };
+        attach("aggregator.frame_blocks".into(), &mut self.aggregator.frame_blocks);
+        attach("aggregator.global_blocks".into(), &mut self.aggregator.global_blocks);
+        attach("aggregator.patch_embed.blocks".into(), &mut self.aggregator.patch_embed.blocks);
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Runs the network on [S, 3, H, W] or [B, S, 3, H, W] images in [0, 1]. `keep_all_layers`
+    /// returns every aggregator layer (parity tests); otherwise only those the heads read.
+    pub fn forward(&self, images: &Tensor, keep_all_layers: bool) -> Result<Predictions, ModelError> {
+        let images = match images.rank() {
+            4 => images.unsqueeze(0)?,
+            5 => images.clone(),
+            r => return Err(ModelError::Input(format!("images must be [S,3,H,W] or [B,S,3,H,W], got rank {r}"))),
+        };
+        let (b, s, c, h, w) = images.dims5()?;
+        let p = self.config.patch_size;
+        if c != 3 {
+            return Err(ModelError::Input(format!("images have {c} channels, expected 3")));
+        }
+        if h == 0 || w == 0 || h % p != 0 || w % p != 0 {
+            return Err(ModelError::Input(format!("image size {w}x{h} is not a multiple of the patch size {p}")));
+        }
+        if s == 0 {
+            return Err(ModelError::Input("no frames".into()));
+        }
+        let finite = images.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?.iter().all(|v| v.is_finite());
+        if !finite {
+            return Err(ModelError::Input("images contain NaN or infinite values".into()));
+        }
+        let depth = self.config.aggregator.depth;
+        let mut keep = vec![keep_all_layers; depth];
+        keep[depth - 1] = true;
+        for i in self.config.depth_head.intermediate_layer_idx.iter().chain(&self.config.point_head.intermediate_layer_idx) {
+            keep[*i] = true;
+        }
+        let agg = self.aggregator.forward(&images.to_dtype(DType::F32)?, &keep)?;
+        let pose_enc_list = self.camera_head.forward(agg.layers[depth - 1].as_ref().expect("last layer kept"))?;
+        let chunk = self.config.dpt_frames_chunk_size.max(1);
+        let run = |head: &DptHead| -> Result<(Tensor, Tensor), ModelError> {
+            let mut values = Vec::new();
+            let mut confs = Vec::new();
+            let mut s0 = 0;
+            while s0 < s {
+                let n = chunk.min(s - s0);
+                let o = head.forward(&agg.layers, agg.patch_start_idx, h, w, s0, n)?;
+                let k = o.value.dim(3)?;
+                values.push(o.value.reshape((b, n, h, w, k))?);
+                confs.push(o.conf.reshape((b, n, h, w))?);
+                s0 += n;
+            }
+            Ok((Tensor::cat(&values, 1)?, Tensor::cat(&confs, 1)?))
+        };
+        let (depth_map, depth_conf) = run(&self.depth_head)?;
+        let (world_points, world_points_conf) = run(&self.point_head)?;
+        Ok(Predictions { pose_enc_list, depth: depth_map, depth_conf, world_points, world_points_conf, aggregated: agg })
+    }
+}

@@ -1,0 +1,308 @@
+//! Loading checkpoints: safetensors (memory-mapped, tensors read on demand) or PyTorch `.pt`
+//! state dicts with the reference key names, plus PEFT-style LoRA adapters.
+//!
+//! Construction walks the architecture through a `VarBuilder` whose backend records every
+//! key it is asked for; missing or mis-shaped keys do not stop construction, so one error can
+//! list all of them, together with the keys the checkpoint has but the network never read.
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::VarBuilder;
+
+/// What went wrong loading a model.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightError {
+    /// A file could not be read or parsed.
+    #[error("{path}: {why}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        why: String,
+    },
+    /// The checkpoint does not match the architecture.
+    #[error("{path}: the weights do not match the model config:\n{}", problems.join("\n"))]
+    Mismatch {
+        /// The weights file.
+        path: PathBuf,
+        /// One line per missing, unexpected or mis-shaped key.
+        problems: Vec<String>,
+    },
+    /// candle failed while building.
+    #[error("building the network: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+enum Source {
+    Safetensors(candle_core::safetensors::MmapedSafetensors),
+    Pth(candle_core::pickle::PthTensors),
+    Memory(HashMap<String, Tensor>),
+}
+
+/// A LoRA adapter for one Linear: `W + scale * B A`.
+#[derive(Clone, Debug)]
+pub struct LoraPair {
+    /// `lora_A` [r, in].
+    pub a: Tensor,
+    /// `lora_B` [out, r].
+    pub b: Tensor,
+    /// alpha / r.
+    pub scale: f64,
+}
+
+/// A PEFT adapter: per target Linear (key of its weight), its A/B pair.
+#[derive(Clone, Debug, Default)]
+pub struct LoraAdapter {
+    /// Keyed by the base weight's key, e.g. `aggregator.frame_blocks.0.attn.qkv.weight`.
+    pub pairs: HashMap<String, LoraPair>,
+    /// Rank.
+    pub r: usize,
+    /// Alpha.
+    pub alpha: f64,
+}
+
+impl LoraAdapter {
+    /// Reads `adapter_model.safetensors` (+ `adapter_config.json` beside it for r and alpha;
+    /// default r = 16, alpha = 32 as in the paper).
+    pub fn load(path: &Path, device: &Device) -> Result<Self, WeightError> {
+        let err = |why: String| WeightError::File { path: path.to_path_buf(), why };
+        let (mut r, mut alpha) = (16usize, 32f64);
+        let cfg_path = path.with_file_name("adapter_config.json");
+        if let Ok(text) = std::fs::read_to_string(&cfg_path) {
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .map_err(|e| WeightError::File { path: cfg_path.clone(), why: format!("not valid JSON: {e}") })?;
+            if let Some(x) = v.get("r").and_then(|x| x.as_u64()) {
+                r = x as usize;
+            }
+            if let Some(x) = v.get("lora_alpha").and_then(|x| x.as_f64()) {
+                alpha = x;
+            }
+        }
+        let tensors = candle_core::safetensors::load(path, device).map_err(|e| err(format!("not a readable safetensors file: {e}")))?;
+        let mut a_of = HashMap::new();
+        let mut b_of = HashMap::new();
+        for (k, t) in tensors {
+            let k = k.strip_prefix("base_model.model.").unwrap_or(&k).to_string();
+            if let Some(m) = k.strip_suffix(".lora_A.weight").or_else(|| k.strip_suffix(".lora_A.default.weight")) {
+                a_of.insert(m.to_string(), t);
+            } else if let Some(m) = k.strip_suffix(".lora_B.weight").or_else(|| k.strip_suffix(".lora_B.default.weight")) {
+                b_of.insert(m.to_string(), t);
+            } else {
+                return Err(err(format!("unexpected key {k:?} in a LoRA adapter (expected *.lora_A.weight / *.lora_B.weight)")));
+            }
+        }
+        let mut pairs = HashMap::new();
+        for (m, a) in a_of {
+            let b = b_of.remove(&m).ok_or_else(|| err(format!("{m}: lora_A without lora_B")))?;
+            let (ra, _) = a.dims2().map_err(|e| err(format!("{m}.lora_A: {e}")))?;
+            let (_, rb) = b.dims2().map_err(|e| err(format!("{m}.lora_B: {e}")))?;
+            if ra != r || rb != r {
+                return Err(err(format!("{m}: rank {ra}/{rb} does not match r = {r} of the adapter config")));
+            }
+            pairs.insert(format!("{m}.weight"), LoraPair { a, b, scale: alpha / r as f64 });
+        }
+        if let Some(m) = b_of.keys().next() {
+            return Err(err(format!("{m}: lora_B without lora_A")));
+        }
+        Ok(LoraAdapter { pairs, r, alpha })
+    }
+}
+
+/// How a LoRA adapter is applied.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum LoraMode {
+    /// Merge `W + (alpha/r) B A` into the weights at load time (inference).
+    #[default]
+    Merge,
+    /// Keep A and B beside W (training, or switching adapters).
+    Separate,
+}
+
+struct RecordingBackend {
+    source: Source,
+    path: PathBuf,
+    shapes: HashMap<String, Vec<usize>>,
+    used: Mutex<BTreeSet<String>>,
+    problems: Mutex<Vec<String>>,
+    lora: Option<LoraAdapter>,
+    lora_mode: LoraMode,
+}
+
+impl RecordingBackend {
+    fn load_raw(&self, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
+        match &self.source {
+            Source::Safetensors(st) => st.load(name, dev),
+            Source::Pth(p) => p.get(name)?.ok_or_else(|| candle_core::Error::Msg(format!("no tensor {name}"))),
+            Source::Memory(m) => m.get(name).cloned().ok_or_else(|| candle_core::Error::Msg(format!("no tensor {name}"))),
+        }
+    }
+}
+
+impl SimpleBackend for RecordingBackend {
+    fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.used.lock().unwrap().insert(name.to_string());
+        let Some(have) = self.shapes.get(name) else {
+            self.problems.lock().unwrap().push(format!("  missing: {name} (expected shape {:?})", s.dims()));
+            return Tensor::zeros(s, dtype, dev);
+        };
+        if have.as_slice() != s.dims() {
+            self.problems.lock().unwrap().push(format!("  wrong shape: {name} is {have:?}, the config needs {:?}", s.dims()));
+            return Tensor::zeros(s, dtype, dev);
+        }
+        let mut t = self.load_raw(name, dev)?.to_dtype(DType::F32)?;
+        if self.lora_mode == LoraMode::Merge {
+            if let Some(pair) = self.lora.as_ref().and_then(|l| l.pairs.get(name)) {
+                let delta = pair.b.to_dtype(DType::F32)?.matmul(&pair.a.to_dtype(DType::F32)?)?;
+                if delta.dims() != t.dims() {
+                    self.problems.lock().unwrap().push(format!("  LoRA {name}: B A is {:?}, the weight is {:?}", delta.dims(), t.dims()));
+                } else {
+                    t = (t + (delta * pair.scale)?)?;
+                }
+            }
+        }
+        t.to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.used.lock().unwrap().insert(name.to_string());
+        self.load_raw(name, dev)?.to_dtype(dtype)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.shapes.contains_key(name)
+    }
+}
+
+/// A checkpoint opened for building a network.
+pub struct Checkpoint {
+    backend: SharedBackend,
+    path: PathBuf,
+}
+
+/// Shares the recording backend between the VarBuilder and the final check.
+#[derive(Clone)]
+struct SharedBackend(std::sync::Arc<RecordingBackend>);
+
+impl SimpleBackend for SharedBackend {
+    fn get(&self, s: Shape, name: &str, h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.0.get(s, name, h, dtype, dev)
+    }
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.0.get_unchecked(name, dtype, dev)
+    }
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.0.contains_tensor(name)
+    }
+}
+
+/// Key prefixes a checkpoint may carry that this network does not use (the track head,
+/// which needs query points and is not ported) and keys unused at inference.
+const IGNORED: &[&str] = &["track_head.", "aggregator.patch_embed.mask_token"];
+
+impl Checkpoint {
+    /// Opens `weights.safetensors` (mmap) or a PyTorch `.pt`/`.pth` state dict.
+    pub fn open(path: &Path) -> Result<Self, WeightError> {
+        let err = |why: String| WeightError::File { path: path.to_path_buf(), why };
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        let (source, shapes) = if ext == "pt" || ext == "pth" || ext == "bin" {
+            let p = candle_core::pickle::PthTensors::new(path, None).map_err(|e| err(format!("not a readable PyTorch state dict: {e}")))?;
+            let shapes = p.tensor_infos().iter().map(|(k, i)| (k.clone(), i.layout.shape().dims().to_vec())).collect();
+            (Source::Pth(p), shapes)
+        } else {
+            // SAFETY of the mapping: the file is opened read-only; like every mmap reader we
+            // assume nobody truncates it while the model loads.
+            let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }
+                .map_err(|e| err(format!("not a readable safetensors file (truncated or corrupt?): {e}")))?;
+            let shapes = st.tensors().into_iter().map(|(k, v)| (k, v.shape().to_vec())).collect();
+            (Source::Safetensors(st), shapes)
+        };
+        Ok(Self::from_source(source, shapes, path))
+    }
+
+    /// Wraps in-memory tensors (tests, random-weight benchmarks).
+    pub fn from_tensors(tensors: HashMap<String, Tensor>, name: &str) -> Self {
+        let shapes = tensors.iter().map(|(k, t)| (k.clone(), t.dims().to_vec())).collect();
+        Self::from_source(Source::Memory(tensors), shapes, Path::new(name))
+    }
+
+    fn from_source(source: Source, shapes: HashMap<String, Vec<usize>>, path: &Path) -> Self {
+        let backend = RecordingBackend {
+            source,
+            path: path.to_path_buf(),
+            shapes,
+            used: Mutex::new(BTreeSet::new()),
+            problems: Mutex::new(Vec::new()),
+            lora: None,
+            lora_mode: LoraMode::Merge,
+        };
+        Checkpoint { backend: SharedBackend(std::sync::Arc::new(backend)), path: path.to_path_buf() }
+    }
+
+    /// Applies a LoRA adapter (before [`Checkpoint::var_builder`]).
+    pub fn with_lora(mut self, adapter: LoraAdapter, mode: LoraMode) -> Self {
+        let inner = std::sync::Arc::get_mut(&mut self.backend.0).expect("with_lora before var_builder");
+        inner.lora = Some(adapter);
+        inner.lora_mode = mode;
+        self
+    }
+
+    /// The adapter pairs kept separate ([`LoraMode::Separate`]), for layers to pick up.
+    pub fn separate_lora(&self) -> Option<&LoraAdapter> {
+        (self.backend.0.lora_mode == LoraMode::Separate).then_some(()).and(self.backend.0.lora.as_ref())
+    }
+
+    /// Number of tensors and parameters in the file.
+    pub fn size(&self) -> (usize, usize) {
+        let s = &self.backend.0.shapes;
+        (s.len(), s.values().map(|d| d.iter().product::<usize>()).sum())
+    }
+
+    /// The dtype of the stored weights (of the first tensor), for `model info`.
+    pub fn stored_dtype(&self) -> Option<DType> {
+        match &self.backend.0.source {
+            Source::Safetensors(st) => st.tensors().first().and_then(|(_, v)| candle_core::DType::try_from(v.dtype()).ok()),
+            Source::Pth(p) => p.tensor_infos().values().next().map(|i| i.dtype),
+            Source::Memory(m) => m.values().next().map(|t| t.dtype()),
+        }
+    }
+
+    /// A VarBuilder reading this checkpoint.
+    pub fn var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'static> {
+        VarBuilder::from_backend(Box::new(self.backend.clone()), dtype, device.clone())
+    }
+
+    /// After construction: one error listing every missing, mis-shaped and unexpected key.
+    pub fn finish(&self) -> Result<(), WeightError> {
+        let b = &self.backend.0;
+        let mut problems = b.problems.lock().unwrap().clone();
+        let used = b.used.lock().unwrap();
+        let mut unexpected: Vec<&String> =
+            b.shapes.keys().filter(|k| !used.contains(*k) && !IGNORED.iter().any(|p| k.starts_with(p))).collect();
+        unexpected.sort();
+        for k in unexpected {
+            problems.push(format!("  unexpected: {k} {:?} (not part of this architecture)", b.shapes[k]));
+        }
+        if let Some(l) = &b.lora {
+            let mut stray: Vec<&String> = l.pairs.keys().filter(|k| !used.contains(*k)).collect();
+            stray.sort();
+            for k in stray {
+                problems.push(format!("  LoRA target {k} is not a weight of this network"));
+            }
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            problems.sort();
+            Err(WeightError::Mismatch { path: b.path.clone(), problems })
+        }
+    }
+
+    /// The weights file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}

@@ -1,0 +1,144 @@
+//! Parity with the reference VGGT implementation on `shared/fixtures/vggt-tiny-a` (random
+//! weights in the reference key layout): every recorded tensor within
+//! max|diff| / max|ref| <= 1e-4 in f32, for the main, the square and the preprocessed runs,
+//! and the preprocessing itself bit-exact.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use candle_core::{DType, Device, Tensor};
+use evrecon_core::model::geometry::{encoding_to_matrices, unproject_depth};
+use evrecon_core::model::preprocess::{load_and_preprocess, Mode};
+use evrecon_core::model::{Predictions, Vggt};
+
+const TOL: f64 = 1e-4;
+
+fn fixture() -> PathBuf {
+    let dir = std::env::var_os("EVRECON_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
+        .join("fixtures/vggt-tiny-a");
+    assert!(dir.join("weights.safetensors").is_file(), "the VGGT parity fixture is missing: expected {}", dir.display());
+    dir
+}
+
+fn load(name: &str) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(fixture().join(name), &Device::Cpu).unwrap()
+}
+
+fn values(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()
+}
+
+/// max |a - b| / max |b|; panics on shape mismatch.
+fn rel_err(name: &str, got: &Tensor, want: &Tensor) -> f64 {
+    assert_eq!(got.dims(), want.dims(), "{name}: shape");
+    let (g, w) = (values(got), values(want));
+    let max_ref = w.iter().fold(0f64, |m, v| m.max(v.abs()));
+    let max_diff = g.iter().zip(&w).fold(0f64, |m, (a, b)| m.max((a - b).abs()));
+    max_diff / max_ref.max(1e-30)
+}
+
+fn check(report: &mut Vec<String>, name: &str, got: &Tensor, want: &Tensor) {
+    let e = rel_err(name, got, want);
+    let line = format!("{name:32} {:?} rel {e:.2e}", want.dims());
+    println!("{line}");
+    if !(e <= TOL) {
+        report.push(line);
+    }
+}
+
+fn cameras(p: &Predictions, h: usize, w: usize) -> (Tensor, Tensor) {
+    let enc = p.pose_enc().squeeze(0).unwrap().to_vec2::<f32>().unwrap();
+    let mut ext: Vec<f32> = Vec::new();
+    let mut k: Vec<f32> = Vec::new();
+    for e in &enc {
+        let (x, kk) = encoding_to_matrices(&e[..9].try_into().unwrap(), h, w);
+        ext.extend(x.iter().flatten());
+        k.extend(kk.iter().flatten());
+    }
+    let s = enc.len();
+    (Tensor::from_vec(ext, (1, s, 3, 4), &Device::Cpu).unwrap(), Tensor::from_vec(k, (1, s, 3, 3), &Device::Cpu).unwrap())
+}
+
+fn unprojected(p: &Predictions, ext: &Tensor, k: &Tensor, h: usize, w: usize) -> Tensor {
+    let s = ext.dim(1).unwrap();
+    let depth = p.depth.squeeze(0).unwrap().flatten_from(1).unwrap().to_vec2::<f32>().unwrap();
+    let e = ext.squeeze(0).unwrap().flatten_from(1).unwrap().to_vec2::<f32>().unwrap();
+    let kk = k.squeeze(0).unwrap().flatten_from(1).unwrap().to_vec2::<f32>().unwrap();
+    let mut pts = Vec::new();
+    for f in 0..s {
+        let em: [[f32; 4]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| e[f][i * 4 + j]));
+        let km: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| kk[f][i * 3 + j]));
+        for p in unproject_depth(&depth[f], h, w, &em, &km) {
+            pts.extend([p.x, p.y, p.z]);
+        }
+    }
+    Tensor::from_vec(pts, (s, h, w, 3), &Device::Cpu).unwrap()
+}
+
+fn run(model: &Vggt, images: &Tensor, prefix: &str, out: &HashMap<String, Tensor>, report: &mut Vec<String>) {
+    let (_, _, h, w) = images.dims4().unwrap();
+    let p = model.forward(images, true).unwrap();
+    let get = |k: &str| out.get(&format!("{prefix}{k}")).cloned();
+    let agg = &p.aggregated;
+    for (name, t) in [
+        ("patch_tokens", agg.dino.patch_tokens.clone()),
+        ("patch_embed_cls", agg.dino.cls.clone()),
+        ("patch_embed_reg", agg.dino.registers.clone()),
+        ("patch_embed_prenorm", agg.dino.prenorm.clone()),
+        ("pose_enc", p.pose_enc().clone()),
+        ("depth", p.depth.clone()),
+        ("depth_conf", p.depth_conf.clone()),
+        ("world_points", p.world_points.clone()),
+        ("world_points_conf", p.world_points_conf.clone()),
+    ] {
+        if let Some(want) = get(name) {
+            check(report, &format!("{prefix}{name}"), &t, &want);
+        }
+    }
+    for (i, t) in p.pose_enc_list.iter().enumerate() {
+        check(report, &format!("{prefix}pose_enc_list.{i}"), t, &get(&format!("pose_enc_list.{i}")).expect("pose_enc_list"));
+    }
+    for (i, t) in agg.layers.iter().enumerate() {
+        if let Some(want) = get(&format!("aggregated_tokens.{i}")) {
+            check(report, &format!("{prefix}aggregated_tokens.{i}"), t.as_ref().unwrap(), &want);
+        }
+    }
+    let (ext, k) = cameras(&p, h, w);
+    check(report, &format!("{prefix}extrinsic"), &ext, &get("extrinsic").unwrap());
+    check(report, &format!("{prefix}intrinsic"), &k, &get("intrinsic").unwrap());
+    if let Some(want) = get("world_points_from_depth") {
+        check(report, &format!("{prefix}world_points_from_depth"), &unprojected(&p, &ext, &k, h, w), &want);
+    }
+    let psi = get("patch_start_idx").unwrap().to_vec1::<i64>().unwrap()[0];
+    assert_eq!(psi as usize, agg.patch_start_idx);
+}
+
+#[test]
+fn tiny_vggt_matches_the_reference() {
+    let model = Vggt::load_dir(&fixture(), &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+    let input = load("input.safetensors");
+    let out = load("output.safetensors");
+    let mut report = Vec::new();
+    run(&model, &input["images"], "", &out, &mut report);
+    run(&model, &input["square_images"], "sq_", &out, &mut report);
+    run(&model, &input["pp_crop_images"], "pp_", &out, &mut report);
+    assert!(report.is_empty(), "tensors beyond {TOL}:\n{}", report.join("\n"));
+}
+
+#[test]
+fn preprocessing_matches_pil_exactly() {
+    let input = load("input.safetensors");
+    let img = fixture().join("images");
+    let crop = load_and_preprocess(&[img.join("a1_rgb_160x40.png"), img.join("a2_rgba_150x34.png")], Mode::Crop, &Device::Cpu).unwrap();
+    let pad = load_and_preprocess(&[img.join("a3_gray_40x100.png")], Mode::Pad, &Device::Cpu).unwrap();
+    for (name, got) in [("pp_crop_images", crop), ("pp_pad_images", pad)] {
+        let want = &input[name];
+        assert_eq!(got.dims(), want.dims(), "{name}");
+        let (g, w) = (values(&got), values(want));
+        let worst = g.iter().zip(&w).map(|(a, b)| ((a - b) * 255.0).abs()).fold(0f64, f64::max);
+        let wrong = g.iter().zip(&w).filter(|(a, b)| ((*a - *b) * 255.0).abs() > 0.01).count();
+        assert_eq!(wrong, 0, "{name}: {wrong} of {} values differ (worst by {worst:.2}/255)", g.len());
+    }
+}
