@@ -28,6 +28,74 @@ pub enum Command {
     /// Cut a recording into time windows and write each as an event frame: PNGs to look at
     /// and one safetensors file of model input.
     Frames(FramesArgs),
+    /// Run, inspect or feed the VGGT / EventVGGT network on its own (one chunk of frames).
+    /// The track head is not included: it needs query points and is not used for
+    /// reconstruction.
+    #[command(subcommand)]
+    Model(ModelCommand),
+}
+
+/// `evrecon model ...`.
+#[derive(Debug, Subcommand)]
+pub enum ModelCommand {
+    /// Run the network on a [S,3,H,W] tensor in [0,1] (H, W multiples of 14) and write
+    /// pose_enc, depth, depth_conf, world_points, world_points_conf, extrinsic, intrinsic.
+    Run(ModelRunArgs),
+    /// The reference preprocessing of images (PIL bicubic, crop or pad to 518): writes
+    /// `images` [S,3,H,W].
+    Preprocess(ModelPreprocessArgs),
+    /// Print a model's config, parameter count and dtype.
+    Info(ModelSourceArgs),
+}
+
+/// Where the weights come from.
+#[derive(Debug, Args, Clone)]
+pub struct ModelSourceArgs {
+    /// Model directory: config.json + weights.safetensors [+ adapter_model.safetensors and
+    /// adapter_config.json, a LoRA merged at load time].
+    #[arg(long, required_unless_present = "weights")]
+    pub model: Option<PathBuf>,
+    /// A weights file instead of a directory (safetensors, or a PyTorch .pt state dict such
+    /// as facebook/VGGT-1B's model.pt).
+    #[arg(long, conflicts_with = "model")]
+    pub weights: Option<PathBuf>,
+    /// With --weights: a config.json, or the preset name `vggt-1b` (the default).
+    #[arg(long, default_value = "vggt-1b", requires = "weights")]
+    pub config: String,
+    /// A PEFT LoRA adapter (adapter_model.safetensors; r and alpha from adapter_config.json
+    /// beside it, default r=16 alpha=32), merged into the weights.
+    #[arg(long)]
+    pub lora: Option<PathBuf>,
+}
+
+/// `evrecon model run`.
+#[derive(Debug, Args)]
+pub struct ModelRunArgs {
+    #[command(flatten)]
+    pub source: ModelSourceArgs,
+    /// Input safetensors file.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Tensor name in the input file.
+    #[arg(long, default_value = "images")]
+    pub key: String,
+    /// Output safetensors file.
+    #[arg(long, short)]
+    pub out: PathBuf,
+}
+
+/// `evrecon model preprocess`.
+#[derive(Debug, Args)]
+pub struct ModelPreprocessArgs {
+    /// Image files (PNG, JPEG), in sequence order: the first is the reference frame.
+    #[arg(long, required = true, num_args = 1..)]
+    pub images: Vec<PathBuf>,
+    /// crop (width 518, centre-crop tall images) or pad (long side 518, white padding).
+    #[arg(long, default_value = "crop")]
+    pub mode: String,
+    /// Output safetensors file.
+    #[arg(long, short)]
+    pub out: PathBuf,
 }
 
 /// How to read a recording (shared by every subcommand that reads one).

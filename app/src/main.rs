@@ -4,6 +4,7 @@
 mod cli;
 mod frames;
 mod inspect;
+mod model_cmd;
 mod output;
 mod progress;
 
@@ -58,6 +59,7 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Inspect(args) => inspect::inspect(args, quiet),
         Command::Frames(args) => frames::frames(args, quiet),
+        Command::Model(cmd) => model_cmd::model(cmd, quiet),
     }
 }
 
@@ -67,6 +69,8 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         if cause.is::<UserError>()
             || cause.is::<evrecon_core::events::EventError>()
             || cause.is::<evrecon_core::calib::CalibError>()
+            || cause.is::<evrecon_core::model::ModelError>()
+            || cause.is::<evrecon_core::model::WeightError>()
         {
             return match cause.downcast_ref::<evrecon_core::events::EventError>() {
                 Some(evrecon_core::events::EventError::Io { source, .. })

@@ -142,3 +142,97 @@ fn preprocessing_matches_pil_exactly() {
         assert_eq!(wrong, 0, "{name}: {wrong} of {} values differ (worst by {worst:.2}/255)", g.len());
     }
 }
+
+mod lora_and_errors {
+    use super::*;
+    use evrecon_core::model::{Checkpoint, LoraAdapter, LoraMode, ModelError, VggtConfig};
+
+    fn config() -> VggtConfig {
+        serde_json::from_str(&std::fs::read_to_string(fixture().join("config.json")).unwrap()).unwrap()
+    }
+
+    /// A PEFT adapter on some aggregator Linears, with random A and B.
+    fn write_adapter(dir: &std::path::Path) -> PathBuf {
+        let dev = Device::Cpu;
+        let r = 4;
+        let mut t = HashMap::new();
+        for (m, (out, inp)) in [
+            ("aggregator.frame_blocks.0.attn.qkv", (192, 64)),
+            ("aggregator.global_blocks.2.mlp.fc1", (256, 64)),
+            ("aggregator.frame_blocks.3.attn.proj", (64, 64)),
+        ] {
+            t.insert(format!("base_model.model.{m}.lora_A.weight"), Tensor::randn(0f32, 0.3, (r, inp), &dev).unwrap());
+            t.insert(format!("base_model.model.{m}.lora_B.weight"), Tensor::randn(0f32, 0.3, (out, r), &dev).unwrap());
+        }
+        let path = dir.join("adapter_model.safetensors");
+        candle_core::safetensors::save(&t, &path).unwrap();
+        std::fs::write(dir.join("adapter_config.json"), r#"{"r": 4, "lora_alpha": 8, "target_modules": ["qkv", "proj", "fc1", "fc2"]}"#).unwrap();
+        path
+    }
+
+    #[test]
+    fn lora_merged_equals_unmerged_and_changes_the_output() {
+        let dir = tempfile::tempdir().unwrap();
+        let adapter = write_adapter(dir.path());
+        let images = &load("input.safetensors")["images"];
+        let weights = fixture().join("weights.safetensors");
+        let run = |mode: Option<LoraMode>| {
+            let mut ck = Checkpoint::open(&weights).unwrap();
+            if let Some(m) = mode {
+                let a = LoraAdapter::load(&adapter, &Device::Cpu).unwrap();
+                assert_eq!((a.r, a.alpha, a.pairs.len()), (4, 8.0, 3));
+                ck = ck.with_lora(a, m);
+            }
+            Vggt::new(config(), &ck, &Device::Cpu).unwrap().forward(images, false).unwrap().depth
+        };
+        let base = run(None);
+        let merged = run(Some(LoraMode::Merge));
+        let separate = run(Some(LoraMode::Separate));
+        assert!(rel_err("merged vs separate", &merged, &separate) < 1e-5);
+        assert!(rel_err("lora vs base", &merged, &base) > 1e-3, "the adapter must change the prediction");
+    }
+
+    #[test]
+    fn mismatched_weights_list_every_problem() {
+        let ck = Checkpoint::open(&fixture().join("weights.safetensors")).unwrap();
+        let mut cfg = config();
+        cfg.aggregator.depth = 5;
+        let err = Vggt::new(cfg, &ck, &Device::Cpu).err().expect("must fail").to_string();
+        assert!(err.contains("missing: aggregator.frame_blocks.4.attn.qkv.weight"), "{err}");
+        assert!(err.contains("weights.safetensors") && err.contains("6 more (36 problems in all)"), "{err}");
+        let mut cfg = config();
+        cfg.depth_head.features = 24;
+        let err = Vggt::new(cfg, &ck, &Device::Cpu).err().expect("must fail").to_string();
+        assert!(err.contains("wrong shape: depth_head.scratch.layer1_rn.weight is [16, 16, 3, 3], the config needs [24, 16, 3, 3]"), "{err}");
+        // Keys the network does not use are reported too.
+        let mut cfg = config();
+        cfg.aggregator.depth = 3;
+        cfg.depth_head.intermediate_layer_idx = [0, 1, 2, 2];
+        cfg.point_head.intermediate_layer_idx = [0, 1, 2, 2];
+        let err = Vggt::new(cfg, &ck, &Device::Cpu).err().unwrap().to_string();
+        assert!(err.contains("unexpected: aggregator.frame_blocks.3."), "{err}");
+    }
+
+    #[test]
+    fn broken_files_and_inputs_are_clear_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes = std::fs::read(fixture().join("weights.safetensors")).unwrap();
+        let cut = dir.path().join("cut.safetensors");
+        std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
+        let err = Checkpoint::open(&cut).err().expect("truncated").to_string();
+        assert!(err.contains("cut.safetensors") && err.contains("truncated or corrupt"), "{err}");
+        let junk = dir.path().join("junk.pt");
+        std::fs::write(&junk, b"not a pickle").unwrap();
+        assert!(Checkpoint::open(&junk).err().unwrap().to_string().contains("junk.pt"));
+
+        let model = Vggt::load_dir(&fixture(), &Device::Cpu).unwrap();
+        let odd = Tensor::zeros((2, 3, 70, 120), DType::F32, &Device::Cpu).unwrap();
+        assert!(matches!(model.forward(&odd, false), Err(ModelError::Input(m)) if m.contains("multiple of the patch size")));
+        let mut v = vec![0.5f32; 2 * 3 * 28 * 28];
+        v[17] = f32::NAN;
+        let nan = Tensor::from_vec(v, (2, 3, 28, 28), &Device::Cpu).unwrap();
+        assert!(matches!(model.forward(&nan, false), Err(ModelError::Input(m)) if m.contains("NaN")));
+        let err = Vggt::load_dir(dir.path(), &Device::Cpu).err().unwrap().to_string();
+        assert!(err.contains("config.json"), "{err}");
+    }
+}

@@ -122,6 +122,15 @@ pub enum LoraMode {
     Separate,
 }
 
+/// A stand-in for a missing tensor so construction can go on and report every problem: a
+/// broadcast scalar, so a wrong config does not allocate gigabytes of zeros.
+fn placeholder(s: Shape, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    Tensor::zeros((), dtype, dev)?.broadcast_as(s)
+}
+
+/// Problems listed in full before the rest is summarised.
+const MAX_LISTED: usize = 30;
+
 struct RecordingBackend {
     source: Source,
     path: PathBuf,
@@ -147,11 +156,11 @@ impl SimpleBackend for RecordingBackend {
         self.used.lock().unwrap().insert(name.to_string());
         let Some(have) = self.shapes.get(name) else {
             self.problems.lock().unwrap().push(format!("  missing: {name} (expected shape {:?})", s.dims()));
-            return Tensor::zeros(s, dtype, dev);
+            return placeholder(s, dtype, dev);
         };
         if have.as_slice() != s.dims() {
             self.problems.lock().unwrap().push(format!("  wrong shape: {name} is {have:?}, the config needs {:?}", s.dims()));
-            return Tensor::zeros(s, dtype, dev);
+            return placeholder(s, dtype, dev);
         }
         let mut t = self.load_raw(name, dev)?.to_dtype(DType::F32)?;
         if self.lora_mode == LoraMode::Merge {
@@ -270,8 +279,11 @@ impl Checkpoint {
         }
     }
 
-    /// A VarBuilder reading this checkpoint.
+    /// A VarBuilder reading this checkpoint; starts a new record of keys read, which
+    /// [`Checkpoint::finish`] checks.
     pub fn var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'static> {
+        self.backend.0.used.lock().unwrap().clear();
+        self.backend.0.problems.lock().unwrap().clear();
         VarBuilder::from_backend(Box::new(self.backend.clone()), dtype, device.clone())
     }
 
@@ -294,11 +306,22 @@ impl Checkpoint {
             }
         }
         if problems.is_empty() {
-            Ok(())
-        } else {
-            problems.sort();
-            Err(WeightError::Mismatch { path: b.path.clone(), problems })
+            return Ok(());
         }
+        problems.sort();
+        let total = problems.len();
+        let missing = problems.iter().filter(|p| p.starts_with("  missing")).count();
+        if total > MAX_LISTED {
+            problems.truncate(MAX_LISTED);
+            problems.push(format!("  ... and {} more ({total} problems in all)", total - MAX_LISTED));
+        }
+        if missing * 2 > used.len() {
+            problems.push(format!(
+                "  most keys are missing ({missing} of {}): is this checkpoint for another architecture? pass its config.json",
+                used.len()
+            ));
+        }
+        Err(WeightError::Mismatch { path: b.path.clone(), problems })
     }
 
     /// The weights file.

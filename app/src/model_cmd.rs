@@ -1,0 +1,132 @@
+//! `evrecon model run | preprocess | info`: the network on its own.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use evrecon_core::model::geometry::encoding_to_matrices;
+use evrecon_core::model::preprocess::{load_and_preprocess, Mode};
+use evrecon_core::model::{Checkpoint, LoraAdapter, LoraMode, Vggt, VggtConfig};
+
+use crate::cli::{ModelCommand, ModelPreprocessArgs, ModelRunArgs, ModelSourceArgs};
+use crate::user_error;
+
+/// Entry point of `evrecon model`.
+pub fn model(cmd: ModelCommand, quiet: bool) -> anyhow::Result<()> {
+    match cmd {
+        ModelCommand::Run(args) => run(args, quiet),
+        ModelCommand::Preprocess(args) => preprocess(args, quiet),
+        ModelCommand::Info(args) => info(args),
+    }
+}
+
+/// Loads the network the flags describe.
+pub fn load_model(src: &ModelSourceArgs, device: &Device) -> anyhow::Result<Vggt> {
+    if let Some(dir) = &src.model {
+        if src.lora.is_some() {
+            let config = dir.join(evrecon_core::model::CONFIG_FILE).display().to_string();
+            return load_from_parts(&config, &dir.join(evrecon_core::model::WEIGHTS_FILE), src.lora.as_deref(), device);
+        }
+        return Ok(Vggt::load_dir(dir, device)?);
+    }
+    let weights = src.weights.as_ref().expect("clap requires --model or --weights");
+    load_from_parts(&src.config, weights, src.lora.as_deref(), device)
+}
+
+fn load_from_parts(config: &str, weights: &Path, lora: Option<&Path>, device: &Device) -> anyhow::Result<Vggt> {
+    let cfg = match VggtConfig::preset(config) {
+        Some(c) => c,
+        None => {
+            let text = std::fs::read_to_string(config).map_err(|e| user_error(format!("{config}: {e} (give a config.json or the preset vggt-1b)")))?;
+            serde_json::from_str(&text).map_err(|e| user_error(format!("{config}: not a VGGT config: {e}")))?
+        }
+    };
+    let mut ckpt = Checkpoint::open(weights)?;
+    if let Some(l) = lora {
+        ckpt = ckpt.with_lora(LoraAdapter::load(l, device)?, LoraMode::Merge);
+    }
+    Ok(Vggt::new(cfg, &ckpt, device)?)
+}
+
+/// Writes tensors to `path` through a temporary name.
+pub fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> anyhow::Result<()> {
+    let tmp = path.with_extension("safetensors.partial");
+    let result = candle_core::safetensors::save(tensors, &tmp).with_context(|| format!("writing {}", tmp.display()));
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("moving the output to {}", path.display()))?;
+    Ok(())
+}
+
+fn run(args: ModelRunArgs, quiet: bool) -> anyhow::Result<()> {
+    let device = Device::Cpu;
+    let inputs = candle_core::safetensors::load(&args.input, &device)
+        .map_err(|e| user_error(format!("{}: not a readable safetensors file: {e}", args.input.display())))?;
+    let images = inputs.get(&args.key).ok_or_else(|| {
+        let mut names: Vec<_> = inputs.keys().cloned().collect();
+        names.sort();
+        user_error(format!("{}: no tensor {:?}; it has {names:?} (use --key)", args.input.display(), args.key))
+    })?;
+    let model = load_model(&args.source, &device)?;
+    let start = std::time::Instant::now();
+    let p = model.forward(images, false)?;
+    let (h, w) = (p.depth.dim(2)?, p.depth.dim(3)?);
+    let enc = p.pose_enc().squeeze(0)?.to_vec2::<f32>()?;
+    let (mut ext, mut k) = (Vec::new(), Vec::new());
+    for e in &enc {
+        let (x, kk) = encoding_to_matrices(&e[..9].try_into().expect("9 values"), h, w);
+        ext.extend(x.iter().flatten().copied());
+        k.extend(kk.iter().flatten().copied());
+    }
+    let s = enc.len();
+    let mut out = HashMap::new();
+    out.insert("pose_enc".to_string(), p.pose_enc().clone());
+    out.insert("depth".to_string(), p.depth.clone());
+    out.insert("depth_conf".to_string(), p.depth_conf.clone());
+    out.insert("world_points".to_string(), p.world_points.clone());
+    out.insert("world_points_conf".to_string(), p.world_points_conf.clone());
+    out.insert("extrinsic".to_string(), Tensor::from_vec(ext, (1, s, 3, 4), &device)?);
+    out.insert("intrinsic".to_string(), Tensor::from_vec(k, (1, s, 3, 3), &device)?);
+    save_tensors(&out, &args.out)?;
+    if !quiet {
+        println!("{s} frames of {w}x{h} in {:.2} s -> {}", start.elapsed().as_secs_f64(), args.out.display());
+    }
+    Ok(())
+}
+
+fn preprocess(args: ModelPreprocessArgs, quiet: bool) -> anyhow::Result<()> {
+    let mode = match args.mode.as_str() {
+        "crop" => Mode::Crop,
+        "pad" => Mode::Pad,
+        m => return Err(user_error(format!("--mode {m:?}: use crop or pad"))),
+    };
+    let images = load_and_preprocess(&args.images, mode, &Device::Cpu).map_err(user_error)?;
+    let dims = images.dims().to_vec();
+    save_tensors(&HashMap::from([("images".to_string(), images)]), &args.out)?;
+    if !quiet {
+        println!("images {dims:?} -> {}", args.out.display());
+    }
+    Ok(())
+}
+
+fn info(args: ModelSourceArgs) -> anyhow::Result<()> {
+    let device = Device::Cpu;
+    let weights = match (&args.model, &args.weights) {
+        (Some(dir), _) => dir.join(evrecon_core::model::WEIGHTS_FILE),
+        (None, Some(w)) => w.clone(),
+        _ => unreachable!("clap requires --model or --weights"),
+    };
+    let model = load_model(&args, &device)?;
+    let ckpt = Checkpoint::open(&weights)?;
+    let (tensors, params) = ckpt.size();
+    println!("{}", serde_json::to_string_pretty(&model.config)?);
+    println!("weights     {}", weights.display());
+    println!("tensors     {tensors}");
+    println!("parameters  {params}");
+    println!("stored as   {:?}; runs in f32 on {:?}", ckpt.stored_dtype(), device);
+    println!("track head  not included (needs query points; not used for reconstruction)");
+    Ok(())
+}
