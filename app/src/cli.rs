@@ -28,6 +28,9 @@ pub enum Command {
     /// Cut a recording into time windows and write each as an event frame: PNGs to look at
     /// and one safetensors file of model input.
     Frames(FramesArgs),
+    /// Simulate an event camera in a procedural or loaded scene, with ground truth (depth,
+    /// poses, intrinsics, mesh): writes a simulator folder.
+    Simulate(SimulateArgs),
     /// Run, inspect or feed the VGGT / EventVGGT network on its own (one chunk of frames).
     /// The track head is not included: it needs query points and is not used for
     /// reconstruction.
@@ -194,4 +197,44 @@ impl InputArgs {
     pub fn open(&self) -> anyhow::Result<evrecon_core::events::EventStream> {
         Ok(evrecon_core::events::open_with(&self.file, &self.open_options()?)?)
     }
+}
+
+/// `evrecon simulate`.
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Scene: street (canyon, forward drive), orbit (objects seen from an orbit), or a mesh
+    /// file (PLY/OBJ with vertex colours or a noise texture).
+    #[arg(long, default_value = "street")]
+    pub scene: String,
+    /// Seed of layout, textures, trajectory noise and sensor noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Seconds to simulate.
+    #[arg(long, default_value_t = 2.0)]
+    pub duration: f64,
+    /// Output folder (must not exist unless --force).
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Sensor size WIDTHxHEIGHT (intrinsics scale with it).
+    #[arg(long, default_value = "346x260")]
+    pub resolution: String,
+    /// RGB / depth frame rate.
+    #[arg(long, default_value_t = 20.0)]
+    pub fps: f64,
+    /// Event file: raw (EVT 3.0) or txt (t x y p, seconds).
+    #[arg(long, default_value = "raw")]
+    pub events_format: String,
+    /// Follow a TUM pose file (t tx ty tz qx qy qz qw, world-from-camera) instead of the
+    /// scene's default path.
+    #[arg(long)]
+    pub trajectory: Option<PathBuf>,
+    /// Mean contrast threshold (log intensity) for ON and OFF events.
+    #[arg(long, default_value_t = 0.2)]
+    pub contrast: f64,
+    /// Hand-held shake amplitude in degrees (0 = steady).
+    #[arg(long, default_value_t = 0.23)]
+    pub shake_deg: f64,
+    /// Replace the output folder if it exists.
+    #[arg(long)]
+    pub force: bool,
 }

@@ -7,6 +7,7 @@ mod inspect;
 mod model_cmd;
 mod output;
 mod progress;
+mod simulate;
 
 use std::process::ExitCode;
 
@@ -60,6 +61,7 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Inspect(args) => inspect::inspect(args, quiet),
         Command::Frames(args) => frames::frames(args, quiet),
         Command::Model(cmd) => model_cmd::model(cmd, quiet),
+        Command::Simulate(args) => simulate::simulate(args, quiet),
     }
 }
 

@@ -6,3 +6,5 @@ pub mod calib;
 pub mod repr;
 pub mod tensor_file;
 pub mod model;
+pub mod mesh;
+pub mod sim;

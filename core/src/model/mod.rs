@@ -63,6 +63,21 @@ pub struct Predictions {
     pub world_points_conf: Tensor,
     /// The aggregator's outputs (layers kept as asked).
     pub aggregated: AggregatorOutput,
+    /// Seconds spent per stage.
+    pub timings: StageTimings,
+}
+
+/// Wall-clock seconds of each stage of one forward pass.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct StageTimings {
+    /// Aggregator (DINOv2 + alternating attention).
+    pub aggregator_s: f64,
+    /// Camera head.
+    pub camera_head_s: f64,
+    /// Depth head.
+    pub depth_head_s: f64,
+    /// Point head.
+    pub point_head_s: f64,
 }
 
 impl Predictions {
@@ -190,8 +205,13 @@ impl Vggt {
         for i in self.config.depth_head.intermediate_layer_idx.iter().chain(&self.config.point_head.intermediate_layer_idx) {
             keep[*i] = true;
         }
+        let clock = std::time::Instant::now();
+        let mut timings = StageTimings::default();
         let agg = self.aggregator.forward(&images.to_dtype(DType::F32)?, &keep)?;
+        timings.aggregator_s = clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         let pose_enc_list = self.camera_head.forward(agg.layers[depth - 1].as_ref().expect("last layer kept"))?;
+        timings.camera_head_s = clock.elapsed().as_secs_f64();
         let chunk = self.config.dpt_frames_chunk_size.max(1);
         let run = |head: &DptHead| -> Result<(Tensor, Tensor), ModelError> {
             let mut values = Vec::new();
@@ -207,8 +227,12 @@ impl Vggt {
             }
             Ok((Tensor::cat(&values, 1)?, Tensor::cat(&confs, 1)?))
         };
+        let clock = std::time::Instant::now();
         let (depth_map, depth_conf) = run(&self.depth_head)?;
+        timings.depth_head_s = clock.elapsed().as_secs_f64();
+        let clock = std::time::Instant::now();
         let (world_points, world_points_conf) = run(&self.point_head)?;
-        Ok(Predictions { pose_enc_list, depth: depth_map, depth_conf, world_points, world_points_conf, aggregated: agg })
+        timings.point_head_s = clock.elapsed().as_secs_f64();
+        Ok(Predictions { pose_enc_list, depth: depth_map, depth_conf, world_points, world_points_conf, aggregated: agg, timings })
     }
 }

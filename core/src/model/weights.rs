@@ -41,6 +41,8 @@ enum Source {
     Safetensors(candle_core::safetensors::MmapedSafetensors),
     Pth(candle_core::pickle::PthTensors),
     Memory(HashMap<String, Tensor>),
+    /// Random N(0, std^2) weights of whatever shape is asked for (benchmarks).
+    Random(f64),
 }
 
 /// A LoRA adapter for one Linear: `W + scale * B A`.
@@ -147,6 +149,7 @@ impl RecordingBackend {
             Source::Safetensors(st) => st.load(name, dev),
             Source::Pth(p) => p.get(name)?.ok_or_else(|| candle_core::Error::Msg(format!("no tensor {name}"))),
             Source::Memory(m) => m.get(name).cloned().ok_or_else(|| candle_core::Error::Msg(format!("no tensor {name}"))),
+            Source::Random(_) => Err(candle_core::Error::Msg(format!("random weights have no stored {name}"))),
         }
     }
 }
@@ -154,6 +157,9 @@ impl RecordingBackend {
 impl SimpleBackend for RecordingBackend {
     fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         self.used.lock().unwrap().insert(name.to_string());
+        if let Source::Random(std) = self.source {
+            return Tensor::randn(0f32, std as f32, s, dev)?.to_dtype(dtype);
+        }
         let Some(have) = self.shapes.get(name) else {
             self.problems.lock().unwrap().push(format!("  missing: {name} (expected shape {:?})", s.dims()));
             return placeholder(s, dtype, dev);
@@ -251,6 +257,11 @@ impl Checkpoint {
         Checkpoint { backend: SharedBackend(std::sync::Arc::new(backend)), path: path.to_path_buf() }
     }
 
+    /// Random weights (N(0, std^2)) of any architecture, for benchmarks.
+    pub fn random(std: f64) -> Self {
+        Self::from_source(Source::Random(std), HashMap::new(), Path::new("<random weights>"))
+    }
+
     /// Applies a LoRA adapter (before [`Checkpoint::var_builder`]).
     pub fn with_lora(mut self, adapter: LoraAdapter, mode: LoraMode) -> Self {
         let inner = std::sync::Arc::get_mut(&mut self.backend.0).expect("with_lora before var_builder");
@@ -276,6 +287,7 @@ impl Checkpoint {
             Source::Safetensors(st) => st.tensors().first().and_then(|(_, v)| candle_core::DType::try_from(v.dtype()).ok()),
             Source::Pth(p) => p.tensor_infos().values().next().map(|i| i.dtype),
             Source::Memory(m) => m.values().next().map(|t| t.dtype()),
+            Source::Random(_) => Some(DType::F32),
         }
     }
 

@@ -1,0 +1,59 @@
+//! `evrecon simulate`: a synthetic recording with ground truth.
+
+use evrecon_core::events::Geometry;
+use evrecon_core::sim::{self, EventsFormat, SceneKind, SimConfig};
+
+use crate::cli::SimulateArgs;
+use crate::output::StagedDir;
+use crate::{progress, user_error};
+
+/// Entry point of `evrecon simulate`.
+pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
+    let scene = match args.scene.as_str() {
+        "street" => SceneKind::Street,
+        "orbit" => SceneKind::Orbit,
+        "edge" => SceneKind::Edge,
+        file => {
+            let p = std::path::PathBuf::from(file);
+            if !p.is_file() {
+                return Err(user_error(format!("--scene {file:?}: not street, orbit or a mesh file")));
+            }
+            SceneKind::Mesh(p)
+        }
+    };
+    let g = Geometry::parse(&args.resolution).ok_or_else(|| user_error(format!("--resolution {:?} is not WIDTHxHEIGHT", args.resolution)))?;
+    let mut config = SimConfig::new(scene, args.seed, args.duration).with_resolution(g.width as u32, g.height as u32);
+    config.frame_rate_hz = args.fps;
+    config.trajectory_file = args.trajectory.clone();
+    config.events.c_pos = args.contrast;
+    config.events.c_neg = args.contrast;
+    config.shake_rad = args.shake_deg.to_radians();
+    config.events_format = match args.events_format.as_str() {
+        "raw" => EventsFormat::Raw,
+        "txt" => EventsFormat::Txt,
+        "h5" => return Err(user_error("--events-format h5 is not available yet (no HDF5 writer); use raw or txt")),
+        f => return Err(user_error(format!("--events-format {f:?}: use raw or txt"))),
+    };
+    if !(args.contrast > 0.0 && args.contrast < 5.0) {
+        return Err(user_error(format!("--contrast {} must be in (0, 5)", args.contrast)));
+    }
+    let staged = StagedDir::create(&args.out, args.force)?;
+    let bar = progress::counter(quiet, "ms simulated");
+    let summary = sim::simulate(&config, staged.path(), |t| bar.set_position((t * 1000.0) as u64)).map_err(|e| match e {
+        sim::SimError::Config(m) => user_error(m),
+        other => anyhow::Error::new(other),
+    })?;
+    bar.finish_and_clear();
+    let out = staged.commit()?;
+    if !quiet {
+        println!(
+            "{} events, {} frames ({} renders, {} triangles) -> {}",
+            summary.events,
+            summary.frames,
+            summary.renders,
+            summary.triangles,
+            out.display()
+        );
+    }
+    Ok(())
+}

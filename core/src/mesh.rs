@@ -1,0 +1,232 @@
+//! Triangle meshes shared by the simulator (ground-truth geometry), fusion (meshing) and the
+//! exporters, with PLY reading/writing through `ply-rs-bw` and a minimal OBJ reader.
+
+use std::io::{BufRead, Write};
+use std::path::Path;
+
+use ply_rs_bw::ply::{
+    Addable, DefaultElement, ElementDef, Encoding, Ply, Property, PropertyDef, PropertyType, ScalarType,
+};
+
+/// A triangle mesh with optional per-vertex colours.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TriangleMesh {
+    /// Vertex positions.
+    pub vertices: Vec<[f32; 3]>,
+    /// Triangles as vertex indices (counter-clockwise seen from outside).
+    pub triangles: Vec<[u32; 3]>,
+    /// Per-vertex RGB colours, if any.
+    pub colors: Option<Vec<[u8; 3]>>,
+}
+
+/// A mesh file that could not be read or written.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {why}")]
+pub struct MeshError {
+    /// The file.
+    pub path: std::path::PathBuf,
+    /// What is wrong.
+    pub why: String,
+}
+
+impl TriangleMesh {
+    /// Appends another mesh.
+    pub fn append(&mut self, other: &TriangleMesh) {
+        let base = self.vertices.len() as u32;
+        let had = self.colors.is_some() || self.vertices.is_empty();
+        self.vertices.extend_from_slice(&other.vertices);
+        self.triangles.extend(other.triangles.iter().map(|t| [t[0] + base, t[1] + base, t[2] + base]));
+        match (&mut self.colors, &other.colors) {
+            (Some(c), Some(o)) => c.extend_from_slice(o),
+            (Some(c), None) => c.extend(std::iter::repeat_n([200, 200, 200], other.vertices.len())),
+            (None, Some(o)) if had && base == 0 => self.colors = Some(o.clone()),
+            (None, Some(o)) => {
+                let mut c = vec![[200, 200, 200]; base as usize];
+                c.extend_from_slice(o);
+                self.colors = Some(c);
+            }
+            (None, None) => {}
+        }
+    }
+
+    /// Checks indices are in range and coordinates finite.
+    pub fn validate(&self) -> Result<(), String> {
+        let n = self.vertices.len() as u32;
+        if let Some(t) = self.triangles.iter().find(|t| t.iter().any(|&i| i >= n)) {
+            return Err(format!("triangle {t:?} refers to a vertex beyond the {n} vertices"));
+        }
+        if self.vertices.iter().flatten().any(|v| !v.is_finite()) {
+            return Err("a vertex coordinate is not finite".into());
+        }
+        if let Some(c) = &self.colors {
+            if c.len() != self.vertices.len() {
+                return Err("colour count differs from vertex count".into());
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes binary little-endian PLY (`x y z [red green blue]`, `vertex_indices`).
+    pub fn write_ply(&self, out: &mut impl Write) -> std::io::Result<()> {
+        let mut ply = Ply::<DefaultElement>::new();
+        ply.header.encoding = Encoding::BinaryLittleEndian;
+        let mut vertex = ElementDef::new("vertex".to_string());
+        for n in ["x", "y", "z"] {
+            vertex.properties.add(PropertyDef::new(n.to_string(), PropertyType::Scalar(ScalarType::Float)));
+        }
+        if self.colors.is_some() {
+            for n in ["red", "green", "blue"] {
+                vertex.properties.add(PropertyDef::new(n.to_string(), PropertyType::Scalar(ScalarType::UChar)));
+            }
+        }
+        ply.header.elements.add(vertex);
+        let mut face = ElementDef::new("face".to_string());
+        face.properties.add(PropertyDef::new("vertex_indices".to_string(), PropertyType::List(ScalarType::UChar, ScalarType::Int)));
+        ply.header.elements.add(face);
+        let verts = self
+            .vertices
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                let mut e = DefaultElement::new();
+                e.insert("x".into(), Property::Float(v[0]));
+                e.insert("y".into(), Property::Float(v[1]));
+                e.insert("z".into(), Property::Float(v[2]));
+                if let Some(c) = &self.colors {
+                    e.insert("red".into(), Property::UChar(c[i][0]));
+                    e.insert("green".into(), Property::UChar(c[i][1]));
+                    e.insert("blue".into(), Property::UChar(c[i][2]));
+                }
+                e
+            })
+            .collect();
+        let faces = self
+            .triangles
+            .iter()
+            .map(|t| {
+                let mut e = DefaultElement::new();
+                e.insert("vertex_indices".into(), Property::ListInt(t.iter().map(|&i| i as i32).collect()));
+                e
+            })
+            .collect();
+        ply.payload.insert("vertex".into(), verts);
+        ply.payload.insert("face".into(), faces);
+        ply_rs_bw::writer::Writer::new().write_ply(out, &mut ply).map(|_| ())
+    }
+
+    /// Reads a PLY (ASCII or binary; vertex x y z, optional red green blue, faces triangulated
+    /// as fans) or a Wavefront OBJ (`v`, `f`; vertex colours after the coordinates).
+    pub fn read(path: &Path) -> Result<TriangleMesh, MeshError> {
+        let err = |why: String| MeshError { path: path.to_path_buf(), why };
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        let mesh = match ext.as_str() {
+            "ply" => {
+                let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
+                let mut r = std::io::BufReader::new(file);
+                let ply = ply_rs_bw::parser::Parser::<DefaultElement>::new().read_ply(&mut r).map_err(|e| err(format!("not a readable PLY: {e}")))?;
+                let num = |p: Option<&Property>| -> Option<f32> {
+                    Some(match p? {
+                        Property::Float(v) => *v,
+                        Property::Double(v) => *v as f32,
+                        Property::Int(v) => *v as f32,
+                        Property::UInt(v) => *v as f32,
+                        Property::Short(v) => *v as f32,
+                        Property::UShort(v) => *v as f32,
+                        Property::UChar(v) => *v as f32,
+                        Property::Char(v) => *v as f32,
+                        _ => return None,
+                    })
+                };
+                let verts = ply.payload.get("vertex").ok_or_else(|| err("no vertex element".into()))?;
+                let mut vertices = Vec::with_capacity(verts.len());
+                let mut colors = Vec::new();
+                for v in verts {
+                    let p = [num(v.get("x")), num(v.get("y")), num(v.get("z"))];
+                    let [Some(x), Some(y), Some(z)] = p else { return Err(err("a vertex lacks x, y or z".into())) };
+                    vertices.push([x, y, z]);
+                    if let (Some(r), Some(g), Some(b)) = (num(v.get("red")), num(v.get("green")), num(v.get("blue"))) {
+                        colors.push([r as u8, g as u8, b as u8]);
+                    }
+                }
+                let mut triangles = Vec::new();
+                for f in ply.payload.get("face").map(|f| f.as_slice()).unwrap_or(&[]) {
+                    let idx: Vec<u32> = match f.get("vertex_indices").or_else(|| f.get("vertex_index")) {
+                        Some(Property::ListInt(v)) => v.iter().map(|&i| i.max(0) as u32).collect(),
+                        Some(Property::ListUInt(v)) => v.clone(),
+                        Some(Property::ListUChar(v)) => v.iter().map(|&i| i as u32).collect(),
+                        Some(Property::ListUShort(v)) => v.iter().map(|&i| i as u32).collect(),
+                        Some(Property::ListShort(v)) => v.iter().map(|&i| i.max(0) as u32).collect(),
+                        _ => return Err(err("a face lacks vertex_indices".into())),
+                    };
+                    for k in 1..idx.len().saturating_sub(1) {
+                        triangles.push([idx[0], idx[k], idx[k + 1]]);
+                    }
+                }
+                let colors = (colors.len() == vertices.len() && !colors.is_empty()).then_some(colors);
+                TriangleMesh { vertices, triangles, colors }
+            }
+            "obj" => {
+                let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
+                let mut vertices = Vec::new();
+                let mut colors = Vec::new();
+                let mut triangles = Vec::new();
+                for (ln, line) in std::io::BufReader::new(file).lines().enumerate() {
+                    let line = line.map_err(|e| err(e.to_string()))?;
+                    let mut it = line.split_whitespace();
+                    match it.next() {
+                        Some("v") => {
+                            let v: Vec<f32> = it.map(|s| s.parse().map_err(|_| err(format!("line {}: bad number {s:?}", ln + 1)))).collect::<Result<_, _>>()?;
+                            if v.len() < 3 {
+                                return Err(err(format!("line {}: a vertex needs 3 coordinates", ln + 1)));
+                            }
+                            vertices.push([v[0], v[1], v[2]]);
+                            if v.len() >= 6 {
+                                colors.push([v[3], v[4], v[5]].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8));
+                            }
+                        }
+                        Some("f") => {
+                            let n = vertices.len() as i64;
+                            let idx: Vec<u32> = it
+                                .map(|s| {
+                                    let i: i64 = s.split('/').next().unwrap_or("").parse().map_err(|_| err(format!("line {}: bad face index {s:?}", ln + 1)))?;
+                                    let i = if i < 0 { n + i } else { i - 1 };
+                                    Ok(i.max(0) as u32)
+                                })
+                                .collect::<Result<_, MeshError>>()?;
+                            for k in 1..idx.len().saturating_sub(1) {
+                                triangles.push([idx[0], idx[k], idx[k + 1]]);
+                            }
+                        }
+                        _ => {}
+                    }
+                }
+                let colors = (colors.len() == vertices.len() && !colors.is_empty()).then_some(colors);
+                TriangleMesh { vertices, triangles, colors }
+            }
+            other => return Err(err(format!("mesh format {other:?} is not supported (PLY or OBJ)"))),
+        };
+        mesh.validate().map_err(err)?;
+        if mesh.triangles.is_empty() {
+            return Err(err("the mesh has no triangles".into()));
+        }
+        Ok(mesh)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ply_round_trip() {
+        let mesh = TriangleMesh {
+            vertices: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5]],
+            triangles: vec![[0, 1, 2]],
+            colors: Some(vec![[255, 0, 0], [0, 255, 0], [0, 0, 255]]),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.ply");
+        mesh.write_ply(&mut std::fs::File::create(&p).unwrap()).unwrap();
+        assert_eq!(TriangleMesh::read(&p).unwrap(), mesh);
+    }
+}

@@ -1,0 +1,366 @@
+//! The event-camera simulator: procedural or loaded scenes, a camera trajectory, ray-cast
+//! renders at an adaptive rate and the ESIM-style event model; writes a "simulator folder"
+//! with events, RGB frames, metric depth, poses, intrinsics, the ground-truth mesh and the
+//! settings that regenerate it.
+
+pub mod esim;
+pub mod render;
+pub mod scene;
+pub mod trajectory;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use nalgebra::Isometry3;
+use serde::{Deserialize, Serialize};
+
+use crate::calib::{CameraModel, Distortion};
+use crate::events::{EventBatch, Evt3Writer};
+use crate::mesh::TriangleMesh;
+use esim::{EventModel, EventSimulator};
+use scene::{Material, Pattern, SceneBuilder};
+use trajectory::{Shake, Trajectory};
+
+/// Which scene to simulate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SceneKind {
+    /// Street canyon, forward drive.
+    Street,
+    /// Objects on a ground plane, camera orbit.
+    Orbit,
+    /// A mesh file (PLY/OBJ) seen from an orbit around its bounding box.
+    Mesh(PathBuf),
+    /// A textured plane with a vertical step edge, camera translating sideways (tests).
+    Edge,
+}
+
+/// Output event file format.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventsFormat {
+    /// Prophesee EVT 3.0 (`events.raw`).
+    Raw,
+    /// Text `t x y p`, t in seconds (`events.txt`).
+    Txt,
+}
+
+/// Everything that defines a simulated recording (written as `scene.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SimConfig {
+    /// The scene.
+    pub scene: SceneKind,
+    /// Seed for layout, textures, trajectory noise and sensor noise.
+    pub seed: u64,
+    /// Seconds.
+    pub duration_s: f64,
+    /// Sensor and intrinsics.
+    pub camera: CameraModel,
+    /// Event model.
+    pub events: EventModel,
+    /// RGB / depth frame rate.
+    pub frame_rate_hz: f64,
+    /// Hand-held shake amplitude (radians); 0 = none.
+    pub shake_rad: f64,
+    /// A TUM pose file to follow instead of the scene's default path.
+    pub trajectory_file: Option<PathBuf>,
+    /// Largest log-intensity change between renders (at the 99th percentile of pixels) as a
+    /// fraction of the threshold.
+    pub max_step_fraction: f64,
+    /// Shortest interval between renders (microseconds): bounds the timing error of events
+    /// from point-sampled texture edges.
+    pub min_render_interval_us: i64,
+    /// Longest interval between renders (microseconds); `None` = a quarter frame interval.
+    pub max_render_interval_us: Option<i64>,
+    /// Event file format.
+    pub events_format: EventsFormat,
+}
+
+impl SimConfig {
+    /// Defaults for a scene: DAVIS346-like 346 x 260 sensor, ~80 deg horizontal FoV, 20 Hz frames.
+    pub fn new(scene: SceneKind, seed: u64, duration_s: f64) -> Self {
+        SimConfig {
+            scene,
+            seed,
+            duration_s,
+            camera: CameraModel { width: 346, height: 260, fx: 206.0, fy: 206.0, cx: 172.5, cy: 129.5, distortion: Distortion::None },
+            events: EventModel::default(),
+            frame_rate_hz: 20.0,
+            shake_rad: 0.004,
+            trajectory_file: None,
+            max_step_fraction: 0.5,
+            min_render_interval_us: 250,
+            max_render_interval_us: None,
+            events_format: EventsFormat::Raw,
+        }
+    }
+
+    /// Changes the sensor size, scaling the intrinsics.
+    pub fn with_resolution(mut self, width: u32, height: u32) -> Self {
+        let s = width as f64 / self.camera.width as f64;
+        self.camera = CameraModel {
+            width,
+            height,
+            fx: self.camera.fx * s,
+            fy: self.camera.fy * s,
+            cx: (width as f64 - 1.0) / 2.0,
+            cy: (height as f64 - 1.0) / 2.0,
+            distortion: self.camera.distortion,
+        };
+        self
+    }
+}
+
+/// What a simulation produced.
+#[derive(Clone, Debug, Serialize)]
+pub struct SimSummary {
+    /// Events written.
+    pub events: u64,
+    /// Renders made (adaptive rate).
+    pub renders: u64,
+    /// RGB / depth frames written.
+    pub frames: u64,
+    /// Triangles of the scene.
+    pub triangles: usize,
+}
+
+/// What went wrong simulating.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// Bad settings or inputs.
+    #[error("{0}")]
+    Config(String),
+    /// Writing failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> SimError + '_ {
+    move |source| SimError::Io { path: path.to_path_buf(), source }
+}
+
+/// Builds the scene and the camera path of a config.
+pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError> {
+    let (builder, default_path): (SceneBuilder, Trajectory) = match &config.scene {
+        SceneKind::Street => (
+            scene::street(config.seed),
+            Trajectory::Forward { speed: 6.0, height: 1.5, sway: 0.4, phase: (config.seed % 628) as f64 / 100.0 },
+        ),
+        SceneKind::Orbit => (
+            scene::orbit(config.seed),
+            Trajectory::Orbit { radius: 3.2, height: 1.6, target: [0.0, 0.0, 0.4], period: 8.0, phase: (config.seed % 628) as f64 / 100.0 },
+        ),
+        SceneKind::Mesh(path) => {
+            let mesh = TriangleMesh::read(path).map_err(|e| SimError::Config(e.to_string()))?;
+            let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
+            for v in &mesh.vertices {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(v[k]);
+                    hi[k] = hi[k].max(v[k]);
+                }
+            }
+            let center = [0, 1, 2].map(|k| ((lo[k] + hi[k]) / 2.0) as f64);
+            let size = (0..3).map(|k| (hi[k] - lo[k]) as f64).fold(0.0, f64::max).max(1e-3);
+            let mut b = SceneBuilder::default();
+            b.mesh(&mesh, Material { color: [0.9, 0.85, 0.8], pattern: Pattern::Noise { scale: (size / 20.0) as f32 }, seed: config.seed as u32 });
+            (b, Trajectory::Orbit { radius: 1.6 * size, height: center[2] + 0.6 * size, target: center, period: 10.0, phase: 0.0 })
+        }
+        SceneKind::Edge => {
+            let mut b = SceneBuilder::default();
+            // A plane at y = 4 m facing -y, step edge at x = 0.
+            b.quad([[-20.0, 4.0, -20.0], [-20.0, 4.0, 20.0], [20.0, 4.0, 20.0], [20.0, 4.0, -20.0]], Material { color: [1.0, 1.0, 1.0], pattern: Pattern::Step, seed: 0 });
+            let start = trajectory::look_at(nalgebra::Point3::new(-1.0, 0.0, 0.0), nalgebra::Point3::new(-1.0, 1.0, 0.0));
+            let end = trajectory::look_at(nalgebra::Point3::new(1.0, 0.0, 0.0), nalgebra::Point3::new(1.0, 1.0, 0.0));
+            (b, Trajectory::Samples(vec![(0.0, start), (config.duration_s.max(1e-3), end)]))
+        }
+    };
+    let scene = builder.build([0.85, 0.9, 1.0]).map_err(SimError::Config)?;
+    let path = match &config.trajectory_file {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(io(p))?;
+            Trajectory::from_tum(&text).map_err(|e| SimError::Config(format!("{}: {e}", p.display())))?
+        }
+        None => default_path,
+    };
+    Ok((scene, path))
+}
+
+/// Writes a little-endian f32 `.npy` of shape (h, w).
+pub fn write_npy_f32(out: &mut impl Write, data: &[f32], h: usize, w: usize) -> std::io::Result<()> {
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({h}, {w}), }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    out.write_all(b"\x93NUMPY\x01\x00")?;
+    out.write_all(&(header.len() as u16).to_le_bytes())?;
+    out.write_all(header.as_bytes())?;
+    let mut bytes = Vec::with_capacity(data.len() * 4);
+    for v in data {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    out.write_all(&bytes)
+}
+
+fn tum_line(t_s: f64, p: &Isometry3<f64>) -> String {
+    let t = p.translation.vector;
+    let q = p.rotation.into_inner();
+    format!("{t_s:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}\n", t.x, t.y, t.z, q.i, q.j, q.k, q.w)
+}
+
+fn srgb8(c: f32) -> u8 {
+    let c = c.clamp(0.0, 1.0);
+    let s = if c <= 0.003_130_8 { 12.92 * c } else { 1.055 * c.powf(1.0 / 2.4) - 0.055 };
+    (s * 255.0).round() as u8
+}
+
+/// Runs a simulation into `out` (an existing, empty folder); `progress(t_s)` is called after
+/// every render.
+pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result<SimSummary, SimError> {
+    if !(config.duration_s > 0.0 && config.duration_s <= 3600.0) {
+        return Err(SimError::Config(format!("duration {} s must be in (0, 3600]", config.duration_s)));
+    }
+    if !(config.frame_rate_hz > 0.0 && config.frame_rate_hz <= 1000.0) {
+        return Err(SimError::Config(format!("frame rate {} Hz must be in (0, 1000]", config.frame_rate_hz)));
+    }
+    config.camera.validate(Path::new("simulator camera"), None).map_err(|e| SimError::Config(e.to_string()))?;
+    let (scene, path) = build(config)?;
+    let shake = (config.shake_rad > 0.0).then(|| Shake::new(config.shake_rad, config.seed));
+    let cam = config.camera;
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let rays = render::pixel_rays(&cam);
+    let model = config.events;
+    let logs = |v: &render::View| -> Vec<f64> { v.rgb.iter().map(|&c| EventSimulator::log_intensity(&model, render::luminance(c))).collect() };
+
+    std::fs::create_dir_all(out.join("frames")).map_err(io(out))?;
+    std::fs::create_dir_all(out.join("depth")).map_err(io(out))?;
+    let events_path = out.join(match config.events_format {
+        EventsFormat::Raw => "events.raw",
+        EventsFormat::Txt => "events.txt",
+    });
+    let ev_file = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&events_path).map_err(io(&events_path))?);
+    enum Sink {
+        Raw(Evt3Writer<std::io::BufWriter<std::fs::File>>),
+        Txt(std::io::BufWriter<std::fs::File>),
+    }
+    let mut sink = match config.events_format {
+        EventsFormat::Raw => Sink::Raw(Evt3Writer::new(ev_file, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
+        EventsFormat::Txt => Sink::Txt(ev_file),
+    };
+    let write_events = |b: &EventBatch, sink: &mut Sink| -> Result<(), SimError> {
+        match sink {
+            Sink::Raw(wr) => wr.write_batch(b).map_err(io(&events_path)),
+            Sink::Txt(f) => {
+                let mut s = String::with_capacity(b.len() * 24);
+                for i in 0..b.len() {
+                    s.push_str(&format!("{:.6} {} {} {}\n", b.t[i] as f64 * 1e-6, b.x[i], b.y[i], b.p[i]));
+                }
+                f.write_all(s.as_bytes()).map_err(io(&events_path))
+            }
+        }
+    };
+
+    let frame_dt_us = (1e6 / config.frame_rate_hz).round() as i64;
+    let end_us = (config.duration_s * 1e6).round() as i64;
+    let mut frames_txt = String::new();
+    let mut poses_txt = String::from("# t tx ty tz qx qy qz qw (world-from-camera, t in seconds)\n");
+    let mut frame_index = 0u64;
+    let mut save_frame = |view: &render::View, t_us: i64, pose: &Isometry3<f64>, frame_index: &mut u64| -> Result<(), SimError> {
+        let name = format!("{:06}", *frame_index);
+        let rgb: Vec<u8> = view.rgb.iter().flat_map(|c| c.map(srgb8)).collect();
+        let png = out.join("frames").join(format!("{name}.png"));
+        image::save_buffer(&png, &rgb, w as u32, h as u32, image::ColorType::Rgb8).map_err(|e| SimError::Io { path: png.clone(), source: std::io::Error::other(e) })?;
+        let npy = out.join("depth").join(format!("{name}.npy"));
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&npy).map_err(io(&npy))?);
+        write_npy_f32(&mut f, &view.depth, h, w).map_err(io(&npy))?;
+        let mm: Vec<u16> = view.depth.iter().map(|&d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16).collect();
+        let dpng = out.join("depth").join(format!("{name}.png"));
+        image::save_buffer(&dpng, bytemuck::cast_slice(&mm), w as u32, h as u32, image::ColorType::L16)
+            .map_err(|e| SimError::Io { path: dpng.clone(), source: std::io::Error::other(e) })?;
+        frames_txt.push_str(&format!("{t_us} frames/{name}.png\n"));
+        poses_txt.push_str(&tum_line(t_us as f64 * 1e-6, pose));
+        *frame_index += 1;
+        Ok(())
+    };
+
+    let t_of = |t_us: i64| t_us as f64 * 1e-6;
+    let pose0 = path.pose(0.0, shake.as_ref());
+    let view0 = render::render(&scene, &cam, &rays, &pose0);
+    let mut esim = EventSimulator::new(model, w, logs(&view0), 0, config.seed);
+    save_frame(&view0, 0, &pose0, &mut frame_index)?;
+    let (mut t, mut renders, mut events) = (0i64, 1u64, 0u64);
+    let min_dt = config.min_render_interval_us.max(1);
+    let max_dt = config.max_render_interval_us.unwrap_or(frame_dt_us / 4).max(min_dt);
+    let mut dt = max_dt;
+    while t < end_us {
+        let next_frame = frame_index as i64 * frame_dt_us;
+        let mut step = dt.min(end_us - t);
+        if next_frame > t && next_frame <= end_us {
+            step = step.min(next_frame - t);
+        }
+        let (view, pose, l) = loop {
+            let pose = path.pose(t_of(t + step), shake.as_ref());
+            let view = render::render(&scene, &cam, &rays, &pose);
+            renders += 1;
+            let l = logs(&view);
+            let frac = esim.step_fraction(&l, 0.99);
+            if frac > config.max_step_fraction && step > min_dt {
+                step = (step / 2).max(min_dt);
+                continue;
+            }
+            // Grow the step again when the scene changes slowly.
+            if frac < 0.5 * config.max_step_fraction {
+                dt = (step * 3 / 2).min(max_dt);
+            } else {
+                dt = step;
+            }
+            break (view, pose, l);
+        };
+        t += step;
+        let batch = esim.advance(&l, t);
+        events += batch.len() as u64;
+        write_events(&batch, &mut sink)?;
+        if t == frame_index as i64 * frame_dt_us {
+            save_frame(&view, t, &pose, &mut frame_index)?;
+        }
+        progress(t_of(t));
+    }
+    match sink {
+        Sink::Raw(wr) => {
+            wr.finish().map_err(io(&events_path))?;
+        }
+        Sink::Txt(mut f) => f.flush().map_err(io(&events_path))?,
+    }
+    let write = |name: &str, text: &str| -> Result<(), SimError> {
+        let p = out.join(name);
+        std::fs::write(&p, text).map_err(io(&p))
+    };
+    write("frames.txt", &frames_txt)?;
+    write("poses.txt", &poses_txt)?;
+    write("intrinsics.toml", &toml::to_string(&cam).map_err(|e| SimError::Config(e.to_string()))?)?;
+    write("scene.toml", &toml::to_string(config).map_err(|e| SimError::Config(e.to_string()))?)?;
+    let mesh_path = out.join("mesh.ply");
+    let mut mesh = scene.mesh.clone();
+    if mesh.colors.is_none() {
+        // Colour the GT mesh by material so it reads in a viewer.
+        let mut colors = vec![[200u8; 3]; mesh.vertices.len()];
+        for (ti, tri) in mesh.triangles.iter().enumerate() {
+            let m = scene.triangle_material[ti];
+            if let Some(mat) = scene.materials.get(m as usize) {
+                for &v in tri {
+                    colors[v as usize] = mat.color.map(srgb8);
+                }
+            }
+        }
+        mesh.colors = Some(colors);
+    }
+    let mut f = std::io::BufWriter::new(std::fs::File::create(&mesh_path).map_err(io(&mesh_path))?);
+    mesh.write_ply(&mut f).map_err(io(&mesh_path))?;
+    f.flush().map_err(io(&mesh_path))?;
+    Ok(SimSummary { events, renders, frames: frame_index, triangles: scene.mesh.triangles.len() })
+}
