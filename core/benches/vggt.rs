@@ -70,6 +70,18 @@ fn main() {
             println!("| vggt-tiny-a | - | - | fixture missing | | | | | |");
         }
     }
+    if want("dpt") {
+        // One DPT head of VGGT-1B on 2 frames of 518 x 518 (fake aggregator tokens).
+        let cfg = VggtConfig::vggt_1b();
+        let ck = Checkpoint::random(0.02);
+        let head = evrecon_core::model::dpt::DptHead::new(&cfg.depth_head, 2048, 14, ck.var_builder(candle_core::DType::F32, &Device::Cpu).pp("depth_head")).unwrap();
+        let tokens = Tensor::randn(0f32, 1.0, (1, 2, 1374, 2048), &Device::Cpu).unwrap();
+        let layers: Vec<Option<Tensor>> = (0..24).map(|_| Some(tokens.clone())).collect();
+        let t = Instant::now();
+        let o = head.forward(&layers, 5, 518, 518, 0, 2).unwrap();
+        assert_eq!(o.conf.dims(), &[2, 518, 518]);
+        println!("| VGGT-1B depth head only | 2 | 518x518 | {:.1} | - | - | - | - | {:.2} |", t.elapsed().as_secs_f64(), peak_rss_gib());
+    }
     let cases = [("2x518", 2, 518, 518), ("4x518", 4, 518, 518), ("8x252x504", 8, 252, 504), ("24x252x504", 24, 252, 504)];
     if cases.iter().any(|c| want(c.0)) {
         let cfg = VggtConfig::vggt_1b();

@@ -3,21 +3,109 @@
 //! embeddings added at two places; activations exp / inv_log and confidence 1 + exp.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 use super::config::DptConfig;
 use super::layers::LayerNorm;
 
-fn conv(i: usize, o: usize, k: usize, stride: usize, padding: usize, bias: bool, vb: VarBuilder) -> Result<Conv2d> {
+fn conv(i: usize, o: usize, k: usize, stride: usize, padding: usize, bias: bool, vb: VarBuilder) -> Result<Conv> {
     let cfg = Conv2dConfig { stride, padding, ..Default::default() };
-    if bias { candle_nn::conv2d(i, o, k, cfg, vb) } else { candle_nn::conv2d_no_bias(i, o, k, cfg, vb) }
+    let inner = if bias { candle_nn::conv2d(i, o, k, cfg, vb)? } else { candle_nn::conv2d_no_bias(i, o, k, cfg, vb)? };
+    Conv::new(inner, k, stride, padding)
+}
+
+/// A Conv2d whose 3 x 3, stride-1, padding-1 case runs as nine shifted matmuls over the
+/// flattened padded image (tap (dy, dx) is a column offset of `dy * (W + 2) + dx`), so no
+/// im2col matrix is built: candle's CPU convolution spends most of its time building one
+/// (gigabytes at 518 x 518 x 128 x 9) and runs thin-output convs at ~12 GFLOP/s.
+struct Conv {
+    inner: Conv2d,
+    /// Per tap (dy * 3 + dx): the [co, ci] weight slice, for the 3 x 3 path.
+    taps: Option<Vec<Tensor>>,
+}
+
+impl Conv {
+    fn new(inner: Conv2d, k: usize, stride: usize, padding: usize) -> Result<Self> {
+        let taps = if k == 3 && stride == 1 && padding == 1 {
+            let w = inner.weight();
+            Some((0..9).map(|t| w.narrow(2, t / 3, 1)?.narrow(3, t % 3, 1)?.squeeze(3)?.squeeze(2)?.contiguous()).collect::<Result<Vec<_>>>()?)
+        } else {
+            None
+        };
+        Ok(Conv { inner, taps })
+    }
+}
+
+impl Module for Conv {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let Some(taps) = &self.taps else { return self.inner.forward(x) };
+        let (n, c, h, w) = x.dims4()?;
+        let co = taps[0].dim(0)?;
+        let wp = w + 2;
+        // Rows: 1 above, 2 below (the extra row keeps the last tap's columns in bounds).
+        let plane = (h + 3) * wp;
+        let len = h * wp;
+        let xs = x.flatten_all()?.to_vec1::<f32>()?;
+        let tap_w: Vec<Vec<f32>> = taps.iter().map(|t| t.flatten_all()?.to_vec1::<f32>()).collect::<Result<_>>()?;
+        let mut out = vec![0f32; n * co * h * w];
+        let mut padded = vec![0f32; c * plane];
+        let mut acc = vec![0f32; co * len];
+        for f in 0..n {
+            for ch in 0..c {
+                for r in 0..h {
+                    let src = &xs[((f * c + ch) * h + r) * w..][..w];
+                    padded[ch * plane + (r + 1) * wp + 1..][..w].copy_from_slice(src);
+                }
+            }
+            for (t, wt) in tap_w.iter().enumerate() {
+                let off = (t / 3) * wp + t % 3;
+                // SAFETY: `acc` is co x len (row stride len), `wt` is co x c (row stride c) and
+                // the rhs is c rows of `len` columns starting at `off` in planes of `plane`
+                // floats; off + len <= 2 * wp + 2 + h * wp <= (h + 3) * wp = plane, so every
+                // access is inside the buffers.
+                unsafe {
+                    gemm::gemm(
+                        co,
+                        len,
+                        c,
+                        acc.as_mut_ptr(),
+                        1,
+                        len as isize,
+                        t > 0,
+                        wt.as_ptr(),
+                        1,
+                        c as isize,
+                        padded.as_ptr().add(off),
+                        1,
+                        plane as isize,
+                        1.0f32,
+                        1.0f32,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::Rayon(rayon::current_num_threads()),
+                    );
+                }
+            }
+            for o in 0..co {
+                for r in 0..h {
+                    out[((f * co + o) * h + r) * w..][..w].copy_from_slice(&acc[o * len + r * wp..][..w]);
+                }
+            }
+        }
+        let mut y = Tensor::from_vec(out, (n, co, h, w), x.device())?;
+        if let Some(b) = self.inner.bias() {
+            y = y.broadcast_add(&b.reshape((1, co, 1, 1))?)?;
+        }
+        Ok(y)
+    }
 }
 
 /// `RCU(x) = relu(x) + conv2(relu(conv1(relu(x))))`: the reference's in-place ReLU overwrites
 /// x before the residual add.
 struct ResidualConvUnit {
-    conv1: Conv2d,
-    conv2: Conv2d,
+    conv1: Conv,
+    conv2: Conv,
 }
 
 impl ResidualConvUnit {
@@ -35,7 +123,7 @@ impl ResidualConvUnit {
 struct FeatureFusionBlock {
     res_conf_unit1: Option<ResidualConvUnit>,
     res_conf_unit2: ResidualConvUnit,
-    out_conv: Conv2d,
+    out_conv: Conv,
 }
 
 impl FeatureFusionBlock {
@@ -102,22 +190,47 @@ fn pos_embed(h: usize, w: usize, c: usize, aspect: f64, dev: &candle_core::Devic
     Tensor::from_vec(data, (1, c, h, w), dev)
 }
 
+/// ConvTranspose2d with stride == kernel and no padding (non-overlapping), as one matmul:
+/// candle's CPU conv-transpose is a direct loop, far slower than gemm for these sizes.
+struct PatchUpsample {
+    /// [ci, co * k * k].
+    weight: Tensor,
+    bias: Tensor,
+    k: usize,
+    co: usize,
+}
+
+impl PatchUpsample {
+    fn new(c: usize, k: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get((c, c, k, k), "weight")?.reshape((c, c * k * k))?;
+        Ok(Self { weight, bias: vb.get(c, "bias")?, k, co: c })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, ci, h, w) = x.dims4()?;
+        let k = self.k;
+        let cols = x.permute((0, 2, 3, 1))?.reshape((n * h * w, ci))?.matmul(&self.weight)?; // (N*h*w, co*k*k)
+        let y = cols.reshape((n, h, w, self.co, k, k))?.permute((0, 3, 1, 4, 2, 5))?.reshape((n, self.co, h * k, w * k))?;
+        y.broadcast_add(&self.bias.reshape((1, self.co, 1, 1))?)
+    }
+}
+
 enum Resize {
-    Up(ConvTranspose2d),
+    Up(PatchUpsample),
     Identity,
-    Down(Conv2d),
+    Down(Conv),
 }
 
 /// A DPT head.
 pub struct DptHead {
     norm: LayerNorm,
-    projects: Vec<Conv2d>,
+    projects: Vec<Conv>,
     resize: Vec<Resize>,
-    layer_rn: Vec<Conv2d>,
+    layer_rn: Vec<Conv>,
     refinenet: Vec<FeatureFusionBlock>,
-    output_conv1: Conv2d,
-    output_conv2_0: Conv2d,
-    output_conv2_2: Conv2d,
+    output_conv1: Conv,
+    output_conv2_0: Conv,
+    output_conv2_2: Conv,
     cfg: DptConfig,
     patch: usize,
 }
@@ -137,10 +250,7 @@ impl DptHead {
         let f = cfg.features;
         let projects = (0..4).map(|k| conv(dim_in, oc[k], 1, 1, 0, true, vb.pp("projects").pp(k))).collect::<Result<Vec<_>>>()?;
         let rl = vb.pp("resize_layers");
-        let up = |k: usize, s: usize| -> Result<Resize> {
-            let c = ConvTranspose2dConfig { stride: s, ..Default::default() };
-            Ok(Resize::Up(candle_nn::conv_transpose2d(oc[k], oc[k], s, c, rl.pp(k))?))
-        };
+        let up = |k: usize, s: usize| -> Result<Resize> { Ok(Resize::Up(PatchUpsample::new(oc[k], s, rl.pp(k))?)) };
         let resize = vec![up(0, 4)?, up(1, 2)?, Resize::Identity, Resize::Down(conv(oc[3], oc[3], 3, 2, 1, true, rl.pp(3))?)];
         let sc = vb.pp("scratch");
         let layer_rn = (0..4).map(|k| conv(oc[k], f, 3, 1, 1, false, sc.pp(format!("layer{}_rn", k + 1)))).collect::<Result<Vec<_>>>()?;
