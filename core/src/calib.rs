@@ -376,3 +376,36 @@ mod tests {
         assert!(map.map(320, 0).is_none());
     }
 }
+
+#[cfg(test)]
+mod yaml_tests {
+    use super::*;
+
+    #[test]
+    fn reads_dsec_and_kalibr_yaml() {
+        let dir = tempfile::tempdir().unwrap();
+        let dsec = dir.path().join("cam_to_cam.yaml");
+        std::fs::write(
+            &dsec,
+            "intrinsics:\n  cam0:\n    camera_matrix: [553.47, 553.27, 313.42, 237.25]\n    distortion_coeffs: [-0.0969, 0.1846, 0.0007, 0.0006]\n    distortion_model: radtan\n    resolution: [640, 480]\n  camRect0:\n    camera_matrix: [569.8, 569.8, 336.0, 222.9]\n    resolution: [640, 480]\n",
+        )
+        .unwrap();
+        let m = CameraModel::from_file(&dsec, Some((640, 480))).unwrap();
+        assert_eq!((m.width, m.height, m.fx, m.cy), (640, 480, 553.47, 237.25));
+        assert!(matches!(m.distortion, Distortion::RadTan { k1, .. } if k1 == -0.0969));
+        let err = CameraModel::from_file(&dsec, Some((346, 260))).unwrap_err().to_string();
+        assert!(err.contains("640x480") && err.contains("346x260"), "{err}");
+        let kalibr = dir.path().join("camchain.yml");
+        std::fs::write(&kalibr, "cam0:\n  camera_model: pinhole\n  intrinsics: [226.38, 226.15, 173.6, 133.73]\n  distortion_model: equidistant\n  distortion_coeffs: [-0.048, 0.0085, -0.0098, 0.0045]\n  resolution: [346, 260]\n").unwrap();
+        let m = CameraModel::from_file(&kalibr, None).unwrap();
+        assert!(matches!(m.distortion, Distortion::Equidistant { .. }));
+        let toml_path = dir.path().join("intrinsics.toml");
+        std::fs::write(&toml_path, toml::to_string(&m).unwrap()).unwrap();
+        assert_eq!(CameraModel::from_file(&toml_path, None).unwrap(), m);
+        let ecd = dir.path().join("calib.txt");
+        std::fs::write(&ecd, "199.0924 198.8288 132.1921 110.7127 -0.36844 0.15095 -0.000296 -0.000759 0").unwrap();
+        let m = CameraModel::from_file(&ecd, Some((240, 180))).unwrap();
+        assert_eq!((m.width, m.fx), (240, 199.0924));
+        assert!(CameraModel::from_file(&ecd, None).unwrap_err().to_string().contains("sensor size"));
+    }
+}

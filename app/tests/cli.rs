@@ -1,0 +1,103 @@
+//! The command line as a user runs it: outputs, JSON keys, exit codes and messages for bad
+//! input, and no half-written output.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_evrecon"))
+}
+
+fn shared() -> PathBuf {
+    let dir = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+    assert!(dir.join("data").is_dir(), "the shared test data is missing: expected {}", dir.display());
+    dir
+}
+
+fn samples() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+}
+
+#[test]
+fn inspect_json_has_the_documented_keys() {
+    let out = bin().args(["inspect", "--json"]).arg(shared().join("data/expelliarmus/evt3_sample.raw")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for k in ["format", "width", "height", "events", "t_first_us", "t_last_us", "on", "off"] {
+        assert!(v.get(k).is_some(), "missing key {k}");
+    }
+    assert_eq!(v["events"], 219_596);
+    assert_eq!(v["format"], "evt3");
+    assert_eq!(v["t_last_us"], 11_727_457);
+}
+
+#[test]
+fn frames_writes_pngs_and_a_tensor() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("f");
+    let out = bin().args(["frames", "-q", "--repr", "voxel", "--resolution", "168x126"]).arg(samples().join("street/events.raw")).arg("--out").arg(&out_dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(out_dir.join("frames.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let f = st.tensor("frames").unwrap();
+    assert_eq!(&f.shape()[1..], &[5, 126, 168]);
+    let n = f.shape()[0];
+    assert!(n >= 24, "{n} windows of 50 ms in 1.25 s");
+    assert_eq!(std::fs::read_dir(out_dir.join("frames")).unwrap().count(), n);
+    // The folder exists now: a second run refuses without --force, exit code 2.
+    let again = bin().args(["frames", "-q"]).arg(samples().join("street/events.raw")).arg("--out").arg(&out_dir).output().unwrap();
+    assert_eq!(again.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+}
+
+#[test]
+fn bad_input_exits_2_with_the_file_named_and_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("broken.raw");
+    std::fs::write(&bad, b"% evt 3.0\n% geometry 100000x100000\n\x00\x80").unwrap();
+    let out_dir = dir.path().join("out");
+    let out = bin().args(["frames", "-q"]).arg(&bad).arg("--out").arg(&out_dir).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("broken.raw") && err.contains("geometry"), "{err}");
+    assert!(!out_dir.exists());
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(leftovers.len(), 1, "only the input remains: {leftovers:?}");
+
+    let missing = bin().args(["inspect"]).arg(dir.path().join("nope.raw")).output().unwrap();
+    assert_eq!(missing.status.code(), Some(2));
+    let unknown = bin().args(["inspect", "--format", "mp4"]).arg(&bad).output().unwrap();
+    assert_eq!(unknown.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&unknown.stderr).contains("evt3"));
+}
+
+#[test]
+fn model_run_matches_the_fixture_and_rejects_bad_weights() {
+    let fx = shared().join("fixtures/vggt-tiny-a");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pred.safetensors");
+    let r = bin().args(["model", "run", "-q", "--model"]).arg(&fx).arg("--input").arg(fx.join("input.safetensors")).arg("--out").arg(&out).output().unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let bytes = std::fs::read(&out).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    for (k, shape) in [("pose_enc", vec![1, 3, 9]), ("depth", vec![1, 3, 70, 126, 1]), ("depth_conf", vec![1, 3, 70, 126]), ("world_points", vec![1, 3, 70, 126, 3]), ("world_points_conf", vec![1, 3, 70, 126]), ("extrinsic", vec![1, 3, 3, 4]), ("intrinsic", vec![1, 3, 3, 3])] {
+        assert_eq!(st.tensor(k).unwrap().shape(), shape.as_slice(), "{k}");
+    }
+    // The VGGT-1B preset against the tiny weights: one clear error, exit code 2, no output.
+    let out2 = dir.path().join("pred2.safetensors");
+    let r = bin().args(["model", "run", "--weights"]).arg(fx.join("weights.safetensors")).arg("--input").arg(fx.join("input.safetensors")).arg("--out").arg(&out2).output().unwrap();
+    assert_eq!(r.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("do not match the model config") && err.contains("another architecture"), "{err}");
+    assert!(!out2.exists());
+}
+
+#[test]
+fn simulate_refuses_bad_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = bin().args(["simulate", "--scene", "nowhere", "--out"]).arg(dir.path().join("s")).output().unwrap();
+    assert_eq!(r.status.code(), Some(2));
+    let r = bin().args(["simulate", "--duration", "-1", "--out"]).arg(dir.path().join("s")).output().unwrap();
+    assert_eq!(r.status.code(), Some(2));
+    assert!(!dir.path().join("s").exists());
+}
