@@ -7,4 +7,5 @@ pub mod repr;
 pub mod tensor_file;
 pub mod model;
 pub mod mesh;
+pub mod geometry;
 pub mod sim;

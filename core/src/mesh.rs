@@ -49,6 +49,32 @@ impl TriangleMesh {
         }
     }
 
+    /// Area-weighted unit vertex normals from the triangles' winding (zero for unused vertices).
+    pub fn vertex_normals(&self) -> Vec<[f32; 3]> {
+        let mut acc = vec![[0f64; 3]; self.vertices.len()];
+        for t in &self.triangles {
+            let p = |i: u32| {
+                let v = self.vertices[i as usize];
+                [v[0] as f64, v[1] as f64, v[2] as f64]
+            };
+            let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
+            let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+            let n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
+            for &i in t {
+                for k in 0..3 {
+                    acc[i as usize][k] += n[k];
+                }
+            }
+        }
+        acc.iter()
+            .map(|n| {
+                let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+                if len > 0.0 { [(n[0] / len) as f32, (n[1] / len) as f32, (n[2] / len) as f32] } else { [0.0; 3] }
+            })
+            .collect()
+    }
+
     /// Checks indices are in range and coordinates finite.
     pub fn validate(&self) -> Result<(), String> {
         let n = self.vertices.len() as u32;

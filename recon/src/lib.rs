@@ -1,1 +1,8 @@
+//! evrecon-recon: from per-frame network outputs (or ground truth) to one globally aligned
+//! scene — chunk alignment with Sim(3) diagnostics, fusion with consistency checks, TSDF
+//! meshing, and the evaluation metrics.
 
+pub mod align;
+pub mod fusion;
+pub mod metrics;
+pub mod tsdf;

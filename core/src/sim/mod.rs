@@ -4,6 +4,7 @@
 //! settings that regenerate it.
 
 pub mod esim;
+pub mod folder;
 pub mod render;
 pub mod scene;
 pub mod trajectory;
@@ -207,12 +208,6 @@ pub fn write_npy_f32(out: &mut impl Write, data: &[f32], h: usize, w: usize) -> 
     out.write_all(&bytes)
 }
 
-fn tum_line(t_s: f64, p: &Isometry3<f64>) -> String {
-    let t = p.translation.vector;
-    let q = p.rotation.into_inner();
-    format!("{t_s:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}\n", t.x, t.y, t.z, q.i, q.j, q.k, q.w)
-}
-
 fn srgb8(c: f32) -> u8 {
     let c = c.clamp(0.0, 1.0);
     let s = if c <= 0.003_130_8 { 12.92 * c } else { 1.055 * c.powf(1.0 / 2.4) - 0.055 };
@@ -283,7 +278,7 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
         image::save_buffer(&dpng, bytemuck::cast_slice(&mm), w as u32, h as u32, image::ColorType::L16)
             .map_err(|e| SimError::Io { path: dpng.clone(), source: std::io::Error::other(e) })?;
         frames_txt.push_str(&format!("{t_us} frames/{name}.png\n"));
-        poses_txt.push_str(&tum_line(t_us as f64 * 1e-6, pose));
+        poses_txt.push_str(&crate::geometry::tum_line(t_us, pose));
         *frame_index += 1;
         Ok(())
     };

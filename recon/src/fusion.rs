@@ -1,0 +1,385 @@
+//! Fusion of globally aligned depth maps into one point cloud, with the checks of the design
+//! note, each counted: confidence (absolute and per-frame percentile), depth range / sky,
+//! multi-view geometric consistency (MVSNet's rule: reproject into neighbour frames, pixel
+//! error, relative depth error, number of agreeing views), then voxel averaging and
+//! statistical outlier removal. Memory is bounded by the voxel grid: frames are fused in
+//! small batches into the grid, never as one list of all pixels.
+
+use std::collections::HashMap;
+
+use evrecon_core::geometry::{FrameGeometry, PointCloud, robust_extent};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{Point3, Vector3};
+use rayon::prelude::*;
+
+/// Multi-view geometric consistency settings (MVSNet defaults).
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct ConsistencyOptions {
+    /// Source frames checked per reference frame (nearest in the sequence).
+    pub neighbours: usize,
+    /// Largest forward-backward reprojection error (pixels).
+    pub max_reprojection_px: f64,
+    /// Largest relative depth error.
+    pub max_relative_depth: f64,
+    /// Agreeing source views needed to keep a pixel.
+    pub min_views: usize,
+}
+
+impl Default for ConsistencyOptions {
+    fn default() -> Self {
+        ConsistencyOptions { neighbours: 8, max_reprojection_px: 1.0, max_relative_depth: 0.01, min_views: 3 }
+    }
+}
+
+/// Statistical outlier removal settings (Open3D semantics).
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct OutlierOptions {
+    /// Neighbours (the point itself included).
+    pub neighbours: usize,
+    /// Keep points whose mean neighbour distance is below mean + ratio x std.
+    pub std_ratio: f64,
+}
+
+impl Default for OutlierOptions {
+    fn default() -> Self {
+        OutlierOptions { neighbours: 20, std_ratio: 2.0 }
+    }
+}
+
+/// Fusion settings.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct FusionOptions {
+    /// Drop pixels below this percentile of their frame's confidence (0 = off).
+    pub conf_percentile: f64,
+    /// Drop pixels with confidence below this absolute value.
+    pub min_confidence: f32,
+    /// Keep depths inside this range (scene units); `None` = any positive depth.
+    pub depth_range: Option<[f32; 2]>,
+    /// Multi-view consistency; `None` = off.
+    pub consistency: Option<ConsistencyOptions>,
+    /// Voxel size for averaging; `None` = scene extent / 1024, `Some(0)` = no downsampling.
+    pub voxel: Option<f64>,
+    /// Statistical outlier removal; `None` = off.
+    pub outliers: Option<OutlierOptions>,
+}
+
+impl Default for FusionOptions {
+    fn default() -> Self {
+        FusionOptions {
+            conf_percentile: 50.0,
+            min_confidence: 1e-5,
+            depth_range: None,
+            consistency: Some(ConsistencyOptions::default()),
+            voxel: None,
+            outliers: Some(OutlierOptions::default()),
+        }
+    }
+}
+
+impl FusionOptions {
+    /// Settings for ground-truth geometry (`--geometry gt`): every check off but the depth
+    /// validity, since GT is consistent by construction and its sparse far points are real.
+    pub fn ground_truth() -> Self {
+        FusionOptions { conf_percentile: 0.0, consistency: None, outliers: None, ..Default::default() }
+    }
+}
+
+/// What each check removed.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct FusionReport {
+    /// Frames fused.
+    pub frames: usize,
+    /// Pixels looked at.
+    pub pixels: u64,
+    /// Pixels without depth (sky, invalid).
+    pub no_depth: u64,
+    /// Removed by the confidence checks.
+    pub low_confidence: u64,
+    /// Removed by the depth range.
+    pub out_of_range: u64,
+    /// Removed by the multi-view consistency check.
+    pub inconsistent: u64,
+    /// Points entering the voxel grid.
+    pub points_before_voxel: u64,
+    /// Voxel size used (scene units; 0 = none).
+    pub voxel: f64,
+    /// Robust scene extent `|p95 - p5|` the automatic sizes derive from.
+    pub scene_extent: f64,
+    /// Points after voxel averaging.
+    pub points_after_voxel: u64,
+    /// Removed by statistical outlier removal.
+    pub outliers: u64,
+    /// Points written.
+    pub points: u64,
+    /// Per frame: fraction of its depth pixels that passed the consistency check.
+    pub consistent_ratio: Vec<f32>,
+}
+
+#[derive(Clone, Copy, Default)]
+struct VoxelSum {
+    pos: [f64; 3],
+    color: [u32; 3],
+    normal: [f32; 3],
+    conf: f64,
+    views: u8,
+    frame: u32,
+    count: u32,
+}
+
+/// The scene extent from a sparse sample of back-projected valid depths.
+pub fn sample_extent(frames: &[FrameGeometry]) -> f64 {
+    let mut pts = Vec::new();
+    for f in frames {
+        let wfc = f.world_from_cam();
+        for v in (0..f.height()).step_by(8) {
+            for u in (0..f.width()).step_by(8) {
+                if let Some(d) = f.depth_at(u, v) {
+                    pts.push(wfc * f.unproject_cam(u as f64, v as f64, d as f64));
+                }
+            }
+        }
+    }
+    robust_extent(pts.into_iter())
+}
+
+fn percentile(values: &[f32], q: f64) -> f32 {
+    let mut v: Vec<f32> = values.iter().copied().filter(|c| c.is_finite()).collect();
+    if v.is_empty() || q <= 0.0 {
+        return f32::NEG_INFINITY;
+    }
+    let k = ((v.len() - 1) as f64 * q / 100.0).round() as usize;
+    *v.select_nth_unstable_by(k, f32::total_cmp).1
+}
+
+/// Bilinear depth at sub-pixel (x, y); `None` unless all four neighbours have depth.
+fn bilinear_depth(f: &FrameGeometry, x: f64, y: f64) -> Option<f64> {
+    let (x0, y0) = (x.floor(), y.floor());
+    if x0 < 0.0 || y0 < 0.0 || x0 + 1.0 >= f.width() as f64 || y0 + 1.0 >= f.height() as f64 {
+        return None;
+    }
+    let (u, v) = (x0 as usize, y0 as usize);
+    let (ax, ay) = (x - x0, y - y0);
+    let d00 = f.depth_at(u, v)? as f64;
+    let d10 = f.depth_at(u + 1, v)? as f64;
+    let d01 = f.depth_at(u, v + 1)? as f64;
+    let d11 = f.depth_at(u + 1, v + 1)? as f64;
+    Some((d00 * (1.0 - ax) + d10 * ax) * (1.0 - ay) + (d01 * (1.0 - ax) + d11 * ax) * ay)
+}
+
+/// Per-frame result: points with attributes, and the counters.
+struct FramePoints {
+    points: Vec<(Point3<f64>, [u8; 3], [f32; 3], f32, u8)>,
+    no_depth: u64,
+    low_confidence: u64,
+    out_of_range: u64,
+    inconsistent: u64,
+    consistent_ratio: f32,
+}
+
+fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions) -> FramePoints {
+    let f = &frames[r];
+    let (w, h) = (f.width(), f.height());
+    let gate = percentile(&f.confidence, opts.conf_percentile).max(opts.min_confidence);
+    let sources: Vec<usize> = match &opts.consistency {
+        Some(c) => {
+            let mut s: Vec<usize> = (0..frames.len()).filter(|&j| j != r).collect();
+            s.sort_by_key(|&j| (j.abs_diff(r), j));
+            s.truncate(c.neighbours);
+            s
+        }
+        None => Vec::new(),
+    };
+    let wfc_r = f.world_from_cam();
+    let rot_r = wfc_r.rotation;
+    let mut out = FramePoints { points: Vec::new(), no_depth: 0, low_confidence: 0, out_of_range: 0, inconsistent: 0, consistent_ratio: 1.0 };
+    let mut with_depth = 0u64;
+    for v in 0..h {
+        for u in 0..w {
+            let i = v * w + u;
+            let Some(d) = f.depth_at(u, v) else {
+                out.no_depth += 1;
+                continue;
+            };
+            with_depth += 1;
+            let conf = f.confidence[i];
+            if conf < gate {
+                out.low_confidence += 1;
+                continue;
+            }
+            if let Some([lo, hi]) = opts.depth_range {
+                if d < lo || d > hi {
+                    out.out_of_range += 1;
+                    continue;
+                }
+            }
+            let xc = f.unproject_cam(u as f64, v as f64, d as f64);
+            let xw = wfc_r * xc;
+            let mut depth_sum = d as f64;
+            let mut agreeing = 0usize;
+            if let Some(c) = &opts.consistency {
+                for &s in &sources {
+                    let fs = &frames[s];
+                    let xs = fs.cam_from_world * xw;
+                    if xs.z <= 0.0 {
+                        continue;
+                    }
+                    let k = &fs.camera;
+                    let (qx, qy) = (k.fx * xs.x / xs.z + k.cx, k.fy * xs.y / xs.z + k.cy);
+                    let Some(ds) = bilinear_depth(fs, qx, qy) else { continue };
+                    let back = f.cam_from_world * (fs.world_from_cam() * fs.unproject_cam(qx, qy, ds));
+                    if back.z <= 0.0 {
+                        continue;
+                    }
+                    let kr = &f.camera;
+                    let (px, py) = (kr.fx * back.x / back.z + kr.cx, kr.fy * back.y / back.z + kr.cy);
+                    let err_px = ((px - u as f64).powi(2) + (py - v as f64).powi(2)).sqrt();
+                    let rel = (back.z - d as f64).abs() / d as f64;
+                    if err_px < c.max_reprojection_px && rel < c.max_relative_depth {
+                        agreeing += 1;
+                        depth_sum += back.z;
+                    }
+                }
+                if agreeing < c.min_views {
+                    out.inconsistent += 1;
+                    continue;
+                }
+            }
+            let fused = depth_sum / (agreeing + 1) as f64;
+            let p = wfc_r * f.unproject_cam(u as f64, v as f64, fused);
+            let normal = normal_at(f, u, v).map(|n| {
+                let n = rot_r * n;
+                [n.x as f32, n.y as f32, n.z as f32]
+            });
+            let color = f.colors.as_ref().map_or([128, 128, 128], |c| c[i]);
+            out.points.push((p, color, normal.unwrap_or([0.0; 3]), conf, (agreeing + 1).min(255) as u8));
+        }
+    }
+    if opts.consistency.is_some() && with_depth > 0 {
+        out.consistent_ratio = (with_depth - out.inconsistent) as f32 / with_depth as f32;
+    }
+    out
+}
+
+/// Camera-frame normal from the depth map (cross product of central differences), facing the camera.
+fn normal_at(f: &FrameGeometry, u: usize, v: usize) -> Option<Vector3<f64>> {
+    if u == 0 || v == 0 || u + 1 >= f.width() || v + 1 >= f.height() {
+        return None;
+    }
+    let p = |u: usize, v: usize| f.depth_at(u, v).map(|d| f.unproject_cam(u as f64, v as f64, d as f64));
+    let dx = p(u + 1, v)? - p(u - 1, v)?;
+    let dy = p(u, v + 1)? - p(u, v - 1)?;
+    let mut n = dx.cross(&dy);
+    let len = n.norm();
+    if !(len > 0.0) {
+        return None;
+    }
+    n /= len;
+    let c = p(u, v)?;
+    if n.dot(&c.coords) > 0.0 {
+        n = -n;
+    }
+    Some(n)
+}
+
+/// Fuses frames (already in one global frame) into a point cloud.
+pub fn fuse(frames: &[FrameGeometry], opts: &FusionOptions, mut progress: impl FnMut(usize)) -> (PointCloud, FusionReport) {
+    let mut report = FusionReport { frames: frames.len(), ..Default::default() };
+    report.scene_extent = sample_extent(frames);
+    let voxel = match opts.voxel {
+        Some(v) => v.max(0.0),
+        None => report.scene_extent / 1024.0,
+    };
+    report.voxel = voxel;
+    let mut grid: HashMap<[i64; 3], VoxelSum> = HashMap::new();
+    let mut raw = PointCloud::default();
+    let batch = (rayon::current_num_threads() * 2).max(2);
+    for start in (0..frames.len()).step_by(batch) {
+        let end = (start + batch).min(frames.len());
+        let results: Vec<FramePoints> = (start..end).into_par_iter().map(|r| frame_points(frames, r, opts)).collect();
+        for (k, fp) in results.into_iter().enumerate() {
+            let frame_index = frames[start + k].index as u32;
+            report.pixels += frames[start + k].depth.len() as u64;
+            report.no_depth += fp.no_depth;
+            report.low_confidence += fp.low_confidence;
+            report.out_of_range += fp.out_of_range;
+            report.inconsistent += fp.inconsistent;
+            report.consistent_ratio.push(fp.consistent_ratio);
+            report.points_before_voxel += fp.points.len() as u64;
+            for (p, color, normal, conf, views) in fp.points {
+                if voxel > 0.0 {
+                    let key = [(p.x / voxel).floor() as i64, (p.y / voxel).floor() as i64, (p.z / voxel).floor() as i64];
+                    let e = grid.entry(key).or_insert(VoxelSum { frame: frame_index, ..Default::default() });
+                    for a in 0..3 {
+                        e.pos[a] += p[a];
+                        e.color[a] += color[a] as u32;
+                        e.normal[a] += normal[a];
+                    }
+                    e.conf += conf as f64;
+                    e.views = e.views.max(views);
+                    e.count += 1;
+                } else {
+                    raw.positions.push([p.x as f32, p.y as f32, p.z as f32]);
+                    raw.colors.push(color);
+                    raw.normals.push(normal);
+                    raw.confidence.push(conf);
+                    raw.views.push(views);
+                    raw.frame.push(frame_index);
+                }
+            }
+            progress(start + k + 1);
+        }
+    }
+    let mut cloud = if voxel > 0.0 {
+        let mut cells: Vec<([i64; 3], VoxelSum)> = grid.into_iter().collect();
+        cells.sort_unstable_by_key(|c| c.0);
+        let mut pc = PointCloud::default();
+        for (_, c) in cells {
+            let n = c.count as f64;
+            pc.positions.push([(c.pos[0] / n) as f32, (c.pos[1] / n) as f32, (c.pos[2] / n) as f32]);
+            pc.colors.push([(c.color[0] as f64 / n).round() as u8, (c.color[1] as f64 / n).round() as u8, (c.color[2] as f64 / n).round() as u8]);
+            let nv = Vector3::new(c.normal[0], c.normal[1], c.normal[2]);
+            let len = nv.norm();
+            pc.normals.push(if len > 0.0 { [nv.x / len, nv.y / len, nv.z / len] } else { [0.0; 3] });
+            pc.confidence.push((c.conf / n) as f32);
+            pc.views.push(c.views);
+            pc.frame.push(c.frame);
+        }
+        pc
+    } else {
+        raw
+    };
+    report.points_after_voxel = cloud.len() as u64;
+    if let Some(o) = &opts.outliers {
+        let keep = statistical_inliers(&cloud.positions, o);
+        report.outliers = keep.iter().filter(|k| !**k).count() as u64;
+        cloud.retain_mask(&keep);
+    }
+    report.points = cloud.len() as u64;
+    (cloud, report)
+}
+
+/// Open3D's `remove_statistical_outlier`: mean distance to the k nearest points (the point
+/// itself included); keep `0 < a_i < mean + ratio * std` (sample std). All kept when there are
+/// too few points.
+pub fn statistical_inliers(points: &[[f32; 3]], opts: &OutlierOptions) -> Vec<bool> {
+    let k = opts.neighbours;
+    if k < 2 || points.len() <= k {
+        return vec![true; points.len()];
+    }
+    let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(points) else {
+        return vec![true; points.len()];
+    };
+    let nk = std::num::NonZero::new(k).expect("k >= 2");
+    let mean_dist: Vec<f64> = points
+        .par_iter()
+        .map(|p| {
+            let nn = tree.query(p).nearest_n::<SquaredEuclidean<f32>>(nk).execute();
+            nn.iter().map(|n| (n.distance as f64).sqrt()).sum::<f64>() / nn.len() as f64
+        })
+        .collect();
+    let n = mean_dist.len() as f64;
+    let mu = mean_dist.iter().sum::<f64>() / n;
+    let var = mean_dist.iter().map(|a| (a - mu).powi(2)).sum::<f64>() / (n - 1.0);
+    let limit = mu + opts.std_ratio * var.sqrt();
+    mean_dist.iter().map(|a| *a > 0.0 && *a < limit).collect()
+}
