@@ -1,1 +1,13 @@
+//! evrecon-export: writers for what users hand to other tools — PLY (MeshLab, CloudCompare),
+//! glTF 2.0 / GLB (Blender, web viewers), COLMAP text/binary models (COLMAP, nerfstudio,
+//! gsplat) and raw predictions (safetensors) so re-fusing never re-runs the network. Every
+//! file is written to a temporary name and renamed when complete; the same input gives the
+//! same bytes.
 
+pub mod atomic;
+pub mod colmap;
+pub mod glb;
+pub mod ply;
+pub mod predictions;
+
+pub use atomic::{ExportError, write_atomic};
