@@ -36,6 +36,124 @@ pub enum Command {
     /// reconstruction.
     #[command(subcommand)]
     Model(ModelCommand),
+    /// The whole job: a recording (or a simulator folder) to event frames, network chunks,
+    /// aligned trajectory, fused point cloud and mesh, written as PLY, GLB, COLMAP,
+    /// predictions.safetensors, poses.txt and report.json.
+    Reconstruct(ReconstructArgs),
+    /// Compare a `reconstruct` output with ground truth (a simulator folder): depth,
+    /// trajectory, geometry and temporal metrics.
+    Eval(EvalArgs),
+}
+
+/// `evrecon reconstruct`.
+#[derive(Debug, Args)]
+pub struct ReconstructArgs {
+    /// A recording (any supported format) or a simulator folder (events.raw|txt + ground truth).
+    pub input: PathBuf,
+    /// Output folder (must not exist unless --force).
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Where the geometry comes from: model (the network; needs --model or --weights) or gt
+    /// (a simulator folder's ground-truth depth and poses, to check fusion and exports).
+    #[arg(long, default_value = "model")]
+    pub geometry: String,
+    /// Model directory: config.json + weights.safetensors [+ LoRA adapter].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// A weights file instead of a directory (safetensors or PyTorch .pt, e.g. VGGT-1B's model.pt).
+    #[arg(long, conflicts_with = "model")]
+    pub weights: Option<PathBuf>,
+    /// With --weights: a config.json or the preset `vggt-1b` (default).
+    #[arg(long, default_value = "vggt-1b")]
+    pub model_config: String,
+    /// A PEFT LoRA adapter merged into the weights.
+    #[arg(long)]
+    pub lora: Option<PathBuf>,
+    /// Settings file (TOML, the long flag names with `_`): every setting below can be given
+    /// there; flags win.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Calibration file (as `frames --calib`); a simulator folder's intrinsics.toml is used by default.
+    #[arg(long)]
+    pub calib: Option<PathBuf>,
+    /// Force the recording's format (as `inspect --format`).
+    #[arg(long)]
+    pub format: Option<String>,
+    /// Sensor size WIDTHxHEIGHT for files that do not store it.
+    #[arg(long)]
+    pub sensor: Option<String>,
+    /// Window length in milliseconds [50].
+    #[arg(long)]
+    pub window_ms: Option<f64>,
+    /// Event representation (3 channels for the network) [tencode].
+    #[arg(long)]
+    pub repr: Option<String>,
+    /// Frames per network chunk [24].
+    #[arg(long)]
+    pub chunk: Option<usize>,
+    /// Frames shared by consecutive chunks [8].
+    #[arg(long)]
+    pub overlap: Option<usize>,
+    /// Network input size WIDTHxHEIGHT (multiples of the patch size) [width = the model's
+    /// img_size, height from the sensor's aspect].
+    #[arg(long)]
+    pub resolution: Option<String>,
+    /// Start time (microseconds, the file's clock).
+    #[arg(long)]
+    pub t_start: Option<i64>,
+    /// End time (microseconds, exclusive).
+    #[arg(long)]
+    pub t_end: Option<i64>,
+    /// Drop pixels below this per-frame confidence percentile [50; 0 with --geometry gt].
+    #[arg(long)]
+    pub conf_percentile: Option<f64>,
+    /// Voxel size of the fused cloud (scene units) [scene extent / 1024].
+    #[arg(long)]
+    pub voxel: Option<f64>,
+    /// Worker threads [all cores].
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Compute device: cpu (cuda / metal need a build with those cargo features).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Write at most this many points into scene.glb (PLY always has all).
+    #[arg(long)]
+    pub max_points: Option<usize>,
+    /// Skip the TSDF mesh.
+    #[arg(long)]
+    pub no_mesh: bool,
+    /// Skip the rerun recording (not written by this version in any case; see the README).
+    #[arg(long)]
+    pub no_rrd: bool,
+    /// Print a JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Replace the output folder if it exists.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `evrecon eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A `reconstruct` output folder (predictions.safetensors, scene.ply).
+    #[arg(long)]
+    pub pred: PathBuf,
+    /// Ground truth: a simulator folder (depth/, poses.txt, intrinsics.toml, mesh.ply).
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Largest GT depth evaluated (metres).
+    #[arg(long, default_value_t = 80.0)]
+    pub max_depth: f32,
+    /// Depth scale alignment: none, frame-median, sequence-median, frame-lsq, sequence-lsq.
+    #[arg(long, default_value = "sequence-median")]
+    pub align: String,
+    /// Distance threshold for precision / recall / F-score (GT units).
+    #[arg(long, default_value_t = 0.05)]
+    pub tau: f64,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `evrecon model ...`.

@@ -2,11 +2,13 @@
 //! stages together and prints; the work lives in evrecon-core / -recon / -export.
 
 mod cli;
+mod eval;
 mod frames;
 mod inspect;
 mod model_cmd;
 mod output;
 mod progress;
+mod reconstruct;
 mod simulate;
 
 use std::process::ExitCode;
@@ -62,6 +64,8 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Frames(args) => frames::frames(args, quiet),
         Command::Model(cmd) => model_cmd::model(cmd, quiet),
         Command::Simulate(args) => simulate::simulate(args, quiet),
+        Command::Reconstruct(args) => reconstruct::reconstruct(args, quiet),
+        Command::Eval(args) => eval::eval(args),
     }
 }
 
@@ -73,6 +77,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
             || cause.is::<evrecon_core::calib::CalibError>()
             || cause.is::<evrecon_core::model::ModelError>()
             || cause.is::<evrecon_core::model::WeightError>()
+            || cause.is::<evrecon_core::sim::folder::FolderError>()
         {
             return match cause.downcast_ref::<evrecon_core::events::EventError>() {
                 Some(evrecon_core::events::EventError::Io { source, .. })

@@ -17,3 +17,10 @@ pub fn counter(quiet: bool, what: &str) -> ProgressBar {
 fn target(quiet: bool) -> ProgressDrawTarget {
     if quiet || !std::io::stderr().is_terminal() { ProgressDrawTarget::hidden() } else { ProgressDrawTarget::stderr() }
 }
+
+/// A bar over a known number of items with an ETA (one pipeline stage).
+pub fn stage(quiet: bool, what: &str, total: u64) -> ProgressBar {
+    let bar = ProgressBar::with_draw_target(Some(total), target(quiet));
+    bar.set_style(ProgressStyle::with_template(&format!("{what:>10} [{{bar:30}}] {{pos}}/{{len}} {{elapsed}} ETA {{eta}} {{msg}}")).unwrap());
+    bar
+}

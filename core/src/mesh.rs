@@ -143,6 +143,15 @@ impl TriangleMesh {
     /// Reads a PLY (ASCII or binary; vertex x y z, optional red green blue, faces triangulated
     /// as fans) or a Wavefront OBJ (`v`, `f`; vertex colours after the coordinates).
     pub fn read(path: &Path) -> Result<TriangleMesh, MeshError> {
+        let mesh = Self::read_vertices(path)?;
+        if mesh.triangles.is_empty() {
+            return Err(MeshError { path: path.to_path_buf(), why: "the mesh has no triangles".into() });
+        }
+        Ok(mesh)
+    }
+
+    /// Like [`Self::read`] but a file without faces (a point cloud) is fine.
+    pub fn read_vertices(path: &Path) -> Result<TriangleMesh, MeshError> {
         let err = |why: String| MeshError { path: path.to_path_buf(), why };
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         let mesh = match ext.as_str() {
@@ -232,9 +241,6 @@ impl TriangleMesh {
             other => return Err(err(format!("mesh format {other:?} is not supported (PLY or OBJ)"))),
         };
         mesh.validate().map_err(err)?;
-        if mesh.triangles.is_empty() {
-            return Err(err("the mesh has no triangles".into()));
-        }
         Ok(mesh)
     }
 }

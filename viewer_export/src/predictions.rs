@@ -4,7 +4,9 @@
 //!
 //! Tensors: `depth` f32 [N,H,W], `confidence` f32 [N,H,W], `extrinsic` f64 [N,3,4]
 //! (cam_from_world, OpenCV), `intrinsic` f64 [N,3,3], `t_us` i64 [N], `frame_index` i64 [N].
-//! Metadata: `format = evrecon-predictions-1`, `source` (model / ground-truth).
+//! Metadata: one key, `evrecon`, holding `{"format": "evrecon-predictions-1", "source": ...}`
+//! (one key because safetensors writes its metadata map in hash order, and one entry keeps
+//! the bytes deterministic).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -61,7 +63,8 @@ pub fn write_predictions(path: &Path, frames: &[FrameGeometry], source: &str) ->
         ("intrinsic", view(path, Dtype::F64, vec![n, 3, 3], &intr)?),
         ("t_us", view(path, Dtype::I64, vec![n], &t)?),
     ];
-    let meta = HashMap::from([("format".to_string(), FORMAT.to_string()), ("source".to_string(), source.to_string())]);
+    let info = serde_json::json!({ "format": FORMAT, "source": source }).to_string();
+    let meta = HashMap::from([("evrecon".to_string(), info)]);
     let bytes = safetensors::serialize(tensors, Some(meta)).map_err(|e| ExportError::new(path, e))?;
     write_atomic(path, |w| std::io::Write::write_all(w, &bytes))
 }
@@ -71,9 +74,14 @@ pub fn read_predictions(path: &Path) -> Result<(Vec<FrameGeometry>, String), Exp
     let err = |why: String| ExportError::new(path, why);
     let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
     let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| err(format!("not a safetensors file: {e}")))?;
-    let info = meta.metadata().clone().unwrap_or_default();
-    if info.get("format").map(String::as_str) != Some(FORMAT) {
-        return Err(err(format!("not an evrecon predictions file (metadata format {:?}, expected {FORMAT})", info.get("format"))));
+    let info: serde_json::Value = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("evrecon"))
+        .and_then(|v| serde_json::from_str(v).ok())
+        .unwrap_or_default();
+    if info["format"].as_str() != Some(FORMAT) {
+        return Err(err(format!("not an evrecon predictions file (metadata format {}, expected {FORMAT})", info["format"])));
     }
     let st = SafeTensors::deserialize(&bytes).map_err(|e| err(e.to_string()))?;
     let get = |name: &str, dtype: Dtype| -> Result<TensorView<'_>, ExportError> {
@@ -118,5 +126,5 @@ pub fn read_predictions(path: &Path) -> Result<(Vec<FrameGeometry>, String), Exp
         frame.validate().map_err(err)?;
         frames.push(frame);
     }
-    Ok((frames, info.get("source").cloned().unwrap_or_default()))
+    Ok((frames, info["source"].as_str().unwrap_or_default().to_string()))
 }

@@ -1,0 +1,523 @@
+//! `evrecon reconstruct`: read -> windows -> event frames -> network chunks -> alignment ->
+//! fusion -> mesh -> exports, plus a report of every setting, timing, check and warning.
+//! Events are streamed; per-frame geometry (depth + camera, a few hundred kB a frame) is kept
+//! for the multi-view checks.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use evrecon_core::calib::{CameraModel, InputMapping};
+use evrecon_core::events::Geometry;
+use evrecon_core::geometry::{FrameGeometry, Trajectory};
+use evrecon_core::model::Vggt;
+use evrecon_core::model::geometry::PredictedCamera;
+use evrecon_core::repr::{EventFrame, FrameBuilder, PixelMap, Representation, WindowSchedule, Windows};
+use evrecon_core::sim::folder::SimFolder;
+use evrecon_export::colmap::{ColmapFormat, build_model, write_model};
+use evrecon_export::glb::{GlbContent, write_glb};
+use evrecon_export::ply::{PlyEncoding, write_mesh, write_point_cloud};
+use evrecon_export::predictions::write_predictions;
+use evrecon_recon::align::{AlignOptions, ChunkChainer, LinkReport};
+use evrecon_recon::fusion::{FusionOptions, FusionReport, fuse};
+use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
+use serde::{Deserialize, Serialize};
+use tracing::{info, warn};
+
+use crate::cli::{InputArgs, ModelSourceArgs, ReconstructArgs};
+use crate::output::StagedDir;
+use crate::{progress, user_error};
+
+/// Every setting of a run: defaults, then the `--config` TOML file, then the flags.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Settings {
+    /// model | gt.
+    pub geometry: String,
+    /// Window length (ms).
+    pub window_ms: f64,
+    /// Event representation.
+    pub repr: String,
+    /// Frames per chunk.
+    pub chunk: usize,
+    /// Frames shared by consecutive chunks.
+    pub overlap: usize,
+    /// Network input WIDTHxHEIGHT (None = from the model and the sensor).
+    pub resolution: Option<String>,
+    /// Time range.
+    pub t_start: Option<i64>,
+    /// Time range end.
+    pub t_end: Option<i64>,
+    /// Confidence percentile gate (None = 50 for the model, 0 for gt).
+    pub conf_percentile: Option<f64>,
+    /// Voxel size (None = automatic).
+    pub voxel: Option<f64>,
+    /// Worker threads (None = all cores).
+    pub threads: Option<usize>,
+    /// GLB point cap.
+    pub max_points: Option<usize>,
+    /// Write the mesh.
+    pub mesh: bool,
+    /// Chunk alignment.
+    pub align: AlignOptions,
+    /// Fusion (the gate and voxel above override its fields).
+    pub fusion: Option<FusionOptions>,
+    /// TSDF meshing.
+    pub tsdf: TsdfOptions,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            geometry: "model".into(),
+            window_ms: 50.0,
+            repr: "tencode".into(),
+            chunk: 24,
+            overlap: 8,
+            resolution: None,
+            t_start: None,
+            t_end: None,
+            conf_percentile: None,
+            voxel: None,
+            threads: None,
+            max_points: None,
+            mesh: true,
+            align: AlignOptions::default(),
+            fusion: None,
+            tsdf: TsdfOptions::default(),
+        }
+    }
+}
+
+fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
+    let mut s = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| user_error(format!("{}: {e}", p.display())))?;
+            toml::from_str::<Settings>(&text).map_err(|e| user_error(format!("{}: {e}", p.display())))?
+        }
+        None => Settings::default(),
+    };
+    if args.geometry != "model" || args.config.is_none() {
+        s.geometry = args.geometry.clone();
+    }
+    macro_rules! flag {
+        ($($f:ident),*) => { $( if let Some(v) = &args.$f { s.$f = v.clone(); } )* };
+    }
+    flag!(window_ms, repr, chunk, overlap);
+    macro_rules! opt_flag {
+        ($($f:ident),*) => { $( if args.$f.is_some() { s.$f = args.$f.clone(); } )* };
+    }
+    opt_flag!(resolution, t_start, t_end, conf_percentile, voxel, threads, max_points);
+    if args.no_mesh {
+        s.mesh = false;
+    }
+    if !matches!(s.geometry.as_str(), "model" | "gt") {
+        return Err(user_error(format!("--geometry {:?}: use model or gt", s.geometry)));
+    }
+    if !(s.window_ms > 0.0 && s.window_ms.is_finite()) {
+        return Err(user_error(format!("--window-ms {} must be a positive number", s.window_ms)));
+    }
+    if s.chunk < 2 || s.overlap == 0 || s.overlap >= s.chunk {
+        return Err(user_error(format!("--chunk {} / --overlap {}: need chunk >= 2 and 1 <= overlap < chunk", s.chunk, s.overlap)));
+    }
+    if let Some(p) = s.conf_percentile {
+        if !(0.0..100.0).contains(&p) {
+            return Err(user_error(format!("--conf-percentile {p} must be in [0, 100)")));
+        }
+    }
+    if let Some(v) = s.voxel {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(user_error(format!("--voxel {v} must be >= 0 (0 = no downsampling)")));
+        }
+    }
+    Ok(s)
+}
+
+#[derive(Serialize)]
+struct Report {
+    evrecon_version: &'static str,
+    input: String,
+    geometry_source: String,
+    model: Option<serde_json::Value>,
+    settings: Settings,
+    sensor: Option<[u32; 2]>,
+    network_input: Option<[u32; 2]>,
+    frames: usize,
+    chunks: usize,
+    events: u64,
+    timings_s: serde_json::Map<String, serde_json::Value>,
+    alignment: Vec<LinkReport>,
+    fusion: FusionReport,
+    mesh: Option<serde_json::Value>,
+    scale: &'static str,
+    outputs: Vec<String>,
+    warnings: Vec<String>,
+}
+
+struct Stopwatch(serde_json::Map<String, serde_json::Value>, Instant);
+
+impl Stopwatch {
+    fn lap(&mut self, name: &str) {
+        let now = Instant::now();
+        let s = (now - self.1).as_secs_f64();
+        *self.0.entry(name).or_insert(0.0.into()) = (self.0.get(name).and_then(|v| v.as_f64()).unwrap_or(0.0) + s).into();
+        self.1 = now;
+    }
+}
+
+const NO_MODEL: &str = "no model given: evrecon ships no trained weights yet. Pass --model DIR (config.json + weights.safetensors \
+[+ LoRA adapter]) or --weights FILE (e.g. facebook/VGGT-1B's model.pt, which you download yourself; \
+--model-config vggt-1b is the default) [--lora adapter_model.safetensors]. For a simulator folder, \
+--geometry gt fuses its ground truth instead";
+
+/// Entry point of `evrecon reconstruct`.
+pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
+    let s = settings(&args)?;
+    if args.device != "cpu" {
+        return Err(user_error(format!("--device {}: this build has only cpu (cuda / metal are cargo features not enabled here)", args.device)));
+    }
+    if let Some(n) = s.threads {
+        // Fails only if the pool was already built, which nothing before this does.
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global();
+    }
+    let sim = SimFolder::is_sim_folder(&args.input).then(|| SimFolder::open(&args.input)).transpose()?;
+    if s.geometry == "gt" && sim.is_none() {
+        return Err(user_error(format!("--geometry gt needs a simulator folder; {} is not one (no frames.txt, poses.txt, intrinsics.toml)", args.input.display())));
+    }
+    let model_src = match (&args.model, &args.weights) {
+        (None, None) => None,
+        _ => Some(ModelSourceArgs { model: args.model.clone(), weights: args.weights.clone(), config: args.model_config.clone(), lora: args.lora.clone() }),
+    };
+    if s.geometry == "model" && model_src.is_none() {
+        return Err(user_error(NO_MODEL));
+    }
+    let staged = StagedDir::create(&args.out, args.force)?;
+    let mut clock = Stopwatch(serde_json::Map::new(), Instant::now());
+    let mut warnings = Vec::new();
+    let mut report_model = None;
+    let (frames, links, events, chunks, sensor, net_size, images) = if s.geometry == "gt" {
+        let sim = sim.as_ref().expect("checked");
+        let bar = progress::stage(quiet, "load gt", sim.frames.len() as u64);
+        let mut frames = Vec::with_capacity(sim.frames.len());
+        for i in 0..sim.frames.len() {
+            frames.push(sim.load_frame(i)?);
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        clock.lap("load_ground_truth");
+        let images: Vec<PathBuf> = sim.frames.iter().map(|f| f.rgb.clone()).collect();
+        (frames, Vec::new(), 0u64, 0usize, Some([sim.camera.width, sim.camera.height]), None, ImageSource::Files(images))
+    } else {
+        let src = model_src.as_ref().expect("checked");
+        let t = Instant::now();
+        let model = crate::model_cmd::load_model(src, &Device::Cpu)?;
+        info!(seconds = t.elapsed().as_secs_f64(), "model loaded");
+        report_model = Some(serde_json::json!({
+            "source": src.model.as_ref().or(src.weights.as_ref()).map(|p| p.display().to_string()),
+            "lora": src.lora.as_ref().map(|p| p.display().to_string()),
+            "img_size": model.config.img_size,
+            "patch_size": model.config.patch_size,
+            "embed_dim": model.config.embed_dim,
+        }));
+        clock.lap("load_model");
+        let run = run_network(&args, &s, sim.as_ref(), &model, quiet, &mut clock, &mut warnings)?;
+        (run.frames, run.links, run.events, run.chunks, Some(run.sensor), Some(run.net_size), ImageSource::Frames(run.images))
+    };
+    if frames.is_empty() {
+        return Err(user_error(format!("{}: no frames in the selected time range", args.input.display())));
+    }
+    for l in &links {
+        for f in &l.flags {
+            warnings.push(format!("chunk link {}->{}: {f}", l.from_chunk, l.to_chunk));
+        }
+    }
+
+    // Fusion.
+    let mut fusion_opts = s.fusion.clone().unwrap_or_else(|| if s.geometry == "gt" { FusionOptions::ground_truth() } else { FusionOptions::default() });
+    if let Some(p) = s.conf_percentile {
+        fusion_opts.conf_percentile = p;
+    }
+    if s.voxel.is_some() {
+        fusion_opts.voxel = s.voxel;
+    }
+    let bar = progress::stage(quiet, "fuse", frames.len() as u64);
+    let (cloud, fusion_report) = fuse(&frames, &fusion_opts, |n| bar.set_position(n as u64));
+    bar.finish_and_clear();
+    clock.lap("fusion");
+    info!(points = cloud.len(), "fused");
+    if cloud.is_empty() {
+        warnings.push("the fused cloud is empty: every pixel failed a check (see fusion counters)".into());
+    }
+    let extent = fusion_report.scene_extent.max(1e-9);
+
+    // Mesh.
+    let mut mesh = None;
+    let mut mesh_report = None;
+    if s.mesh {
+        let voxel = s.tsdf.voxel.unwrap_or(extent / 512.0);
+        let mut vol = TsdfVolume::new(voxel, s.tsdf.clone());
+        let bar = progress::stage(quiet, "mesh", frames.len() as u64);
+        for f in &frames {
+            vol.integrate(f);
+            bar.inc(1);
+        }
+        let m = vol.extract_mesh();
+        bar.finish_and_clear();
+        mesh_report = Some(serde_json::json!({ "voxel": voxel, "blocks": vol.block_count(), "min_weight": vol.min_weight(), "vertices": m.vertices.len(), "triangles": m.triangles.len() }));
+        if m.triangles.is_empty() {
+            warnings.push("the TSDF mesh is empty (too few agreeing observations)".into());
+        }
+        mesh = Some(m);
+        clock.lap("mesh");
+    }
+
+    // Exports.
+    let dir = staged.path().to_path_buf();
+    let mut outputs = vec!["scene.ply".to_string()];
+    write_point_cloud(&dir.join("scene.ply"), &cloud, PlyEncoding::Binary)?;
+    if let Some(m) = mesh.as_ref().filter(|m| !m.triangles.is_empty()) {
+        write_mesh(&dir.join("mesh.ply"), m, PlyEncoding::Binary)?;
+        outputs.push("mesh.ply".into());
+    }
+    let content = GlbContent { cloud: Some(&cloud), mesh: mesh.as_ref(), cameras: &frames, frustum_size: 0.03 * extent, max_points: s.max_points };
+    write_glb(&dir.join("scene.glb"), &content)?;
+    outputs.push("scene.glb".into());
+    let colmap = dir.join("colmap");
+    std::fs::create_dir_all(colmap.join("images")).with_context(|| format!("creating {}", colmap.display()))?;
+    let names = images.write(&colmap.join("images"), &frames)?;
+    let colmap_cloud = subsample(&cloud, 200_000);
+    write_model(&colmap, &build_model(&frames, &names, &colmap_cloud), ColmapFormat::Text)?;
+    outputs.push("colmap/".into());
+    write_predictions(&dir.join("predictions.safetensors"), &frames, if s.geometry == "gt" { "ground-truth" } else { "model" })?;
+    outputs.push("predictions.safetensors".into());
+    let trajectory = Trajectory { poses: frames.iter().map(|f| (f.t_us, f.cam_from_world)).collect() };
+    evrecon_export::write_atomic(&dir.join("poses.txt"), |w| std::io::Write::write_all(w, trajectory.to_tum().as_bytes()))?;
+    outputs.push("poses.txt".into());
+    if !args.no_rrd {
+        warnings.push("scene.rrd not written: the rerun exporter is not part of this version".into());
+    }
+    clock.lap("export");
+    outputs.push("report.json".into());
+    let report = Report {
+        evrecon_version: env!("CARGO_PKG_VERSION"),
+        input: args.input.display().to_string(),
+        geometry_source: if s.geometry == "gt" { "ground truth depth and poses of the simulator folder (no network)".into() } else { "network".into() },
+        model: report_model,
+        sensor,
+        network_input: net_size,
+        frames: frames.len(),
+        chunks,
+        events,
+        timings_s: clock.0.clone(),
+        alignment: links,
+        fusion: fusion_report,
+        mesh: mesh_report,
+        scale: if s.geometry == "gt" { "metric (ground truth)" } else { "up to scale: chunk 0's first camera, the network's normalised units" },
+        outputs,
+        warnings: warnings.clone(),
+        settings: s,
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    evrecon_export::write_atomic(&dir.join("report.json"), |w| std::io::Write::write_all(w, json.as_bytes()))?;
+    let out = staged.commit()?;
+    for w in &warnings {
+        warn!("{w}");
+    }
+    if args.json {
+        let summary = serde_json::json!({
+            "out": out.display().to_string(),
+            "frames": report.frames,
+            "points": report.fusion.points,
+            "mesh_triangles": mesh.as_ref().map(|m| m.triangles.len()),
+            "warnings": report.warnings,
+            "timings_s": report.timings_s,
+        });
+        println!("{summary}");
+    } else if !quiet {
+        println!(
+            "{} frames -> {} points{} in {} ({} warnings; see report.json)",
+            report.frames,
+            report.fusion.points,
+            mesh.as_ref().map_or(String::new(), |m| format!(", mesh of {} triangles", m.triangles.len())),
+            out.display(),
+            report.warnings.len()
+        );
+    }
+    Ok(())
+}
+
+/// Every k-th point so that at most `max` remain (COLMAP tracks cost points x frames).
+fn subsample(cloud: &evrecon_core::geometry::PointCloud, max: usize) -> evrecon_core::geometry::PointCloud {
+    let step = cloud.len().div_ceil(max.max(1)).max(1);
+    let pick = |i: usize| i % step == 0;
+    let keep: Vec<bool> = (0..cloud.len()).map(pick).collect();
+    let mut c = cloud.clone();
+    c.retain_mask(&keep);
+    c
+}
+
+/// The images COLMAP gets: the event frames the network saw, or a simulator folder's RGB frames.
+enum ImageSource {
+    Frames(Vec<Vec<u8>>),
+    Files(Vec<PathBuf>),
+}
+
+impl ImageSource {
+    fn write(&self, dir: &Path, frames: &[FrameGeometry]) -> anyhow::Result<Vec<String>> {
+        let mut names = Vec::with_capacity(frames.len());
+        for (k, f) in frames.iter().enumerate() {
+            let name = format!("{:06}.png", f.index);
+            let path = dir.join(&name);
+            match self {
+                ImageSource::Frames(rgb) => image::save_buffer(&path, &rgb[k], f.camera.width, f.camera.height, image::ColorType::Rgb8)
+                    .with_context(|| format!("writing {}", path.display()))?,
+                ImageSource::Files(files) => {
+                    std::fs::copy(&files[k], &path).with_context(|| format!("copying {} to {}", files[k].display(), path.display()))?;
+                }
+            }
+            names.push(name);
+        }
+        Ok(names)
+    }
+}
+
+struct NetworkRun {
+    frames: Vec<FrameGeometry>,
+    links: Vec<LinkReport>,
+    events: u64,
+    chunks: usize,
+    sensor: [u32; 2],
+    net_size: [u32; 2],
+    images: Vec<Vec<u8>>,
+}
+
+/// Streams the recording through windows, event frames and network chunks, chaining the
+/// chunks as they come.
+fn run_network(args: &ReconstructArgs, s: &Settings, sim: Option<&SimFolder>, model: &Vggt, quiet: bool, clock: &mut Stopwatch, warnings: &mut Vec<String>) -> anyhow::Result<NetworkRun> {
+    let representation = Representation::from_name(&s.repr).ok_or_else(|| user_error(format!("--repr {:?}: use tencode, tencode-raw, voxel, histogram or stacked", s.repr)))?;
+    if representation.channels() != 3 {
+        return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", representation.name())));
+    }
+    let file = match sim {
+        Some(sim) => ["events.raw", "events.txt"].iter().map(|n| sim.dir.join(n)).find(|p| p.is_file()).ok_or_else(|| user_error(format!("{}: no events.raw or events.txt", sim.dir.display())))?,
+        None => args.input.clone(),
+    };
+    let input = InputArgs { file: file.clone(), format: args.format.clone(), geometry: args.sensor.clone(), columns: "auto".into(), time_unit: "auto".into() };
+    let mut stream = input.open()?;
+    let g = stream.info().geometry.ok_or_else(|| user_error(format!("{}: the file does not give the sensor size; pass --sensor WIDTHxHEIGHT", file.display())))?;
+    let sensor = (g.width as u32, g.height as u32);
+    let camera: Option<CameraModel> = match (&args.calib, sim) {
+        (Some(p), _) => Some(CameraModel::from_file(p, Some(sensor))?),
+        (None, Some(sim)) => Some(sim.camera),
+        (None, None) => None,
+    };
+    let patch = model.config.patch_size as u32;
+    let (width, height) = match &s.resolution {
+        Some(r) => {
+            let g = Geometry::parse(r).ok_or_else(|| user_error(format!("--resolution {r:?} is not WIDTHxHEIGHT")))?;
+            (g.width as u32, g.height as u32)
+        }
+        None => {
+            let w = model.config.img_size as u32;
+            let h = ((w as f64 * sensor.1 as f64 / sensor.0 as f64 / patch as f64).round() as u32).max(1) * patch;
+            (w, h.min(w))
+        }
+    };
+    if width % patch != 0 || height % patch != 0 {
+        return Err(user_error(format!("--resolution {width}x{height}: both sides must be multiples of the patch size {patch}")));
+    }
+    let mapping = InputMapping::cover(sensor.0, sensor.1, width, height);
+    let map: PixelMap = mapping.pixel_map(sensor.0, sensor.1, camera.as_ref());
+    if let Some(t) = s.t_start {
+        stream.seek(t)?;
+    }
+    let window_us = (s.window_ms * 1000.0).round() as i64;
+    let schedule = WindowSchedule::FixedRate { length_us: window_us, start_us: s.t_start, end_us: s.t_end };
+    let mut builder = FrameBuilder::new(representation, map);
+    let mut windows = Windows::new(stream, schedule);
+    let mut chainer = ChunkChainer::new(s.align.clone());
+    let mut buffer: Vec<EventFrame> = Vec::new();
+    let mut first_index = 0usize;
+    let mut out = Vec::new();
+    let mut images = Vec::new();
+    let mut chunks = 0usize;
+    let mut pending_new = 0usize;
+    let mut events = 0u64;
+    let bar = progress::counter(quiet, "frames");
+    let mut run_chunk = |buffer: &[EventFrame], first: usize, next_overlap: usize, out: &mut Vec<FrameGeometry>, clock: &mut Stopwatch| -> anyhow::Result<()> {
+        clock.lap("event_frames");
+        let geoms = predict_chunk(model, buffer, first, width, height)?;
+        clock.lap("network");
+        out.extend(chainer.push(geoms, next_overlap)?);
+        clock.lap("alignment");
+        Ok(())
+    };
+    while let Some(window) = windows.next_window()? {
+        let frame = builder.build(&window.events, window.t_start_us, window.t_end_us);
+        events += frame.events as u64;
+        images.push(frame.to_rgb8());
+        buffer.push(frame);
+        pending_new += 1;
+        bar.set_position(images.len() as u64);
+        if buffer.len() == s.chunk {
+            bar.set_message(format!("network chunk {}", chunks + 1));
+            run_chunk(&buffer, first_index, s.overlap, &mut out, clock)?;
+            chunks += 1;
+            let drop = s.chunk - s.overlap;
+            buffer.drain(..drop);
+            first_index += drop;
+            pending_new = 0;
+        }
+    }
+    if pending_new > 0 {
+        if chunks > 0 && buffer.len() < 3 {
+            warnings.push(format!("the last chunk has only {} frames", buffer.len()));
+        }
+        bar.set_message(format!("network chunk {}", chunks + 1));
+        run_chunk(&buffer, first_index, 0, &mut out, clock)?;
+        chunks += 1;
+    }
+    bar.finish_and_clear();
+    let links = std::mem::take(&mut chainer.links);
+    out.extend(chainer.finish());
+    out.sort_by_key(|f| f.index);
+    let images = out.iter().map(|f| std::mem::take(&mut images[f.index])).collect();
+    Ok(NetworkRun { frames: out, links, events, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height], images })
+}
+
+/// One network pass over a chunk of event frames: per frame, depth, confidence and camera.
+fn predict_chunk(model: &Vggt, frames: &[EventFrame], first: usize, width: u32, height: u32) -> anyhow::Result<Vec<FrameGeometry>> {
+    let (w, h) = (width as usize, height as usize);
+    let mut data = Vec::with_capacity(frames.len() * 3 * w * h);
+    for f in frames {
+        data.extend_from_slice(&f.data);
+    }
+    let images = Tensor::from_vec(data, (frames.len(), 3, h, w), &Device::Cpu)?;
+    let p = model.forward(&images, false)?;
+    let s = frames.len();
+    let depth: Vec<f32> = p.depth.flatten_all()?.to_vec1()?;
+    let conf: Vec<f32> = p.depth_conf.flatten_all()?.to_vec1()?;
+    let enc: Vec<f32> = p.pose_enc_list.last().context("no pose encoding")?.flatten_all()?.to_vec1()?;
+    let px = w * h;
+    let mut out = Vec::with_capacity(s);
+    for (k, f) in frames.iter().enumerate() {
+        let e: [f32; 9] = enc[k * 9..k * 9 + 9].try_into().expect("9 values");
+        let cam = PredictedCamera::from_encoding(&e, h, w)
+            .ok_or_else(|| anyhow::anyhow!("the network predicted an invalid camera for frame {} (pose encoding {e:?})", first + k))?;
+        let d = &depth[k * px..(k + 1) * px];
+        if d.iter().any(|v| !v.is_finite()) {
+            anyhow::bail!("the network's depth for frame {} has non-finite values (broken weights?)", first + k);
+        }
+        out.push(FrameGeometry {
+            index: first + k,
+            t_us: f.t_end_us,
+            camera: cam.intrinsics,
+            cam_from_world: cam.cam_from_world,
+            depth: d.to_vec(),
+            confidence: conf[k * px..(k + 1) * px].to_vec(),
+            colors: Some(f.to_rgb8().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()),
+        });
+    }
+    Ok(out)
+}

@@ -1,0 +1,136 @@
+//! `evrecon reconstruct` and `evrecon eval` end to end on the shipped samples.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_evrecon"))
+}
+
+fn samples() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+}
+
+fn shared() -> PathBuf {
+    let dir = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+    assert!(dir.join("fixtures/vggt-tiny-a").is_dir(), "the shared fixtures are missing: expected {}", dir.display());
+    dir
+}
+
+fn run(args: &[&str], extra: &[&Path]) -> std::process::Output {
+    let mut c = bin();
+    c.args(args);
+    for p in extra {
+        c.arg(p);
+    }
+    c.output().unwrap()
+}
+
+fn json_of(out: &std::process::Output) -> serde_json::Value {
+    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+#[test]
+fn ground_truth_geometry_reconstructs_the_scene_and_evaluates_perfectly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("street");
+    let out = run(&["reconstruct", "-q", "--geometry", "gt", "--json"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
+    let summary = json_of(&out);
+    assert_eq!(summary["frames"], 13);
+    for f in ["scene.ply", "scene.glb", "mesh.ply", "predictions.safetensors", "poses.txt", "report.json", "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "colmap/images/000000.png"] {
+        assert!(out_dir.join(f).is_file(), "{f} missing");
+    }
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    for k in ["settings", "timings_s", "fusion", "alignment", "warnings", "geometry_source", "mesh", "outputs"] {
+        assert!(report.get(k).is_some(), "report.json lacks {k}");
+    }
+    assert!(report["geometry_source"].as_str().unwrap().contains("ground truth"));
+    // The GT poses written back are the simulator's.
+    assert_eq!(std::fs::read_to_string(out_dir.join("poses.txt")).unwrap().lines().count(), 14);
+    let eval = json_of(&run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("street")]));
+    assert_eq!(eval["frames_matched"], 13);
+    assert!(eval["geometry"]["fscore"].as_f64().unwrap() >= 0.98, "{eval}");
+    assert!(eval["depth"]["abs_30"].as_f64().unwrap() < 1e-6, "{eval}");
+    assert!(eval["trajectory"]["ate"].as_f64().unwrap() < 1e-9, "{eval}");
+    for k in ["abs_10", "abs_20", "abs_30", "delta1", "delta2", "delta3", "absrel", "rmse"] {
+        assert!(eval["depth"].get(k).is_some(), "depth.{k}");
+    }
+    for k in ["accuracy", "completeness", "chamfer", "precision", "recall", "fscore", "tau"] {
+        assert!(eval["geometry"].get(k).is_some(), "geometry.{k}");
+    }
+}
+
+#[test]
+fn same_input_gives_the_same_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    for d in [&a, &b] {
+        let out = run(&["reconstruct", "-q", "--geometry", "gt", "--threads", "2"], &[&samples().join("orbit"), Path::new("--out"), d]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    for f in ["scene.ply", "scene.glb", "mesh.ply", "predictions.safetensors", "poses.txt", "colmap/points3D.txt", "colmap/images.txt"] {
+        assert!(std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(), "{f} differs between two runs");
+    }
+}
+
+#[test]
+fn without_a_model_it_says_how_to_get_one_and_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("x");
+    let out = run(&["reconstruct"], &[&samples().join("street/events.raw"), Path::new("--out"), &out_dir]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--model") && err.contains("--weights") && err.contains("--geometry gt"), "{err}");
+    assert!(!out_dir.exists());
+    assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0, "nothing left behind");
+    // --geometry gt on a plain recording, an existing folder, bad settings: exit 2 as well.
+    let out = run(&["reconstruct", "--geometry", "gt"], &[&samples().join("street/events.raw"), Path::new("--out"), &out_dir]);
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    std::fs::create_dir(&out_dir).unwrap();
+    let out = run(&["reconstruct", "--geometry", "gt"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--force"));
+    let out = run(&["reconstruct", "--geometry", "gt", "--force", "--chunk", "4", "--overlap", "4"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
+    assert_eq!(out.status.code(), Some(2));
+}
+
+#[test]
+fn settings_file_is_read_and_flags_win() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("run.toml");
+    std::fs::write(&cfg, "geometry = \"gt\"\nvoxel = 0.5\nmesh = false\n").unwrap();
+    let out_dir = tmp.path().join("o");
+    let out = run(&["reconstruct", "-q", "--voxel", "0.25", "--config"], &[&cfg, &samples().join("orbit"), Path::new("--out"), &out_dir]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["settings"]["voxel"], 0.25, "the flag wins over the file");
+    assert_eq!(report["fusion"]["voxel"], 0.25);
+    assert_eq!(report["settings"]["mesh"], false, "the file's setting is used");
+    assert!(!out_dir.join("mesh.ply").exists());
+    std::fs::write(&cfg, "voxle = 1\n").unwrap();
+    let out = run(&["reconstruct", "--geometry", "gt", "--config"], &[&cfg, &samples().join("orbit"), Path::new("--out"), &tmp.path().join("p")]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("voxle"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
+fn the_network_path_runs_chunks_and_reports_every_link() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("net");
+    let model = shared().join("fixtures/vggt-tiny-a");
+    let out = run(&["reconstruct", "-q", "--json", "--chunk", "8", "--overlap", "3", "--model"], &[&model, &samples().join("street"), Path::new("--out"), &out_dir]);
+    let summary = json_of(&out);
+    assert_eq!(summary["frames"], 25, "1.25 s in 50 ms windows");
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    // 25 frames, chunks of 8 overlapping by 3: starts 0, 5, 10, 15, 20 -> 5 chunks, 4 links.
+    assert_eq!(report["chunks"], 5);
+    assert_eq!(report["alignment"].as_array().unwrap().len(), 4);
+    assert_eq!(report["network_input"], serde_json::json!([126, 98]));
+    assert!(report["events"].as_u64().unwrap() > 10_000);
+    // Random weights give inconsistent chunks: the links must be flagged, not silently chained.
+    assert!(report["warnings"].as_array().unwrap().iter().any(|w| w.as_str().unwrap().contains("chunk link")), "{}", report["warnings"]);
+    let eval = json_of(&run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("street")]));
+    // Windows end at 50, 100, ... 1250 ms; GT frames are at 0, 100, ... 1200 ms.
+    assert_eq!(eval["frames_matched"], 12, "GT frames at 10 Hz match every other 50 ms window");
+}
