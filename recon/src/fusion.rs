@@ -7,6 +7,8 @@
 
 use std::collections::HashMap;
 
+use foldhash::fast::FixedState;
+
 use evrecon_core::geometry::{FrameGeometry, PointCloud, robust_extent};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Point3, Vector3};
@@ -166,9 +168,14 @@ fn bilinear_depth(f: &FrameGeometry, x: f64, y: f64) -> Option<f64> {
     Some((d00 * (1.0 - ax) + d10 * ax) * (1.0 - ay) + (d01 * (1.0 - ax) + d11 * ax) * ay)
 }
 
-/// Per-frame result: points with attributes, and the counters.
+type VoxelMap = HashMap<[i64; 3], VoxelSum, FixedState>;
+
+/// Per-frame result: points with attributes (or, with a voxel size, already averaged into
+/// the frame's own voxel map, which keeps the serial merge short), and the counters.
 struct FramePoints {
     points: Vec<(Point3<f64>, [u8; 3], [f32; 3], f32, u8)>,
+    voxels: Vec<([i64; 3], VoxelSum)>,
+    kept: u64,
     no_depth: u64,
     low_confidence: u64,
     out_of_range: u64,
@@ -176,8 +183,23 @@ struct FramePoints {
     consistent_ratio: f32,
 }
 
-fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions) -> FramePoints {
+#[allow(clippy::too_many_arguments)]
+fn add_to_voxel(map: &mut VoxelMap, voxel: f64, p: Point3<f64>, color: [u8; 3], normal: [f32; 3], conf: f32, views: u8, frame: u32) {
+    let key = [(p.x / voxel).floor() as i64, (p.y / voxel).floor() as i64, (p.z / voxel).floor() as i64];
+    let e = map.entry(key).or_insert(VoxelSum { frame, ..Default::default() });
+    for a in 0..3 {
+        e.pos[a] += p[a];
+        e.color[a] += color[a] as u32;
+        e.normal[a] += normal[a];
+    }
+    e.conf += conf as f64;
+    e.views = e.views.max(views);
+    e.count += 1;
+}
+
+fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel: f64) -> FramePoints {
     let f = &frames[r];
+    let mut voxel_map: Option<VoxelMap> = (voxel > 0.0).then(|| HashMap::with_hasher(FixedState::default()));
     let (w, h) = (f.width(), f.height());
     let gate = percentile(&f.confidence, opts.conf_percentile).max(opts.min_confidence);
     let sources: Vec<usize> = match &opts.consistency {
@@ -191,7 +213,20 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions) -> Fra
     };
     let wfc_r = f.world_from_cam();
     let rot_r = wfc_r.rotation;
-    let mut out = FramePoints { points: Vec::new(), no_depth: 0, low_confidence: 0, out_of_range: 0, inconsistent: 0, consistent_ratio: 1.0 };
+    let rot_r_m = rot_r.to_rotation_matrix().into_inner();
+    let t_r = wfc_r.translation.vector;
+    // Reference camera -> source camera and back, as matrices (quaternion products per pixel
+    // and source would dominate the check).
+    let rel: Vec<(&FrameGeometry, nalgebra::Matrix3<f64>, Vector3<f64>, nalgebra::Matrix3<f64>, Vector3<f64>)> = sources
+        .iter()
+        .map(|&s| {
+            let fs = &frames[s];
+            let to_s = fs.cam_from_world * wfc_r;
+            let to_r = to_s.inverse();
+            (fs, to_s.rotation.to_rotation_matrix().into_inner(), to_s.translation.vector, to_r.rotation.to_rotation_matrix().into_inner(), to_r.translation.vector)
+        })
+        .collect();
+    let mut out = FramePoints { points: Vec::new(), voxels: Vec::new(), kept: 0, no_depth: 0, low_confidence: 0, out_of_range: 0, inconsistent: 0, consistent_ratio: 1.0 };
     let mut with_depth = 0u64;
     for v in 0..h {
         for u in 0..w {
@@ -212,29 +247,27 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions) -> Fra
                     continue;
                 }
             }
-            let xc = f.unproject_cam(u as f64, v as f64, d as f64);
-            let xw = wfc_r * xc;
+            let xc = f.unproject_cam(u as f64, v as f64, d as f64).coords;
             let mut depth_sum = d as f64;
             let mut agreeing = 0usize;
             if let Some(c) = &opts.consistency {
-                for &s in &sources {
-                    let fs = &frames[s];
-                    let xs = fs.cam_from_world * xw;
+                for (fs, r_sr, t_sr, r_rs, t_rs) in &rel {
+                    let xs = r_sr * xc + t_sr;
                     if xs.z <= 0.0 {
                         continue;
                     }
                     let k = &fs.camera;
                     let (qx, qy) = (k.fx * xs.x / xs.z + k.cx, k.fy * xs.y / xs.z + k.cy);
                     let Some(ds) = bilinear_depth(fs, qx, qy) else { continue };
-                    let back = f.cam_from_world * (fs.world_from_cam() * fs.unproject_cam(qx, qy, ds));
+                    let back = r_rs * fs.unproject_cam(qx, qy, ds).coords + t_rs;
                     if back.z <= 0.0 {
                         continue;
                     }
                     let kr = &f.camera;
                     let (px, py) = (kr.fx * back.x / back.z + kr.cx, kr.fy * back.y / back.z + kr.cy);
                     let err_px = ((px - u as f64).powi(2) + (py - v as f64).powi(2)).sqrt();
-                    let rel = (back.z - d as f64).abs() / d as f64;
-                    if err_px < c.max_reprojection_px && rel < c.max_relative_depth {
+                    let rel_depth = (back.z - d as f64).abs() / d as f64;
+                    if err_px < c.max_reprojection_px && rel_depth < c.max_relative_depth {
                         agreeing += 1;
                         depth_sum += back.z;
                     }
@@ -245,14 +278,22 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions) -> Fra
                 }
             }
             let fused = depth_sum / (agreeing + 1) as f64;
-            let p = wfc_r * f.unproject_cam(u as f64, v as f64, fused);
+            let p = Point3::from(rot_r_m * f.unproject_cam(u as f64, v as f64, fused).coords + t_r);
             let normal = normal_at(f, u, v).map(|n| {
-                let n = rot_r * n;
+                let n = rot_r_m * n;
                 [n.x as f32, n.y as f32, n.z as f32]
             });
             let color = f.colors.as_ref().map_or([128, 128, 128], |c| c[i]);
-            out.points.push((p, color, normal.unwrap_or([0.0; 3]), conf, (agreeing + 1).min(255) as u8));
+            let views = (agreeing + 1).min(255) as u8;
+            out.kept += 1;
+            match voxel_map.as_mut() {
+                Some(map) => add_to_voxel(map, voxel, p, color, normal.unwrap_or([0.0; 3]), conf, views, f.index as u32),
+                None => out.points.push((p, color, normal.unwrap_or([0.0; 3]), conf, views)),
+            }
         }
+    }
+    if let Some(map) = voxel_map {
+        out.voxels = map.into_iter().collect();
     }
     if opts.consistency.is_some() && with_depth > 0 {
         out.consistent_ratio = (with_depth - out.inconsistent) as f32 / with_depth as f32;
@@ -290,12 +331,12 @@ pub fn fuse(frames: &[FrameGeometry], opts: &FusionOptions, mut progress: impl F
         None => report.scene_extent / 1024.0,
     };
     report.voxel = voxel;
-    let mut grid: HashMap<[i64; 3], VoxelSum> = HashMap::new();
+    let mut grid: VoxelMap = HashMap::with_hasher(FixedState::default());
     let mut raw = PointCloud::default();
     let batch = (rayon::current_num_threads() * 2).max(2);
     for start in (0..frames.len()).step_by(batch) {
         let end = (start + batch).min(frames.len());
-        let results: Vec<FramePoints> = (start..end).into_par_iter().map(|r| frame_points(frames, r, opts)).collect();
+        let results: Vec<FramePoints> = (start..end).into_par_iter().map(|r| frame_points(frames, r, opts, voxel)).collect();
         for (k, fp) in results.into_iter().enumerate() {
             let frame_index = frames[start + k].index as u32;
             report.pixels += frames[start + k].depth.len() as u64;
@@ -304,27 +345,25 @@ pub fn fuse(frames: &[FrameGeometry], opts: &FusionOptions, mut progress: impl F
             report.out_of_range += fp.out_of_range;
             report.inconsistent += fp.inconsistent;
             report.consistent_ratio.push(fp.consistent_ratio);
-            report.points_before_voxel += fp.points.len() as u64;
-            for (p, color, normal, conf, views) in fp.points {
-                if voxel > 0.0 {
-                    let key = [(p.x / voxel).floor() as i64, (p.y / voxel).floor() as i64, (p.z / voxel).floor() as i64];
-                    let e = grid.entry(key).or_insert(VoxelSum { frame: frame_index, ..Default::default() });
-                    for a in 0..3 {
-                        e.pos[a] += p[a];
-                        e.color[a] += color[a] as u32;
-                        e.normal[a] += normal[a];
-                    }
-                    e.conf += conf as f64;
-                    e.views = e.views.max(views);
-                    e.count += 1;
-                } else {
-                    raw.positions.push([p.x as f32, p.y as f32, p.z as f32]);
-                    raw.colors.push(color);
-                    raw.normals.push(normal);
-                    raw.confidence.push(conf);
-                    raw.views.push(views);
-                    raw.frame.push(frame_index);
+            report.points_before_voxel += fp.kept;
+            for (key, v) in fp.voxels {
+                let e = grid.entry(key).or_insert(VoxelSum { frame: v.frame, ..Default::default() });
+                for a in 0..3 {
+                    e.pos[a] += v.pos[a];
+                    e.color[a] += v.color[a];
+                    e.normal[a] += v.normal[a];
                 }
+                e.conf += v.conf;
+                e.views = e.views.max(v.views);
+                e.count += v.count;
+            }
+            for (p, color, normal, conf, views) in fp.points {
+                raw.positions.push([p.x as f32, p.y as f32, p.z as f32]);
+                raw.colors.push(color);
+                raw.normals.push(normal);
+                raw.confidence.push(conf);
+                raw.views.push(views);
+                raw.frame.push(frame_index);
             }
             progress(start + k + 1);
         }

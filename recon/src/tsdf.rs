@@ -3,7 +3,9 @@
 //! extraction with shared vertices and per-vertex colour. Memory is bounded by the blocks
 //! near observed surfaces, not by the number of frames.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
+
+use foldhash::fast::FixedState;
 
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
@@ -33,7 +35,7 @@ pub struct TsdfOptions {
 
 impl Default for TsdfOptions {
     fn default() -> Self {
-        TsdfOptions { voxel: None, trunc_voxels: 6.0, confidence_weighted: true, min_observations: 3.0, depth_max: None, allocation_stride: 2 }
+        TsdfOptions { voxel: None, trunc_voxels: 6.0, confidence_weighted: true, min_observations: 3.0, depth_max: None, allocation_stride: 4 }
     }
 }
 
@@ -55,7 +57,7 @@ pub struct TsdfVolume {
     voxel: f64,
     trunc: f64,
     options: TsdfOptions,
-    index: HashMap<[i64; 3], usize>,
+    index: HashMap<[i64; 3], usize, FixedState>,
     blocks: Vec<Block>,
     keys: Vec<[i64; 3]>,
     /// Median pixel confidence of each integrated frame (for the extraction threshold).
@@ -66,7 +68,7 @@ impl TsdfVolume {
     /// An empty volume with a voxel size (scene units).
     pub fn new(voxel: f64, options: TsdfOptions) -> Self {
         assert!(voxel > 0.0, "voxel size must be positive");
-        TsdfVolume { voxel, trunc: options.trunc_voxels * voxel, options, index: HashMap::new(), blocks: Vec::new(), keys: Vec::new(), frame_conf: Vec::new() }
+        TsdfVolume { voxel, trunc: options.trunc_voxels * voxel, options, index: HashMap::with_hasher(FixedState::default()), blocks: Vec::new(), keys: Vec::new(), frame_conf: Vec::new() }
     }
 
     /// Voxel size.
@@ -86,29 +88,54 @@ impl TsdfVolume {
         let block_len = self.voxel * BLOCK as f64;
         let depth_ok = |d: f32| d.is_finite() && d > 0.0 && self.options.depth_max.is_none_or(|m| d <= m);
         // Blocks within the truncation band of the observed points.
-        let mut touched: Vec<[i64; 3]> = Vec::new();
+        let mut touched: HashSet<[i64; 3], FixedState> = HashSet::with_hasher(FixedState::default());
         let stride = self.options.allocation_stride.max(1);
-        for v in (0..h).step_by(stride) {
-            for u in (0..w).step_by(stride) {
-                let i = v * w + u;
-                let d = frame.depth[i];
-                if !depth_ok(d) || frame.confidence[i] <= 0.0 {
+        let focal = frame.camera.fx.min(frame.camera.fy);
+        let trunc = self.trunc;
+        let mut last = [i64::MIN; 3];
+        // Blocks along the viewing ray within the truncation band (widened by the gap to the
+        // next sampled pixel), stepping half a block at a time.
+        let mut allocate = |u: usize, v: usize, radius: f64| -> bool {
+            let i = v * w + u;
+            let d = frame.depth[i];
+            if !depth_ok(d) || frame.confidence[i] <= 0.0 {
+                return false;
+            }
+            let band = trunc + radius * d as f64 / focal;
+            let ray = frame.unproject_cam(u as f64, v as f64, 1.0).coords;
+            let ray_len = ray.norm();
+            let (t0, t1) = ((d as f64 - band / ray_len * 1.0).max(1e-6), d as f64 + band / ray_len);
+            let steps = ((t1 - t0) / (0.5 * block_len / ray_len)).ceil().max(1.0) as usize;
+            for k in 0..=steps {
+                let t = t0 + (t1 - t0) * k as f64 / steps as f64;
+                let p = wfc * nalgebra::Point3::from(ray * t);
+                let key = [(p.x / block_len).floor() as i64, (p.y / block_len).floor() as i64, (p.z / block_len).floor() as i64];
+                if key != last {
+                    touched.insert(key);
+                    last = key;
+                }
+            }
+            true
+        };
+        // One sample per stride x stride tile where the tile spans less than half a block;
+        // every pixel of the tile where it spans more (far surfaces), so no block between
+        // samples is missed.
+        for v0 in (0..h).step_by(stride) {
+            for u0 in (0..w).step_by(stride) {
+                let d = frame.depth[v0 * w + u0];
+                let spacing = if d.is_finite() && d > 0.0 { d as f64 * stride as f64 / focal } else { f64::INFINITY };
+                if spacing <= 0.5 * block_len && allocate(u0, v0, 0.0) {
                     continue;
                 }
-                let p = wfc * frame.unproject_cam(u as f64, v as f64, d as f64);
-                let lo = [((p.x - self.trunc) / block_len).floor() as i64, ((p.y - self.trunc) / block_len).floor() as i64, ((p.z - self.trunc) / block_len).floor() as i64];
-                let hi = [((p.x + self.trunc) / block_len).floor() as i64, ((p.y + self.trunc) / block_len).floor() as i64, ((p.z + self.trunc) / block_len).floor() as i64];
-                for bx in lo[0]..=hi[0] {
-                    for by in lo[1]..=hi[1] {
-                        for bz in lo[2]..=hi[2] {
-                            touched.push([bx, by, bz]);
-                        }
+                for v in v0..(v0 + stride).min(h) {
+                    for u in u0..(u0 + stride).min(w) {
+                        allocate(u, v, 0.0);
                     }
                 }
             }
         }
+        let mut touched: Vec<[i64; 3]> = touched.into_iter().collect();
         touched.sort_unstable();
-        touched.dedup();
         let mut active = vec![false; self.blocks.len()];
         for key in touched {
             let idx = *self.index.entry(key).or_insert_with(|| {
@@ -130,41 +157,65 @@ impl TsdfVolume {
         let cam = frame.camera;
         let cfw = frame.cam_from_world;
         let keys = &self.keys;
+        // Voxel centres step through the block incrementally in camera coordinates (f32: a
+        // block spans a few hundred voxels at most, far inside f32's precision).
+        let r = cfw.rotation.to_rotation_matrix().into_inner();
+        let (dx, dy, dz) = (r.column(0) * voxel, r.column(1) * voxel, r.column(2) * voxel);
+        let (dx, dy, dz) = ([dx.x as f32, dx.y as f32, dx.z as f32], [dy.x as f32, dy.y as f32, dy.z as f32], [dz.x as f32, dz.y as f32, dz.z as f32]);
+        let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
+        let (wf, hf) = (w as f32, h as f32);
+        let trunc_f = trunc as f32;
+        let depth_max = self.options.depth_max.unwrap_or(f32::MAX);
+        let colors = frame.colors.as_deref();
         self.blocks.par_iter_mut().enumerate().filter(|(i, _)| active[*i]).for_each(|(bi, block)| {
             let key = keys[bi];
-            for lz in 0..BLOCK {
-                for ly in 0..BLOCK {
-                    for lx in 0..BLOCK {
-                        let g = [key[0] * BLOCK + lx, key[1] * BLOCK + ly, key[2] * BLOCK + lz];
-                        let pw = nalgebra::Point3::new(g[0] as f64 * voxel, g[1] as f64 * voxel, g[2] as f64 * voxel);
-                        let pc = cfw * pw;
-                        if pc.z <= 0.0 {
+            let origin = nalgebra::Point3::new((key[0] * BLOCK) as f64 * voxel, (key[1] * BLOCK) as f64 * voxel, (key[2] * BLOCK) as f64 * voxel);
+            let o = cfw * origin;
+            let o = [o.x as f32, o.y as f32, o.z as f32];
+            for lz in 0..BLOCK as usize {
+                for ly in 0..BLOCK as usize {
+                    let (fz, fy_) = (lz as f32, ly as f32);
+                    let mut pc = [o[0] + dz[0] * fz + dy[0] * fy_, o[1] + dz[1] * fz + dy[1] * fy_, o[2] + dz[2] * fz + dy[2] * fy_];
+                    let row = (lz * BLOCK as usize + ly) * BLOCK as usize;
+                    for lx in 0..BLOCK as usize {
+                        if lx > 0 {
+                            pc = [pc[0] + dx[0], pc[1] + dx[1], pc[2] + dx[2]];
+                        }
+                        let z = pc[2];
+                        if z <= 0.0 {
                             continue;
                         }
-                        let u = (cam.fx * pc.x / pc.z + cam.cx).round();
-                        let v = (cam.fy * pc.y / pc.z + cam.cy).round();
-                        if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
+                        // Nearest pixel; `+ 0.5` then truncation instead of round() (a libm call
+                        // on baseline x86-64), after ruling out negatives.
+                        let inv_z = 1.0 / z;
+                        let uf = fx * pc[0] * inv_z + cx + 0.5;
+                        let vf = fy * pc[1] * inv_z + cy + 0.5;
+                        if !(uf >= 0.0 && vf >= 0.0 && uf < wf && vf < hf) {
                             continue;
                         }
-                        let i = v as usize * w + u as usize;
+                        let i = vf as usize * w + uf as usize;
                         let d = frame.depth[i];
                         let c = frame.confidence[i];
-                        if !depth_ok(d) || c <= 0.0 {
+                        if !(d > 0.0 && d <= depth_max) || c <= 0.0 {
                             continue;
                         }
-                        let sdf = d as f64 - pc.z;
-                        if sdf < -trunc {
+                        let sdf = d - z;
+                        if sdf < -trunc_f {
                             continue;
                         }
-                        let t_new = (sdf / trunc).min(1.0) as f32;
+                        let t_new = (sdf / trunc_f).min(1.0);
                         let w_new = if weighted { c } else { 1.0 };
-                        let vi = ((lz * BLOCK + ly) * BLOCK + lx) as usize;
+                        let vi = row + lx;
                         let w_old = block.weight[vi];
                         let w_sum = w_old + w_new;
-                        block.tsdf[vi] = (block.tsdf[vi] * w_old + t_new * w_new) / w_sum;
-                        let col = frame.colors.as_ref().map_or([128u8; 3], |cs| cs[i]);
+                        let inv = 1.0 / w_sum;
+                        block.tsdf[vi] = (block.tsdf[vi] * w_old + t_new * w_new) * inv;
+                        let col = match colors {
+                            Some(cs) => cs[i],
+                            None => [128u8; 3],
+                        };
                         for k in 0..3 {
-                            block.color[vi][k] = (block.color[vi][k] * w_old + col[k] as f32 * w_new) / w_sum;
+                            block.color[vi][k] = (block.color[vi][k] * w_old + col[k] as f32 * w_new) * inv;
                         }
                         block.weight[vi] = w_sum;
                     }

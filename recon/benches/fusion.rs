@@ -1,0 +1,81 @@
+//! Fusion speed on the workload: 240 frames of 504 x 252 (a camera driving down an
+//! analytic 4 m x 3 m corridor, so no simulator time is measured). Stages timed separately,
+//! as the Open3D anchor was (2 threads, this machine): back-projection + 2 cm voxel
+//! down-sampling 3.9 s; TSDF integration (2 cm voxels, 8 cm truncation) + mesh extraction
+//! 4.1 s. Then the multi-view consistency check on top.
+//!
+//! `cargo bench -p evrecon-recon --bench fusion` (RAYON_NUM_THREADS sets the threads).
+
+use std::time::Instant;
+
+use evrecon_core::calib::{CameraModel, Distortion};
+use evrecon_core::geometry::FrameGeometry;
+use evrecon_recon::fusion::{ConsistencyOptions, FusionOptions, fuse};
+use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+fn corridor_frames(n: usize, w: u32, h: u32) -> Vec<FrameGeometry> {
+    let camera = CameraModel { width: w, height: h, fx: 250.0, fy: 250.0, cx: (w as f64 - 1.0) / 2.0, cy: (h as f64 - 1.0) / 2.0, distortion: Distortion::None };
+    (0..n)
+        .map(|i| {
+            let yaw = 0.05 * (i as f64 * 0.05).sin();
+            let wfc = Isometry3::from_parts(Translation3::new(0.3 * (i as f64 * 0.03).sin(), 0.0, 0.05 * i as f64), UnitQuaternion::from_euler_angles(0.0, yaw, 0.0));
+            let mut depth = vec![0f32; (w * h) as usize];
+            let mut colors = vec![[0u8; 3]; (w * h) as usize];
+            for v in 0..h as usize {
+                for u in 0..w as usize {
+                    let ray_c = Vector3::new((u as f64 - camera.cx) / camera.fx, (v as f64 - camera.cy) / camera.fy, 1.0);
+                    let ray = wfc.rotation * ray_c;
+                    let o = wfc.translation.vector;
+                    // Walls x = +-2, floor / ceiling y = +-1.5, end wall z = 40.
+                    let mut t = f64::INFINITY;
+                    for (axis, bound) in [(0, 2.0), (0, -2.0), (1, 1.5), (1, -1.5), (2, 40.0)] {
+                        if ray[axis].abs() > 1e-12 {
+                            let s = (bound - o[axis]) / ray[axis];
+                            if s > 0.0 {
+                                t = t.min(s);
+                            }
+                        }
+                    }
+                    let p = o + ray * t;
+                    depth[v * w as usize + u] = t as f32; // ray_c has z = 1, so t is the depth
+                    let checker = ((p.x * 4.0).floor() + (p.y * 4.0).floor() + (p.z * 4.0).floor()) as i64 & 1;
+                    colors[v * w as usize + u] = if checker == 0 { [200, 180, 160] } else { [60, 70, 90] };
+                }
+            }
+            FrameGeometry { index: i, t_us: i as i64 * 50_000, camera, cam_from_world: wfc.inverse(), confidence: vec![1.0; depth.len()], depth, colors: Some(colors) }
+        })
+        .collect()
+}
+
+fn main() {
+    println!("rayon threads: {}", rayon::current_num_threads());
+    let frames = corridor_frames(240, 504, 252);
+    let pixels: usize = frames.iter().map(|f| f.depth.len()).sum();
+    println!("| stage | seconds | input points/s | output | Open3D anchor s |");
+    println!("|---|---|---|---|---|");
+    let plain = FusionOptions { conf_percentile: 0.0, consistency: None, outliers: None, voxel: Some(0.02), ..Default::default() };
+    let t = Instant::now();
+    let (cloud, _) = fuse(&frames, &plain, |_| {});
+    let s = t.elapsed().as_secs_f64();
+    println!("| back-projection + 2 cm voxel averaging | {s:.2} | {:.1} M | {} points | 3.9 |", pixels as f64 / s / 1e6, cloud.len());
+    let t = Instant::now();
+    let mut vol = TsdfVolume::new(0.02, TsdfOptions { trunc_voxels: 4.0, confidence_weighted: false, ..Default::default() });
+    for f in &frames {
+        vol.integrate(f);
+    }
+    let ti = t.elapsed().as_secs_f64();
+    let mesh = vol.extract_mesh();
+    let s = t.elapsed().as_secs_f64();
+    println!("| TSDF integration ({ti:.2} s) + marching cubes | {s:.2} | {:.1} M | {} triangles, {} blocks | 4.1 |", pixels as f64 / s / 1e6, mesh.triangles.len(), vol.block_count());
+    let checked = FusionOptions { consistency: Some(ConsistencyOptions::default()), ..plain.clone() };
+    let t = Instant::now();
+    let (cloud, report) = fuse(&frames, &checked, |_| {});
+    let s = t.elapsed().as_secs_f64();
+    println!("| + consistency check (8 neighbours, 1 px, 1 %) | {s:.2} | {:.1} M | {} points, {} rejected | goal < 5 |", pixels as f64 / s / 1e6, cloud.len(), report.inconsistent);
+    let with_outliers = FusionOptions { outliers: Some(Default::default()), ..checked };
+    let t = Instant::now();
+    let (cloud, report) = fuse(&frames, &with_outliers, |_| {});
+    let s = t.elapsed().as_secs_f64();
+    println!("| + statistical outlier removal (20, 2.0) | {s:.2} | {:.1} M | {} points, {} outliers | - |", pixels as f64 / s / 1e6, cloud.len(), report.outliers);
+}
