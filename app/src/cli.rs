@@ -37,8 +37,8 @@ pub enum Command {
     #[command(subcommand)]
     Model(ModelCommand),
     /// The whole job: a recording (or a simulator folder) to event frames, network chunks,
-    /// aligned trajectory, fused point cloud and mesh, written as PLY, GLB, COLMAP,
-    /// predictions.safetensors, poses.txt and report.json.
+    /// aligned trajectory, fused point cloud and mesh, written as PLY, GLB, rerun .rrd,
+    /// COLMAP, predictions.safetensors, poses.txt and report.json.
     Reconstruct(ReconstructArgs),
     /// Compare a `reconstruct` output with ground truth (a simulator folder): depth,
     /// trajectory, geometry and temporal metrics.
@@ -122,7 +122,7 @@ pub struct ReconstructArgs {
     /// Skip the TSDF mesh.
     #[arg(long)]
     pub no_mesh: bool,
-    /// Skip the rerun recording (not written by this version in any case; see the README).
+    /// Skip the rerun recording (scene.rrd).
     #[arg(long)]
     pub no_rrd: bool,
     /// Print a JSON summary on stdout.

@@ -295,7 +295,10 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     evrecon_export::write_atomic(&dir.join("poses.txt"), |w| std::io::Write::write_all(w, trajectory.to_tum().as_bytes()))?;
     outputs.push("poses.txt".into());
     if !args.no_rrd {
-        warnings.push("scene.rrd not written: the rerun exporter is not part of this version".into());
+        let bar = progress::counter(quiet, "frames to scene.rrd");
+        evrecon_export::rrd::write_rrd(&dir.join("scene.rrd"), &frames, Some(&cloud), mesh.as_ref(), (fusion_report.voxel.max(extent / 2048.0) * 0.5) as f32)?;
+        bar.finish_and_clear();
+        outputs.push("scene.rrd".into());
     }
     clock.lap("export");
     outputs.push("report.json".into());

@@ -38,7 +38,7 @@ fn ground_truth_geometry_reconstructs_the_scene_and_evaluates_perfectly() {
     let out = run(&["reconstruct", "-q", "--geometry", "gt", "--json"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
     let summary = json_of(&out);
     assert_eq!(summary["frames"], 13);
-    for f in ["scene.ply", "scene.glb", "mesh.ply", "predictions.safetensors", "poses.txt", "report.json", "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "colmap/images/000000.png"] {
+    for f in ["scene.ply", "scene.glb", "mesh.ply", "scene.rrd", "predictions.safetensors", "poses.txt", "report.json", "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "colmap/images/000000.png"] {
         assert!(out_dir.join(f).is_file(), "{f} missing");
     }
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();

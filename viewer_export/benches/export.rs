@@ -42,4 +42,24 @@ fn main() {
     let t = Instant::now();
     write_glb(&g, &GlbContent { cloud: Some(&c), mesh: None, cameras: &[], frustum_size: 0.1, max_points: None }).expect("glb");
     report("GLB (POSITION + COLOR_0)", &g, t.elapsed().as_secs_f64());
+    // 240 frames of 504 x 252: camera, event frame, depth, confidence.
+    let cam = evrecon_core::calib::CameraModel { width: 504, height: 252, fx: 250.0, fy: 250.0, cx: 251.5, cy: 125.5, distortion: evrecon_core::calib::Distortion::None };
+    let frames: Vec<evrecon_core::geometry::FrameGeometry> = (0..240)
+        .map(|i| evrecon_core::geometry::FrameGeometry {
+            index: i,
+            t_us: i as i64 * 50_000,
+            camera: cam,
+            cam_from_world: nalgebra::Isometry3::translation(0.0, 0.0, -0.05 * i as f64),
+            depth: (0..504 * 252).map(|k| 1.0 + (k % 997) as f32 * 0.01).collect(),
+            confidence: (0..504 * 252).map(|k| 1.0 + (k % 13) as f32).collect(),
+            colors: Some((0..504 * 252).map(|k| [(k % 256) as u8, (i % 256) as u8, 128]).collect()),
+        })
+        .collect();
+    let r = dir.path().join("frames.rrd");
+    let t = Instant::now();
+    evrecon_export::rrd::write_rrd(&r, &frames, None, None, 0.01).expect("rrd");
+    let s = t.elapsed().as_secs_f64();
+    let mb = std::fs::metadata(&r).map(|m| m.len()).unwrap_or(0) as f64 / 1e6;
+    let raw = 240.0 * 504.0 * 252.0 * (4.0 + 1.0 + 3.0) / 1e6;
+    println!("| .rrd, 240 frames 504x252 (depth f32, confidence u8, RGB) | - | {mb:.0} ({raw:.0} MB of pixels) | {s:.2} | {:.0} (pixels) |", raw / s);
 }

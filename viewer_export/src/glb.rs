@@ -148,15 +148,24 @@ fn frustum_lines(cameras: &[FrameGeometry], size: f64) -> (Vec<[f32; 3]>, Vec<u3
     (pos, idx)
 }
 
-/// Writes a GLB file.
+/// Writes a GLB file (streamed into the file: no second copy of the binary chunk).
 pub fn write_glb(path: &Path, content: &GlbContent) -> Result<(), ExportError> {
-    let bytes = glb_bytes(content).map_err(|e| ExportError::new(path, e))?;
-    write_atomic(path, |w| std::io::Write::write_all(w, &bytes))
+    let (json_bytes, bin) = build(content).map_err(|e| ExportError::new(path, e))?;
+    let glb = gltf::binary::Glb { header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 }, json: Cow::Borrowed(&json_bytes), bin: Some(Cow::Borrowed(&bin)) };
+    write_atomic(path, |w| glb.to_writer(w).map_err(|e| std::io::Error::other(e.to_string())))
 }
 
 /// The GLB file's bytes.
 pub fn glb_bytes(content: &GlbContent) -> Result<Vec<u8>, String> {
-    let mut b = Builder { root: json::Root::default(), bin: Vec::new() };
+    let (json_bytes, bin) = build(content)?;
+    let glb = gltf::binary::Glb { header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 }, json: Cow::Owned(json_bytes), bin: Some(Cow::Owned(bin)) };
+    glb.to_vec().map_err(|e| e.to_string())
+}
+
+/// The JSON chunk and the binary chunk.
+fn build(content: &GlbContent) -> Result<(Vec<u8>, Vec<u8>), String> {
+    let points = content.cloud.map_or(0, |c| c.len());
+    let mut b = Builder { root: json::Root::default(), bin: Vec::with_capacity(points * 16 + content.mesh.map_or(0, |m| m.vertices.len() * 28 + m.triangles.len() * 12)) };
     b.root.asset = json::Asset { generator: Some(format!("evrecon {}", env!("CARGO_PKG_VERSION"))), version: "2.0".into(), ..Default::default() };
     let mut nodes = Vec::new();
     if let Some(cloud) = content.cloud.filter(|c| !c.is_empty()) {
@@ -209,6 +218,5 @@ pub fn glb_bytes(content: &GlbContent) -> Result<Vec<u8>, String> {
     }
     b.root.push(json::Buffer { byte_length: USize64(b.bin.len() as u64), name: None, uri: None, extensions: None, extras: Default::default() });
     let json_bytes = json::serialize::to_vec(&b.root).map_err(|e| e.to_string())?;
-    let glb = gltf::binary::Glb { header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 }, json: Cow::Owned(json_bytes), bin: Some(Cow::Owned(b.bin)) };
-    glb.to_vec().map_err(|e| e.to_string())
+    Ok((json_bytes, b.bin))
 }

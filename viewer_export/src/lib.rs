@@ -1,6 +1,6 @@
 //! evrecon-export: writers for what users hand to other tools — PLY (MeshLab, CloudCompare),
 //! glTF 2.0 / GLB (Blender, web viewers), COLMAP text/binary models (COLMAP, nerfstudio,
-//! gsplat) and raw predictions (safetensors) so re-fusing never re-runs the network. Every
+//! gsplat), rerun recordings (.rrd) and raw predictions (safetensors) so re-fusing never re-runs the network. Every
 //! file is written to a temporary name and renamed when complete; the same input gives the
 //! same bytes.
 
@@ -9,5 +9,6 @@ pub mod colmap;
 pub mod glb;
 pub mod ply;
 pub mod predictions;
+pub mod rrd;
 
 pub use atomic::{ExportError, write_atomic};

@@ -196,3 +196,27 @@ fn predictions_round_trip_and_bad_files_are_named() {
     assert!(write_predictions(&missing, &frames, "x").is_err());
     no_temp_files(tmp.path());
 }
+
+#[test]
+fn rrd_is_verified_and_read_by_the_rerun_sdk_of_the_same_version() {
+    let (frames, cloud, mesh) = scene();
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("scene.rrd");
+    evrecon_export::rrd::write_rrd(&path, &frames, Some(&cloud), Some(&mesh), 0.01).unwrap();
+    let rerun = validators().join("venv/bin/rerun");
+    assert!(rerun.is_file(), "rerun CLI missing: run scripts/install-validators");
+    let out = Command::new(&rerun).args(["rrd", "verify"]).arg(&path).output().unwrap();
+    assert!(out.status.success(), "rerun rrd verify: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let out = python(&format!(
+        "import rerun as rr, collections\nrows = collections.Counter()\nfor c in rr.experimental.RrdReader('{}').store().stream().to_chunks(): rows[str(c.entity_path)] += c.num_rows\nfor k in sorted(rows): print(k, rows[k])",
+        path.display()
+    ));
+    let rows: std::collections::HashMap<&str, usize> = out.lines().filter_map(|l| l.rsplit_once(' ')).map(|(k, v)| (k, v.parse().unwrap())).collect();
+    for e in ["/world/camera", "/world/camera/image", "/world/camera/image/depth", "/world/camera/image/frame", "/world/camera/image/confidence"] {
+        assert_eq!(rows.get(e).copied(), Some(frames.len()), "{e}: {out}");
+    }
+    for e in ["/world/points", "/world/mesh", "/world/trajectory"] {
+        assert!(rows.contains_key(e), "{e} missing: {out}");
+    }
+    no_temp_files(tmp.path());
+}
