@@ -40,6 +40,9 @@ pub enum Command {
     /// aligned trajectory, fused point cloud and mesh, written as PLY, GLB, rerun .rrd,
     /// COLMAP, predictions.safetensors, poses.txt and report.json.
     Reconstruct(ReconstructArgs),
+    /// Reconstruct every recording (and simulator folder) in a folder, one output folder and
+    /// report each plus a summary table; a failure in one does not stop the others.
+    Batch(BatchArgs),
     /// Compare a `reconstruct` output with ground truth (a simulator folder): depth,
     /// trajectory, geometry and temporal metrics.
     Eval(EvalArgs),
@@ -131,6 +134,22 @@ pub struct ReconstructArgs {
     /// Replace the output folder if it exists.
     #[arg(long)]
     pub force: bool,
+}
+
+/// `evrecon batch`.
+#[derive(Debug, Args)]
+pub struct BatchArgs {
+    /// Folder of recordings (files in any supported format) and/or simulator folders.
+    pub input: PathBuf,
+    /// Output folder: one subfolder per recording, summary.json and summary.md.
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Skip recordings whose output folder already holds a report.json.
+    #[arg(long)]
+    pub resume: bool,
+    /// Flags passed to every `reconstruct` (after `--`), e.g. `-- --geometry gt --chunk 16`.
+    #[arg(last = true)]
+    pub reconstruct_args: Vec<String>,
 }
 
 /// `evrecon eval`.

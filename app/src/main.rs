@@ -1,6 +1,7 @@
 //! `evrecon`: event-camera recordings to 3D. This binary only parses flags, wires the library
 //! stages together and prints; the work lives in evrecon-core / -recon / -export.
 
+mod batch;
 mod cli;
 mod eval;
 mod frames;
@@ -66,6 +67,7 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Simulate(args) => simulate::simulate(args, quiet),
         Command::Reconstruct(args) => reconstruct::reconstruct(args, quiet),
         Command::Eval(args) => eval::eval(args),
+        Command::Batch(args) => batch::batch(args, quiet),
     }
 }
 

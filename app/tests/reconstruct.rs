@@ -134,3 +134,44 @@ fn the_network_path_runs_chunks_and_reports_every_link() {
     // Windows end at 50, 100, ... 1250 ms; GT frames are at 0, 100, ... 1200 ms.
     assert_eq!(eval["frames_matched"], 12, "GT frames at 10 Hz match every other 50 ms window");
 }
+
+#[test]
+fn batch_reports_each_recording_and_a_failure_does_not_stop_the_others() {
+    let tmp = tempfile::tempdir().unwrap();
+    let inputs = tmp.path().join("in");
+    std::fs::create_dir(&inputs).unwrap();
+    // A simulator folder (works with --geometry gt) and a plain recording (cannot: no GT).
+    let sim = inputs.join("orbit");
+    std::fs::create_dir(&sim).unwrap();
+    copy_dir(&samples().join("orbit"), &sim);
+    std::fs::copy(samples().join("street/events.raw"), inputs.join("a_plain.raw")).unwrap();
+    let out_dir = tmp.path().join("out");
+    let out = run(&["batch", "-q"], &[&inputs, Path::new("--out"), &out_dir, Path::new("--"), Path::new("--geometry"), Path::new("gt"), Path::new("--no-mesh")]);
+    assert_eq!(out.status.code(), Some(1), "one failure -> exit 1: {}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("summary.json")).unwrap()).unwrap();
+    let rows = summary["recordings"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0]["recording"], "a_plain");
+    assert_eq!(rows[0]["status"], "failed");
+    assert!(rows[0]["error"].as_str().unwrap().contains("simulator folder"), "{}", rows[0]);
+    assert_eq!(rows[1]["status"], "ok");
+    assert!(out_dir.join("orbit/report.json").is_file());
+    assert!(std::fs::read_to_string(out_dir.join("summary.md")).unwrap().contains("| orbit | ok |"));
+    let out = run(&["batch", "-q", "--resume"], &[&inputs, Path::new("--out"), &out_dir, Path::new("--"), Path::new("--geometry"), Path::new("gt")]);
+    assert_eq!(out.status.code(), Some(1));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["recordings"][1]["status"], "skipped (done)");
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.path().is_dir() {
+            std::fs::create_dir_all(&target).unwrap();
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), &target).unwrap();
+        }
+    }
+}
