@@ -146,6 +146,8 @@ struct Report {
     frames: usize,
     chunks: usize,
     events: u64,
+    /// Events the centre crop to the network size cut off.
+    events_outside_frame: u64,
     timings_s: serde_json::Map<String, serde_json::Value>,
     alignment: Vec<LinkReport>,
     fusion: FusionReport,
@@ -196,7 +198,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let mut clock = Stopwatch(serde_json::Map::new(), Instant::now());
     let mut warnings = Vec::new();
     let mut report_model = None;
-    let (frames, links, events, chunks, sensor, net_size, images) = if s.geometry == "gt" {
+    let (frames, links, events, cropped, chunks, sensor, net_size, images) = if s.geometry == "gt" {
         let sim = sim.as_ref().expect("checked");
         let bar = progress::stage(quiet, "load gt", sim.frames.len() as u64);
         let mut frames = Vec::with_capacity(sim.frames.len());
@@ -207,7 +209,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         bar.finish_and_clear();
         clock.lap("load_ground_truth");
         let images: Vec<PathBuf> = sim.frames.iter().map(|f| f.rgb.clone()).collect();
-        (frames, Vec::new(), 0u64, 0usize, Some([sim.camera.width, sim.camera.height]), None, ImageSource::Files(images))
+        (frames, Vec::new(), 0u64, 0u64, 0usize, Some([sim.camera.width, sim.camera.height]), None, ImageSource::Files(images))
     } else {
         let src = model_src.as_ref().expect("checked");
         let t = Instant::now();
@@ -222,7 +224,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         }));
         clock.lap("load_model");
         let run = run_network(&args, &s, sim.as_ref(), &model, quiet, &mut clock, &mut warnings)?;
-        (run.frames, run.links, run.events, run.chunks, Some(run.sensor), Some(run.net_size), ImageSource::Frames(run.images))
+        (run.frames, run.links, run.events, run.cropped, run.chunks, Some(run.sensor), Some(run.net_size), ImageSource::Frames(run.images))
     };
     if frames.is_empty() {
         return Err(user_error(format!("{}: no frames in the selected time range", args.input.display())));
@@ -283,6 +285,8 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let content = GlbContent { cloud: Some(&cloud), mesh: mesh.as_ref(), cameras: &frames, frustum_size: 0.03 * extent, max_points: s.max_points };
     write_glb(&dir.join("scene.glb"), &content)?;
     outputs.push("scene.glb".into());
+    evrecon_export::preview::write_preview(&dir.join("preview.png"), &cloud, frames.first(), 960, 540)?;
+    outputs.push("preview.png".into());
     let colmap = dir.join("colmap");
     std::fs::create_dir_all(colmap.join("images")).with_context(|| format!("creating {}", colmap.display()))?;
     let names = images.write(&colmap.join("images"), &frames)?;
@@ -312,6 +316,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         frames: frames.len(),
         chunks,
         events,
+        events_outside_frame: cropped,
         timings_s: clock.0.clone(),
         alignment: links,
         fusion: fusion_report,
@@ -389,6 +394,7 @@ struct NetworkRun {
     frames: Vec<FrameGeometry>,
     links: Vec<LinkReport>,
     events: u64,
+    cropped: u64,
     chunks: usize,
     sensor: [u32; 2],
     net_size: [u32; 2],
@@ -486,7 +492,8 @@ fn run_network(args: &ReconstructArgs, s: &Settings, sim: Option<&SimFolder>, mo
     out.extend(chainer.finish());
     out.sort_by_key(|f| f.index);
     let images = out.iter().map(|f| std::mem::take(&mut images[f.index])).collect();
-    Ok(NetworkRun { frames: out, links, events, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height], images })
+    let cropped = builder.dropped_outside as u64;
+    Ok(NetworkRun { frames: out, links, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height], images })
 }
 
 /// One network pass over a chunk of event frames: per frame, depth, confidence and camera.

@@ -130,6 +130,27 @@ fn the_network_path_runs_chunks_and_reports_every_link() {
     assert!(report["events"].as_u64().unwrap() > 10_000);
     // Random weights give inconsistent chunks: the links must be flagged, not silently chained.
     assert!(report["warnings"].as_array().unwrap().iter().any(|w| w.as_str().unwrap().contains("chunk link")), "{}", report["warnings"]);
+    // Every output exists, the report agrees with the files, and the GLB validates.
+    for f in report["outputs"].as_array().unwrap() {
+        let f = f.as_str().unwrap();
+        assert!(out_dir.join(f).exists(), "report lists {f} but it is missing");
+    }
+    for f in ["scene.ply", "scene.glb", "mesh.ply", "scene.rrd", "predictions.safetensors", "poses.txt", "colmap/points3D.txt", "preview.png"] {
+        assert!(out_dir.join(f).is_file(), "{f} missing");
+    }
+    assert_eq!(std::fs::read_to_string(out_dir.join("poses.txt")).unwrap().lines().count(), 1 + 25);
+    assert_eq!(std::fs::read_dir(out_dir.join("colmap/images")).unwrap().count(), 25);
+    let links = report["alignment"].as_array().unwrap();
+    for (k, l) in links.iter().enumerate() {
+        assert_eq!(l["from_chunk"], k);
+        assert_eq!(l["to_chunk"], k + 1);
+        assert_eq!(l["shared_frames"], 3);
+    }
+    let validator = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/validators/node/validate.js");
+    assert!(validator.is_file(), "glTF validator missing: run scripts/install-validators");
+    let v = Command::new("node").arg(&validator).arg(out_dir.join("scene.glb")).output().unwrap();
+    let text = String::from_utf8_lossy(&v.stdout);
+    assert!(text.starts_with("errors=0 warnings=0"), "glTF-Validator on the reconstruct output: {text}");
     let eval = json_of(&run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("street")]));
     // Windows end at 50, 100, ... 1250 ms; GT frames are at 0, 100, ... 1200 ms.
     assert_eq!(eval["frames_matched"], 12, "GT frames at 10 Hz match every other 50 ms window");
@@ -174,4 +195,25 @@ fn copy_dir(from: &Path, to: &Path) {
             std::fs::copy(e.path(), &target).unwrap();
         }
     }
+}
+
+#[test]
+fn a_real_recording_streams_through_the_network_path() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("real");
+    // A real DAVIS recording (AEDAT4, 0.59 s) in 10 ms windows.
+    let rec = shared().join("data/tonic/sample.aedat4");
+    let model = shared().join("fixtures/vggt-tiny-a");
+    let out = run(&["reconstruct", "-q", "--json", "--no-mesh", "--no-rrd", "--window-ms", "10", "--model"], &[&model, &rec, Path::new("--out"), &out_dir]);
+    let summary = json_of(&out);
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    let frames = summary["frames"].as_u64().unwrap();
+    assert!((58..=60).contains(&frames), "0.59 s in 10 ms windows: {frames}");
+    assert_eq!(report["chunks"], 4, "59 frames in chunks of 24 overlapping by 8 (starts 0, 16, 32, 48)");
+    let binned = report["events"].as_u64().unwrap();
+    let cropped = report["events_outside_frame"].as_u64().unwrap();
+    assert_eq!(binned + cropped, 111_954, "every event of the file is binned or counted as cropped");
+    assert!(cropped < 2_000, "the 4:3 sensor loses only its side columns to the crop: {cropped}");
+    assert_eq!(report["network_input"], serde_json::json!([126, 98]));
+    assert_eq!(report["sensor"], serde_json::json!([320, 240]));
 }

@@ -9,6 +9,7 @@ pub mod colmap;
 pub mod glb;
 pub mod ply;
 pub mod predictions;
+pub mod preview;
 pub mod rrd;
 
 pub use atomic::{ExportError, write_atomic};

@@ -243,3 +243,71 @@ impl Decoder for Aedat4Decoder {
         self.stats
     }
 }
+
+#[cfg(test)]
+mod zstd_tests {
+    use std::io::Read;
+    use std::path::PathBuf;
+
+    use super::fb;
+
+    /// The shipped AEDAT4 recordings are LZ4; a zstd file is made from one by recompressing
+    /// every packet (and rewriting the header's compression type): it must decode to the
+    /// very same events.
+    #[test]
+    fn a_zstd_copy_decodes_to_the_same_events() {
+        let shared = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+        let src = shared.join("data/tonic/sample.aedat4");
+        assert!(src.is_file(), "the shared test data is missing: expected {}", src.display());
+        let bytes = std::fs::read(&src).unwrap();
+        let header_len = u32::from_le_bytes(bytes[14..18].try_into().unwrap()) as usize;
+        let header = flatbuffers::size_prefixed_root::<fb::IOHeader>(&bytes[14..18 + header_len]).unwrap();
+        assert!(matches!(header.compression().0, 1 | 2), "the source is expected to be LZ4");
+        let mut fbb = flatbuffers::FlatBufferBuilder::new();
+        let info = fbb.create_string(header.info_node().unwrap_or(""));
+        let root = fb::IOHeader::create(&mut fbb, &fb::IOHeaderArgs { compression: fb::CompressionType::ZSTD, data_table_position: -1, info_node: Some(info) });
+        fbb.finish_size_prefixed(root, None);
+        let mut out = b"#!AER-DAT4.0\r\n".to_vec();
+        out.extend_from_slice(fbb.finished_data());
+        let end = match header.data_table_position() {
+            p if p > 0 => p as usize,
+            _ => bytes.len(),
+        };
+        let mut at = 18 + header_len;
+        let mut packets = 0;
+        while at + 8 <= end {
+            let stream = &bytes[at..at + 4];
+            let size = u32::from_le_bytes(bytes[at + 4..at + 8].try_into().unwrap()) as usize;
+            let mut raw = Vec::new();
+            lz4_flex::frame::FrameDecoder::new(&bytes[at + 8..at + 8 + size]).read_to_end(&mut raw).unwrap();
+            let packed = zstd::encode_all(&raw[..], 3).unwrap();
+            out.extend_from_slice(stream);
+            out.extend_from_slice(&(packed.len() as u32).to_le_bytes());
+            out.extend_from_slice(&packed);
+            at += 8 + size;
+            packets += 1;
+        }
+        assert!(packets > 1);
+        let dir = tempfile::tempdir().unwrap();
+        let copy = dir.path().join("sample_zstd.aedat4");
+        std::fs::write(&copy, &out).unwrap();
+        let read_all = |p: &std::path::Path| {
+            let mut s = crate::events::open(p).unwrap();
+            let mut all = crate::events::EventBatch::default();
+            let mut b = crate::events::EventBatch::default();
+            while s.next_batch(&mut b).unwrap() {
+                all.x.extend_from_slice(&b.x);
+                all.y.extend_from_slice(&b.y);
+                all.t.extend_from_slice(&b.t);
+                all.p.extend_from_slice(&b.p);
+            }
+            (s.info().metadata.clone(), all)
+        };
+        let (meta_lz4, a) = read_all(&src);
+        let (meta_zstd, b) = read_all(&copy);
+        assert!(meta_lz4.iter().any(|(k, v)| k == "compression" && v == "Lz4"));
+        assert!(meta_zstd.iter().any(|(k, v)| k == "compression" && v == "Zstd"));
+        assert!(!a.t.is_empty());
+        assert_eq!((a.x, a.y, a.t, a.p), (b.x, b.y, b.t, b.p));
+    }
+}
