@@ -113,6 +113,10 @@ pub struct ReconstructArgs {
     /// Voxel size of the fused cloud (scene units) [scene extent / 1024].
     #[arg(long)]
     pub voxel: Option<f64>,
+    /// A known metric scale: multiply the network's geometry by this (e.g. true camera height
+    /// / predicted height). Without it the output is up to scale.
+    #[arg(long)]
+    pub scale: Option<f64>,
     /// Worker threads [all cores].
     #[arg(long)]
     pub threads: Option<usize>,
@@ -340,7 +344,7 @@ impl InputArgs {
 #[derive(Debug, Args)]
 pub struct SimulateArgs {
     /// Scene: street (canyon, forward drive), orbit (objects seen from an orbit), or a mesh
-    /// file (PLY/OBJ with vertex colours or a noise texture).
+    /// file (PLY / OBJ / glTF / GLB with vertex colours or a noise texture).
     #[arg(long, default_value = "street")]
     pub scene: String,
     /// Seed of layout, textures, trajectory noise and sensor noise.

@@ -57,6 +57,8 @@ pub struct Settings {
     pub threads: Option<usize>,
     /// GLB point cap.
     pub max_points: Option<usize>,
+    /// Known metric scale applied to the network's geometry.
+    pub scale: Option<f64>,
     /// Write the mesh.
     pub mesh: bool,
     /// Chunk alignment.
@@ -82,6 +84,7 @@ impl Default for Settings {
             voxel: None,
             threads: None,
             max_points: None,
+            scale: None,
             mesh: true,
             align: AlignOptions::default(),
             fusion: None,
@@ -108,7 +111,7 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
     macro_rules! opt_flag {
         ($($f:ident),*) => { $( if args.$f.is_some() { s.$f = args.$f.clone(); } )* };
     }
-    opt_flag!(resolution, t_start, t_end, conf_percentile, voxel, threads, max_points);
+    opt_flag!(resolution, t_start, t_end, conf_percentile, voxel, threads, max_points, scale);
     if args.no_mesh {
         s.mesh = false;
     }
@@ -124,6 +127,11 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
     if let Some(p) = s.conf_percentile {
         if !(0.0..100.0).contains(&p) {
             return Err(user_error(format!("--conf-percentile {p} must be in [0, 100)")));
+        }
+    }
+    if let Some(k) = s.scale {
+        if !(k > 0.0 && k.is_finite()) {
+            return Err(user_error(format!("--scale {k} must be a positive number")));
         }
     }
     if let Some(v) = s.voxel {
@@ -152,7 +160,7 @@ struct Report {
     alignment: Vec<LinkReport>,
     fusion: FusionReport,
     mesh: Option<serde_json::Value>,
-    scale: &'static str,
+    scale: String,
     outputs: Vec<String>,
     warnings: Vec<String>,
 }
@@ -228,6 +236,13 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     };
     if frames.is_empty() {
         return Err(user_error(format!("{}: no frames in the selected time range", args.input.display())));
+    }
+    let mut frames = frames;
+    if let Some(k) = s.scale {
+        let g = nalgebra::Similarity3::from_scaling(k);
+        for f in &mut frames {
+            evrecon_recon::align::transform_frame(f, &g);
+        }
     }
     for l in &links {
         for f in &l.flags {
@@ -321,7 +336,11 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         alignment: links,
         fusion: fusion_report,
         mesh: mesh_report,
-        scale: if s.geometry == "gt" { "metric (ground truth)" } else { "up to scale: chunk 0's first camera, the network's normalised units" },
+        scale: match (s.geometry.as_str(), s.scale) {
+            ("gt", None) => "metric (ground truth)".into(),
+            (_, Some(k)) => format!("metric: the given --scale {k} applied"),
+            _ => "up to scale: chunk 0's first camera, the network's normalised units (give --scale for metres)".into(),
+        },
         outputs,
         warnings: warnings.clone(),
         settings: s,

@@ -108,6 +108,14 @@ fn settings_file_is_read_and_flags_win() {
     assert_eq!(report["fusion"]["voxel"], 0.25);
     assert_eq!(report["settings"]["mesh"], false, "the file's setting is used");
     assert!(!out_dir.join("mesh.ply").exists());
+    // --scale multiplies the geometry (a known metric scale) and the report says so.
+    let scaled = tmp.path().join("scaled");
+    let out = run(&["reconstruct", "-q", "--geometry", "gt", "--no-mesh", "--no-rrd", "--scale", "2", "--voxel", "0.5"], &[&samples().join("orbit"), Path::new("--out"), &scaled]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r2: serde_json::Value = serde_json::from_slice(&std::fs::read(scaled.join("report.json")).unwrap()).unwrap();
+    assert!(r2["scale"].as_str().unwrap().contains("--scale 2"), "{}", r2["scale"]);
+    let (e1, e2) = (report["fusion"]["scene_extent"].as_f64().unwrap(), r2["fusion"]["scene_extent"].as_f64().unwrap());
+    assert!((e2 / e1 - 2.0).abs() < 1e-3, "extent {e1} -> {e2}");
     std::fs::write(&cfg, "voxle = 1\n").unwrap();
     let out = run(&["reconstruct", "--geometry", "gt", "--config"], &[&cfg, &samples().join("orbit"), Path::new("--out"), &tmp.path().join("p")]);
     assert_eq!(out.status.code(), Some(2));

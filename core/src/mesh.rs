@@ -141,7 +141,8 @@ impl TriangleMesh {
     }
 
     /// Reads a PLY (ASCII or binary; vertex x y z, optional red green blue, faces triangulated
-    /// as fans) or a Wavefront OBJ (`v`, `f`; vertex colours after the coordinates).
+    /// as fans), a Wavefront OBJ (`v`, `f`; vertex colours after the coordinates) or a glTF 2.0
+    /// / GLB file (TRIANGLES primitives of the default scene, node transforms applied, COLOR_0).
     pub fn read(path: &Path) -> Result<TriangleMesh, MeshError> {
         let mesh = Self::read_vertices(path)?;
         if mesh.triangles.is_empty() {
@@ -238,7 +239,8 @@ impl TriangleMesh {
                 let colors = (colors.len() == vertices.len() && !colors.is_empty()).then_some(colors);
                 TriangleMesh { vertices, triangles, colors }
             }
-            other => return Err(err(format!("mesh format {other:?} is not supported (PLY or OBJ)"))),
+            "glb" | "gltf" => read_gltf(path).map_err(err)?,
+            other => return Err(err(format!("mesh format {other:?} is not supported (PLY, OBJ, glTF/GLB)"))),
         };
         mesh.validate().map_err(err)?;
         Ok(mesh)
@@ -261,4 +263,87 @@ mod tests {
         mesh.write_ply(&mut std::fs::File::create(&p).unwrap()).unwrap();
         assert_eq!(TriangleMesh::read(&p).unwrap(), mesh);
     }
+}
+
+/// Every TRIANGLES primitive of a glTF 2.0 / GLB file's default scene, with node transforms
+/// applied and COLOR_0 as vertex colours. Buffers: the GLB's binary chunk or external files
+/// beside a .gltf (embedded base64 data URIs are not read).
+fn read_gltf(path: &Path) -> Result<TriangleMesh, String> {
+    let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
+    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| format!("not a readable glTF: {e}"))?;
+    let mut buffers = Vec::new();
+    for b in gltf.buffers() {
+        let data = match b.source() {
+            gltf::buffer::Source::Bin => gltf.blob.clone().ok_or("the GLB has no binary chunk")?,
+            gltf::buffer::Source::Uri(uri) if uri.starts_with("data:") => return Err("embedded data: URIs are not supported; use a GLB or an external .bin".into()),
+            gltf::buffer::Source::Uri(uri) => {
+                let p = path.parent().unwrap_or(Path::new(".")).join(uri);
+                std::fs::read(&p).map_err(|e| format!("buffer {}: {e}", p.display()))?
+            }
+        };
+        if data.len() < b.length() {
+            return Err(format!("buffer {} holds {} bytes, the file says {}", b.index(), data.len(), b.length()));
+        }
+        buffers.push(data);
+    }
+    let mut mesh = TriangleMesh::default();
+    let scene = gltf.default_scene().or_else(|| gltf.scenes().next()).ok_or("the file has no scene")?;
+    let mut stack: Vec<(gltf::Node, [[f32; 4]; 4])> = scene.nodes().map(|n| (n, identity4())).collect();
+    while let Some((node, parent)) = stack.pop() {
+        let world = mul4(&parent, &node.transform().matrix());
+        if let Some(m) = node.mesh() {
+            for prim in m.primitives().filter(|p| p.mode() == gltf::mesh::Mode::Triangles) {
+                let reader = prim.reader(|b| buffers.get(b.index()).map(|d| d.as_slice()));
+                let Some(pos) = reader.read_positions() else { continue };
+                let verts: Vec<[f32; 3]> = pos.map(|p| transform_point(&world, p)).collect();
+                let n = verts.len();
+                let colors: Vec<[u8; 3]> = match reader.read_colors(0) {
+                    Some(c) => c.into_rgb_u8().collect(),
+                    None => vec![[200, 200, 200]; n],
+                };
+                let idx: Vec<u32> = match reader.read_indices() {
+                    Some(i) => i.into_u32().collect(),
+                    None => (0..n as u32).collect(),
+                };
+                let part = TriangleMesh {
+                    vertices: verts,
+                    triangles: idx.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect(),
+                    colors: Some(colors),
+                };
+                part.validate()?;
+                mesh.append(&part);
+            }
+        }
+        for child in node.children() {
+            stack.push((child, world));
+        }
+    }
+    Ok(mesh)
+}
+
+fn identity4() -> [[f32; 4]; 4] {
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in m.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    m
+}
+
+/// Column-major 4x4 product (glTF's layout: `m[column][row]`).
+fn mul4(a: &[[f32; 4]; 4], b: &[[f32; 4]; 4]) -> [[f32; 4]; 4] {
+    let mut out = [[0.0; 4]; 4];
+    for c in 0..4 {
+        for r in 0..4 {
+            out[c][r] = (0..4).map(|k| a[k][r] * b[c][k]).sum();
+        }
+    }
+    out
+}
+
+fn transform_point(m: &[[f32; 4]; 4], p: [f32; 3]) -> [f32; 3] {
+    let mut out = [0.0; 3];
+    for (r, o) in out.iter_mut().enumerate() {
+        *o = m[0][r] * p[0] + m[1][r] * p[1] + m[2][r] * p[2] + m[3][r];
+    }
+    out
 }

@@ -126,6 +126,12 @@ fn glb_passes_the_khronos_validator_and_reads_back() {
     let g = gltf::Gltf::from_slice(&std::fs::read(&capped).unwrap()).unwrap();
     let n = g.nodes().next().unwrap().mesh().unwrap().primitives().next().unwrap().get(&gltf::Semantic::Positions).unwrap().count();
     assert!(n <= 1000 && n >= 900, "{n} points for --max-points 1000");
+    // Our mesh reader (the simulator's `--scene FILE.glb`) reads the mesh node back, skipping
+    // points and lines; coordinates come back in glTF's y-up frame.
+    let back = TriangleMesh::read(&path).unwrap();
+    assert_eq!(back.triangles, mesh.triangles);
+    assert_eq!(back.vertices.len(), mesh.vertices.len());
+    assert!(back.vertices.iter().zip(&mesh.vertices).all(|(a, b)| *a == [b[0], -b[1], -b[2]]));
     // Deterministic bytes.
     let again = tmp.path().join("again.glb");
     write_glb(&again, &content).unwrap();
