@@ -362,7 +362,7 @@ pub struct SimulateArgs {
     /// RGB / depth frame rate.
     #[arg(long, default_value_t = 20.0)]
     pub fps: f64,
-    /// Event file: raw (EVT 3.0) or txt (t x y p, seconds).
+    /// Event file: raw (EVT 3.0), txt (t x y p, seconds) or h5 (DSEC layout; needs the `hdf5` build feature).
     #[arg(long, default_value = "raw")]
     pub events_format: String,
     /// Follow a TUM pose file (t tx ty tz qx qy qz qw, world-from-camera) instead of the

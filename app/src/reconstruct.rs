@@ -428,7 +428,7 @@ fn run_network(args: &ReconstructArgs, s: &Settings, sim: Option<&SimFolder>, mo
         return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", representation.name())));
     }
     let file = match sim {
-        Some(sim) => ["events.raw", "events.txt"].iter().map(|n| sim.dir.join(n)).find(|p| p.is_file()).ok_or_else(|| user_error(format!("{}: no events.raw or events.txt", sim.dir.display())))?,
+        Some(sim) => ["events.raw", "events.txt", "events.h5"].iter().map(|n| sim.dir.join(n)).find(|p| p.is_file()).ok_or_else(|| user_error(format!("{}: no events.raw, events.txt or events.h5", sim.dir.display())))?,
         None => args.input.clone(),
     };
     let input = InputArgs { file: file.clone(), format: args.format.clone(), geometry: args.sensor.clone(), columns: "auto".into(), time_unit: "auto".into() };

@@ -31,8 +31,9 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
     config.events_format = match args.events_format.as_str() {
         "raw" => EventsFormat::Raw,
         "txt" => EventsFormat::Txt,
-        "h5" => return Err(user_error("--events-format h5 is not available yet (no HDF5 writer); use raw or txt")),
-        f => return Err(user_error(format!("--events-format {f:?}: use raw or txt"))),
+        "h5" if cfg!(feature = "hdf5") => EventsFormat::H5,
+        "h5" => return Err(user_error("--events-format h5 needs evrecon built with the `hdf5` feature (cargo build --features hdf5, with apt libhdf5-dev); use raw or txt")),
+        f => return Err(user_error(format!("--events-format {f:?}: use raw, txt or h5"))),
     };
     if !(args.contrast > 0.0 && args.contrast < 5.0) {
         return Err(user_error(format!("--contrast {} must be in (0, 5)", args.contrast)));

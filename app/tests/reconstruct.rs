@@ -225,3 +225,26 @@ fn a_real_recording_streams_through_the_network_path() {
     assert_eq!(report["network_input"], serde_json::json!([126, 98]));
     assert_eq!(report["sensor"], serde_json::json!([320, 240]));
 }
+
+/// With the `hdf5` feature: a simulator folder with DSEC-layout events.h5 goes through the
+/// network path like any other; without it, `--events-format h5` says how to get it.
+#[test]
+fn hdf5_simulator_output_reconstructs_or_says_how_to_build_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = tmp.path().join("sim");
+    let out = run(&["simulate", "-q", "--scene", "orbit", "--seed", "3", "--duration", "0.3", "--resolution", "168x126", "--fps", "10", "--events-format", "h5", "--out"], &[&sim]);
+    if cfg!(feature = "hdf5") {
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(sim.join("events.h5").is_file());
+        let out_dir = tmp.path().join("rec");
+        let model = shared().join("fixtures/vggt-tiny-a");
+        let summary = json_of(&run(&["reconstruct", "-q", "--json", "--no-mesh", "--no-rrd", "--model"], &[&model, &sim, Path::new("--out"), &out_dir]));
+        assert_eq!(summary["frames"], 6, "0.3 s in 50 ms windows");
+        let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+        assert_eq!(report["sensor"], serde_json::json!([168, 126]), "the sensor size comes from the file");
+    } else {
+        assert_eq!(out.status.code(), Some(2));
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--features hdf5"), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(!sim.exists());
+    }
+}

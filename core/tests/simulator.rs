@@ -129,6 +129,26 @@ fn depth_and_poses_land_on_the_mesh_and_events_round_trip() {
         v
     };
     assert_eq!(key(&raw), key(&txt));
+    // And as DSEC-layout HDF5 (with the `hdf5-write` feature): the same events, the sensor size,
+    // and ms_to_idx seeking to the right event.
+    #[cfg(feature = "hdf5-write")]
+    {
+        let dir_h5 = tempfile::tempdir().unwrap();
+        let mut cfg_h5 = cfg.clone();
+        cfg_h5.events_format = EventsFormat::H5;
+        sim::simulate(&cfg_h5, dir_h5.path(), |_| {}).unwrap();
+        let mut stream = events::open(dir_h5.path().join("events.h5")).unwrap();
+        assert_eq!(stream.info().format, events::Format::Dsec);
+        let g = stream.info().geometry.unwrap();
+        assert_eq!((g.width as u32, g.height as u32), (cfg.camera.width, cfg.camera.height));
+        let h5 = stream.read_all().unwrap();
+        assert_eq!(key(&raw), key(&h5), "HDF5 round trip event for event");
+        let mid = raw.t[raw.len() / 2];
+        let mut seeking = events::open(dir_h5.path().join("events.h5")).unwrap();
+        seeking.seek(mid).unwrap();
+        let after = seeking.read_all().unwrap();
+        assert_eq!(after.len(), raw.t.iter().filter(|&&t| t >= mid).count(), "seek to {mid} us");
+    }
     // Deterministic: same config, same bytes.
     let dir3 = tempfile::tempdir().unwrap();
     sim::simulate(&cfg, dir3.path(), |_| {}).unwrap();

@@ -201,7 +201,7 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
         file.dataset(name).map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: name.into(), why: e.to_string() })
     };
     let mut metadata = Vec::new();
-    let mut geometry = None;
+    let geometry;
     let mut t_offset = 0i64;
     let mut ms_to_idx = None;
     let cols: [Column; 4] = match format {
@@ -221,8 +221,18 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
                     ms_to_idx = Some(v.iter().map(|v| v.0).collect());
                 }
             }
-            geometry = Some(Geometry { width: 640, height: 480 });
-            metadata.push(("geometry_source".into(), "DSEC Prophesee Gen3.1 sensor (640x480)".into()));
+            // Our simulator writes the sensor size as Monash's `sensor_resolution` [H, W];
+            // DSEC files have none and are all 640x480.
+            match sensor_resolution(&file) {
+                Some(g) => {
+                    geometry = Some(g);
+                    metadata.push(("geometry_source".into(), "sensor_resolution attribute".into()));
+                }
+                None => {
+                    geometry = Some(Geometry { width: 640, height: 480 });
+                    metadata.push(("geometry_source".into(), "DSEC Prophesee Gen3.1 sensor (640x480)".into()));
+                }
+            }
             cols
         }
         Format::Mvsec => {
@@ -238,15 +248,7 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
         }
         Format::Monash => {
             let c = |n: &str| -> Result<Column> { Ok(Column { dataset: dataset(n)?, name: format!("/{n}"), col: None }) };
-            if let Ok(root) = file.root_group() {
-                if let Ok(attr) = root.attribute("sensor_resolution") {
-                    if let Ok(v) = attr.read_1d::<i64>().or_else(|_| attr.read_1d::<i32>().map(|v| v.into_iter().map(i64::from).collect())) {
-                        if let [h, w] = v[..] {
-                            geometry = Geometry::checked(w.max(0) as u64, h.max(0) as u64);
-                        }
-                    }
-                }
-            }
+            geometry = sensor_resolution(&file);
             [c("events/ts")?, c("events/xs")?, c("events/ys")?, c("events/ps")?]
         }
         _ => unreachable!("hdf5::open called for {format}"),
@@ -320,5 +322,16 @@ impl Decoder for Hdf5Decoder {
             None => self.len,
         };
         Ok(true)
+    }
+}
+
+/// The root attribute `sensor_resolution` = [height, width], when present and sane.
+fn sensor_resolution(file: &hdf5_reader::Hdf5File) -> Option<Geometry> {
+    let root = file.root_group().ok()?;
+    let attr = root.attribute("sensor_resolution").ok()?;
+    let v = attr.read_1d::<i64>().or_else(|_| attr.read_1d::<i32>().map(|v| v.into_iter().map(i64::from).collect())).ok()?;
+    match v[..] {
+        [h, w] => Geometry::checked(w.max(0) as u64, h.max(0) as u64),
+        _ => None,
     }
 }

@@ -18,6 +18,10 @@ mod dat;
 mod evt2;
 mod evt3;
 mod hdf5;
+#[cfg(feature = "hdf5-write")]
+mod h5_writer;
+#[cfg(feature = "hdf5-write")]
+pub use h5_writer::DsecWriter;
 mod nmnist;
 mod npy;
 mod raw_header;

@@ -44,6 +44,8 @@ pub enum EventsFormat {
     Raw,
     /// Text `t x y p`, t in seconds (`events.txt`).
     Txt,
+    /// DSEC-layout HDF5 (`events.h5`; needs the `hdf5-write` feature).
+    H5,
 }
 
 /// Everything that defines a simulated recording (written as `scene.toml`).
@@ -237,19 +239,34 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
     let events_path = out.join(match config.events_format {
         EventsFormat::Raw => "events.raw",
         EventsFormat::Txt => "events.txt",
+        EventsFormat::H5 => "events.h5",
     });
-    let ev_file = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&events_path).map_err(io(&events_path))?);
+    #[cfg(not(feature = "hdf5-write"))]
+    if config.events_format == EventsFormat::H5 {
+        return Err(SimError::Config("HDF5 output needs evrecon built with the `hdf5` feature (cargo build --features hdf5; apt install libhdf5-dev)".into()));
+    }
     enum Sink {
         Raw(Evt3Writer<std::io::BufWriter<std::fs::File>>),
         Txt(std::io::BufWriter<std::fs::File>),
+        #[cfg(feature = "hdf5-write")]
+        H5(crate::events::DsecWriter),
     }
+    let open_file = || -> Result<std::io::BufWriter<std::fs::File>, SimError> {
+        Ok(std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&events_path).map_err(io(&events_path))?))
+    };
     let mut sink = match config.events_format {
-        EventsFormat::Raw => Sink::Raw(Evt3Writer::new(ev_file, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
-        EventsFormat::Txt => Sink::Txt(ev_file),
+        EventsFormat::Raw => Sink::Raw(Evt3Writer::new(open_file()?, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
+        EventsFormat::Txt => Sink::Txt(open_file()?),
+        #[cfg(feature = "hdf5-write")]
+        EventsFormat::H5 => Sink::H5(crate::events::DsecWriter::create(&events_path, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
+        #[cfg(not(feature = "hdf5-write"))]
+        EventsFormat::H5 => unreachable!("rejected above"),
     };
     let write_events = |b: &EventBatch, sink: &mut Sink| -> Result<(), SimError> {
         match sink {
             Sink::Raw(wr) => wr.write_batch(b).map_err(io(&events_path)),
+            #[cfg(feature = "hdf5-write")]
+            Sink::H5(wr) => wr.write_batch(b).map_err(io(&events_path)),
             Sink::Txt(f) => {
                 let mut s = String::with_capacity(b.len() * 24);
                 for i in 0..b.len() {
@@ -330,6 +347,8 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
             wr.finish().map_err(io(&events_path))?;
         }
         Sink::Txt(mut f) => f.flush().map_err(io(&events_path))?,
+        #[cfg(feature = "hdf5-write")]
+        Sink::H5(wr) => wr.finish().map_err(io(&events_path))?,
     }
     let write = |name: &str, text: &str| -> Result<(), SimError> {
         let p = out.join(name);
