@@ -75,10 +75,21 @@ pub fn batch(args: BatchArgs, quiet: bool) -> anyhow::Result<()> {
     for r in &rows {
         let cell = |k: &str| r.get(k).filter(|v| !v.is_null()).map_or(String::new(), |v| v.as_str().map_or(v.to_string(), str::to_string));
         let secs = r["seconds"].as_f64().map_or(String::new(), |s| format!("{s:.1}"));
-        md.push_str(&format!("| {} | {} | {} | {} | {} | {} | {} |\n", cell("recording"), cell("status"), cell("frames"), cell("points"), cell("warnings"), secs, cell("error")));
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            cell("recording"),
+            cell("status"),
+            cell("frames"),
+            cell("points"),
+            cell("warnings"),
+            secs,
+            cell("error")
+        ));
     }
     let summary = json!({ "recordings": rows, "failed": failed });
-    evrecon_export::write_atomic(&args.out.join("summary.json"), |w| std::io::Write::write_all(w, serde_json::to_string_pretty(&summary).unwrap_or_default().as_bytes()))?;
+    evrecon_export::write_atomic(&args.out.join("summary.json"), |w| {
+        std::io::Write::write_all(w, serde_json::to_string_pretty(&summary).unwrap_or_default().as_bytes())
+    })?;
     evrecon_export::write_atomic(&args.out.join("summary.md"), |w| std::io::Write::write_all(w, md.as_bytes()))?;
     if !quiet {
         print!("{md}");

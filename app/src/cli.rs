@@ -327,10 +327,10 @@ impl InputArgs {
             Some(g) => Some(Geometry::parse(g).ok_or_else(|| crate::user_error(format!("--geometry {g:?} is not WIDTHxHEIGHT")))?),
             None => None,
         };
-        let columns = ColumnOrder::from_name(&self.columns)
-            .ok_or_else(|| crate::user_error(format!("--columns {:?}: use auto, txyp, xytp or xypt", self.columns)))?;
-        let time_unit = TimeUnit::from_name(&self.time_unit)
-            .ok_or_else(|| crate::user_error(format!("--time-unit {:?}: use auto, s, us or ns", self.time_unit)))?;
+        let columns =
+            ColumnOrder::from_name(&self.columns).ok_or_else(|| crate::user_error(format!("--columns {:?}: use auto, txyp, xytp or xypt", self.columns)))?;
+        let time_unit =
+            TimeUnit::from_name(&self.time_unit).ok_or_else(|| crate::user_error(format!("--time-unit {:?}: use auto, s, us or ns", self.time_unit)))?;
         Ok(OpenOptions { format, geometry, text: TextOptions { columns, time_unit }, ..OpenOptions::default() })
     }
 

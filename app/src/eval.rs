@@ -6,7 +6,10 @@ use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
 use evrecon_core::sim::folder::SimFolder;
 use evrecon_export::predictions::read_predictions;
-use evrecon_recon::metrics::{DepthMetrics, DepthProtocol, ScaleAlign, depth_metrics, geometry_metrics, mean_metrics, scale_factors, temporal_alignment_error, trajectory_metrics, visible_samples};
+use evrecon_recon::metrics::{
+    DepthMetrics, DepthProtocol, ScaleAlign, depth_metrics, geometry_metrics, mean_metrics, scale_factors, temporal_alignment_error, trajectory_metrics,
+    visible_samples,
+};
 use serde_json::{Value, json};
 
 use crate::cli::EvalArgs;

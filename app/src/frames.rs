@@ -20,11 +20,7 @@ fn read_frame_times(path: &std::path::Path) -> anyhow::Result<Vec<i64>> {
         if tok.starts_with('#') {
             continue;
         }
-        let t = if tok.contains('.') {
-            tok.parse::<f64>().map(|s| (s * 1e6).round() as i64).ok()
-        } else {
-            tok.parse::<i64>().ok()
-        };
+        let t = if tok.contains('.') { tok.parse::<f64>().map(|s| (s * 1e6).round() as i64).ok() } else { tok.parse::<i64>().ok() };
         times.push(t.ok_or_else(|| user_error(format!("{}: line {}: {tok:?} is not a time", path.display(), i + 1)))?);
     }
     if times.windows(2).any(|w| w[1] < w[0]) {
@@ -42,9 +38,10 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
     }
     let window_us = (args.window_ms * 1000.0).round() as i64;
     let mut stream = args.input.open()?;
-    let geometry = stream.info().geometry.ok_or_else(|| {
-        user_error(format!("{}: the file does not give the sensor size; pass --geometry WIDTHxHEIGHT", args.input.file.display()))
-    })?;
+    let geometry = stream
+        .info()
+        .geometry
+        .ok_or_else(|| user_error(format!("{}: the file does not give the sensor size; pass --geometry WIDTHxHEIGHT", args.input.file.display())))?;
     let sensor = (geometry.width as u32, geometry.height as u32);
     let camera = match &args.calib {
         Some(p) => Some(CameraModel::from_file(p, Some(sensor))?),
@@ -93,8 +90,7 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
         writer.push(&frame.data, &[("t_start_us", frame.t_start_us), ("t_end_us", frame.t_end_us), ("events", frame.events as i64)])?;
         if !args.no_png {
             let png = png_dir.join(format!("{:06}.png", window.index));
-            image::save_buffer(&png, &frame.to_rgb8(), width, height, image::ColorType::Rgb8)
-                .with_context(|| format!("writing {}", png.display()))?;
+            image::save_buffer(&png, &frame.to_rgb8(), width, height, image::ColorType::Rgb8).with_context(|| format!("writing {}", png.display()))?;
         }
         count += 1;
         bar.set_position(count as u64);

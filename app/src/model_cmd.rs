@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use evrecon_core::model::geometry::encoding_to_matrices;
-use evrecon_core::model::preprocess::{load_and_preprocess, Mode};
+use evrecon_core::model::preprocess::{Mode, load_and_preprocess};
 use evrecon_core::model::{Checkpoint, LoraAdapter, LoraMode, Vggt, VggtConfig};
 
 use crate::cli::{ModelCommand, ModelPreprocessArgs, ModelRunArgs, ModelSourceArgs};

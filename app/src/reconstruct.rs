@@ -193,7 +193,10 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     }
     let sim = SimFolder::is_sim_folder(&args.input).then(|| SimFolder::open(&args.input)).transpose()?;
     if s.geometry == "gt" && sim.is_none() {
-        return Err(user_error(format!("--geometry gt needs a simulator folder; {} is not one (no frames.txt, poses.txt, intrinsics.toml)", args.input.display())));
+        return Err(user_error(format!(
+            "--geometry gt needs a simulator folder; {} is not one (no frames.txt, poses.txt, intrinsics.toml)",
+            args.input.display()
+        )));
     }
     let model_src = match (&args.model, &args.weights) {
         (None, None) => None,
@@ -281,7 +284,9 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         }
         let m = vol.extract_mesh();
         bar.finish_and_clear();
-        mesh_report = Some(serde_json::json!({ "voxel": voxel, "blocks": vol.block_count(), "min_weight": vol.min_weight(), "vertices": m.vertices.len(), "triangles": m.triangles.len() }));
+        mesh_report = Some(
+            serde_json::json!({ "voxel": voxel, "blocks": vol.block_count(), "min_weight": vol.min_weight(), "vertices": m.vertices.len(), "triangles": m.triangles.len() }),
+        );
         if m.triangles.is_empty() {
             warnings.push("the TSDF mesh is empty (too few agreeing observations)".into());
         }
@@ -422,18 +427,32 @@ struct NetworkRun {
 
 /// Streams the recording through windows, event frames and network chunks, chaining the
 /// chunks as they come.
-fn run_network(args: &ReconstructArgs, s: &Settings, sim: Option<&SimFolder>, model: &Vggt, quiet: bool, clock: &mut Stopwatch, warnings: &mut Vec<String>) -> anyhow::Result<NetworkRun> {
-    let representation = Representation::from_name(&s.repr).ok_or_else(|| user_error(format!("--repr {:?}: use tencode, tencode-raw, voxel, histogram or stacked", s.repr)))?;
+fn run_network(
+    args: &ReconstructArgs,
+    s: &Settings,
+    sim: Option<&SimFolder>,
+    model: &Vggt,
+    quiet: bool,
+    clock: &mut Stopwatch,
+    warnings: &mut Vec<String>,
+) -> anyhow::Result<NetworkRun> {
+    let representation =
+        Representation::from_name(&s.repr).ok_or_else(|| user_error(format!("--repr {:?}: use tencode, tencode-raw, voxel, histogram or stacked", s.repr)))?;
     if representation.channels() != 3 {
         return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", representation.name())));
     }
     let file = match sim {
-        Some(sim) => ["events.raw", "events.txt", "events.h5"].iter().map(|n| sim.dir.join(n)).find(|p| p.is_file()).ok_or_else(|| user_error(format!("{}: no events.raw, events.txt or events.h5", sim.dir.display())))?,
+        Some(sim) => ["events.raw", "events.txt", "events.h5"]
+            .iter()
+            .map(|n| sim.dir.join(n))
+            .find(|p| p.is_file())
+            .ok_or_else(|| user_error(format!("{}: no events.raw, events.txt or events.h5", sim.dir.display())))?,
         None => args.input.clone(),
     };
     let input = InputArgs { file: file.clone(), format: args.format.clone(), geometry: args.sensor.clone(), columns: "auto".into(), time_unit: "auto".into() };
     let mut stream = input.open()?;
-    let g = stream.info().geometry.ok_or_else(|| user_error(format!("{}: the file does not give the sensor size; pass --sensor WIDTHxHEIGHT", file.display())))?;
+    let g =
+        stream.info().geometry.ok_or_else(|| user_error(format!("{}: the file does not give the sensor size; pass --sensor WIDTHxHEIGHT", file.display())))?;
     let sensor = (g.width as u32, g.height as u32);
     let camera: Option<CameraModel> = match (&args.calib, sim) {
         (Some(p), _) => Some(CameraModel::from_file(p, Some(sensor))?),

@@ -32,7 +32,11 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
         "raw" => EventsFormat::Raw,
         "txt" => EventsFormat::Txt,
         "h5" if cfg!(feature = "hdf5") => EventsFormat::H5,
-        "h5" => return Err(user_error("--events-format h5 needs evrecon built with the `hdf5` feature (cargo build --features hdf5, with apt libhdf5-dev); use raw or txt")),
+        "h5" => {
+            return Err(user_error(
+                "--events-format h5 needs evrecon built with the `hdf5` feature (cargo build --features hdf5, with apt libhdf5-dev); use raw or txt",
+            ));
+        }
         f => return Err(user_error(format!("--events-format {f:?}: use raw, txt or h5"))),
     };
     if !(args.contrast > 0.0 && args.contrast < 5.0) {
@@ -47,14 +51,7 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let out = staged.commit()?;
     if !quiet {
-        println!(
-            "{} events, {} frames ({} renders, {} triangles) -> {}",
-            summary.events,
-            summary.frames,
-            summary.renders,
-            summary.triangles,
-            out.display()
-        );
+        println!("{} events, {} frames ({} renders, {} triangles) -> {}", summary.events, summary.frames, summary.renders, summary.triangles, out.display());
     }
     Ok(())
 }

@@ -35,7 +35,13 @@ fn inspect_json_has_the_documented_keys() {
 fn frames_writes_pngs_and_a_tensor() {
     let dir = tempfile::tempdir().unwrap();
     let out_dir = dir.path().join("f");
-    let out = bin().args(["frames", "-q", "--repr", "voxel", "--resolution", "168x126"]).arg(samples().join("street/events.raw")).arg("--out").arg(&out_dir).output().unwrap();
+    let out = bin()
+        .args(["frames", "-q", "--repr", "voxel", "--resolution", "168x126"])
+        .arg(samples().join("street/events.raw"))
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let bytes = std::fs::read(out_dir.join("frames.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -80,12 +86,28 @@ fn model_run_matches_the_fixture_and_rejects_bad_weights() {
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let bytes = std::fs::read(&out).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    for (k, shape) in [("pose_enc", vec![1, 3, 9]), ("depth", vec![1, 3, 70, 126, 1]), ("depth_conf", vec![1, 3, 70, 126]), ("world_points", vec![1, 3, 70, 126, 3]), ("world_points_conf", vec![1, 3, 70, 126]), ("extrinsic", vec![1, 3, 3, 4]), ("intrinsic", vec![1, 3, 3, 3])] {
+    for (k, shape) in [
+        ("pose_enc", vec![1, 3, 9]),
+        ("depth", vec![1, 3, 70, 126, 1]),
+        ("depth_conf", vec![1, 3, 70, 126]),
+        ("world_points", vec![1, 3, 70, 126, 3]),
+        ("world_points_conf", vec![1, 3, 70, 126]),
+        ("extrinsic", vec![1, 3, 3, 4]),
+        ("intrinsic", vec![1, 3, 3, 3]),
+    ] {
         assert_eq!(st.tensor(k).unwrap().shape(), shape.as_slice(), "{k}");
     }
     // The VGGT-1B preset against the tiny weights: one clear error, exit code 2, no output.
     let out2 = dir.path().join("pred2.safetensors");
-    let r = bin().args(["model", "run", "--weights"]).arg(fx.join("weights.safetensors")).arg("--input").arg(fx.join("input.safetensors")).arg("--out").arg(&out2).output().unwrap();
+    let r = bin()
+        .args(["model", "run", "--weights"])
+        .arg(fx.join("weights.safetensors"))
+        .arg("--input")
+        .arg(fx.join("input.safetensors"))
+        .arg("--out")
+        .arg(&out2)
+        .output()
+        .unwrap();
     assert_eq!(r.status.code(), Some(2));
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(err.contains("do not match the model config") && err.contains("another architecture"), "{err}");

@@ -38,7 +38,19 @@ fn ground_truth_geometry_reconstructs_the_scene_and_evaluates_perfectly() {
     let out = run(&["reconstruct", "-q", "--geometry", "gt", "--json"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
     let summary = json_of(&out);
     assert_eq!(summary["frames"], 13);
-    for f in ["scene.ply", "scene.glb", "mesh.ply", "scene.rrd", "predictions.safetensors", "poses.txt", "report.json", "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "colmap/images/000000.png"] {
+    for f in [
+        "scene.ply",
+        "scene.glb",
+        "mesh.ply",
+        "scene.rrd",
+        "predictions.safetensors",
+        "poses.txt",
+        "report.json",
+        "colmap/cameras.txt",
+        "colmap/images.txt",
+        "colmap/points3D.txt",
+        "colmap/images/000000.png",
+    ] {
         assert!(out_dir.join(f).is_file(), "{f} missing");
     }
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
@@ -91,7 +103,8 @@ fn without_a_model_it_says_how_to_get_one_and_writes_nothing() {
     let out = run(&["reconstruct", "--geometry", "gt"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--force"));
-    let out = run(&["reconstruct", "--geometry", "gt", "--force", "--chunk", "4", "--overlap", "4"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
+    let out =
+        run(&["reconstruct", "--geometry", "gt", "--force", "--chunk", "4", "--overlap", "4"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
     assert_eq!(out.status.code(), Some(2));
 }
 
@@ -110,7 +123,10 @@ fn settings_file_is_read_and_flags_win() {
     assert!(!out_dir.join("mesh.ply").exists());
     // --scale multiplies the geometry (a known metric scale) and the report says so.
     let scaled = tmp.path().join("scaled");
-    let out = run(&["reconstruct", "-q", "--geometry", "gt", "--no-mesh", "--no-rrd", "--scale", "2", "--voxel", "0.5"], &[&samples().join("orbit"), Path::new("--out"), &scaled]);
+    let out = run(
+        &["reconstruct", "-q", "--geometry", "gt", "--no-mesh", "--no-rrd", "--scale", "2", "--voxel", "0.5"],
+        &[&samples().join("orbit"), Path::new("--out"), &scaled],
+    );
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let r2: serde_json::Value = serde_json::from_slice(&std::fs::read(scaled.join("report.json")).unwrap()).unwrap();
     assert!(r2["scale"].as_str().unwrap().contains("--scale 2"), "{}", r2["scale"]);
@@ -127,7 +143,8 @@ fn the_network_path_runs_chunks_and_reports_every_link() {
     let tmp = tempfile::tempdir().unwrap();
     let out_dir = tmp.path().join("net");
     let model = shared().join("fixtures/vggt-tiny-a");
-    let out = run(&["reconstruct", "-q", "--json", "--chunk", "8", "--overlap", "3", "--model"], &[&model, &samples().join("street"), Path::new("--out"), &out_dir]);
+    let out =
+        run(&["reconstruct", "-q", "--json", "--chunk", "8", "--overlap", "3", "--model"], &[&model, &samples().join("street"), Path::new("--out"), &out_dir]);
     let summary = json_of(&out);
     assert_eq!(summary["frames"], 25, "1.25 s in 50 ms windows");
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
@@ -175,7 +192,8 @@ fn batch_reports_each_recording_and_a_failure_does_not_stop_the_others() {
     copy_dir(&samples().join("orbit"), &sim);
     std::fs::copy(samples().join("street/events.raw"), inputs.join("a_plain.raw")).unwrap();
     let out_dir = tmp.path().join("out");
-    let out = run(&["batch", "-q"], &[&inputs, Path::new("--out"), &out_dir, Path::new("--"), Path::new("--geometry"), Path::new("gt"), Path::new("--no-mesh")]);
+    let out =
+        run(&["batch", "-q"], &[&inputs, Path::new("--out"), &out_dir, Path::new("--"), Path::new("--geometry"), Path::new("gt"), Path::new("--no-mesh")]);
     assert_eq!(out.status.code(), Some(1), "one failure -> exit 1: {}", String::from_utf8_lossy(&out.stderr));
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("summary.json")).unwrap()).unwrap();
     let rows = summary["recordings"].as_array().unwrap();
@@ -232,7 +250,10 @@ fn a_real_recording_streams_through_the_network_path() {
 fn hdf5_simulator_output_reconstructs_or_says_how_to_build_it() {
     let tmp = tempfile::tempdir().unwrap();
     let sim = tmp.path().join("sim");
-    let out = run(&["simulate", "-q", "--scene", "orbit", "--seed", "3", "--duration", "0.3", "--resolution", "168x126", "--fps", "10", "--events-format", "h5", "--out"], &[&sim]);
+    let out = run(
+        &["simulate", "-q", "--scene", "orbit", "--seed", "3", "--duration", "0.3", "--resolution", "168x126", "--fps", "10", "--events-format", "h5", "--out"],
+        &[&sim],
+    );
     if cfg!(feature = "hdf5") {
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         assert!(sim.join("events.h5").is_file());

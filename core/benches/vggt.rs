@@ -74,7 +74,8 @@ fn main() {
         // One DPT head of VGGT-1B on 2 frames of 518 x 518 (fake aggregator tokens).
         let cfg = VggtConfig::vggt_1b();
         let ck = Checkpoint::random(0.02);
-        let head = evrecon_core::model::dpt::DptHead::new(&cfg.depth_head, 2048, 14, ck.var_builder(candle_core::DType::F32, &Device::Cpu).pp("depth_head")).unwrap();
+        let head =
+            evrecon_core::model::dpt::DptHead::new(&cfg.depth_head, 2048, 14, ck.var_builder(candle_core::DType::F32, &Device::Cpu).pp("depth_head")).unwrap();
         let tokens = Tensor::randn(0f32, 1.0, (1, 2, 1374, 2048), &Device::Cpu).unwrap();
         let layers: Vec<Option<Tensor>> = (0..24).map(|_| Some(tokens.clone())).collect();
         let t = Instant::now();

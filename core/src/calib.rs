@@ -51,10 +51,7 @@ impl Distortion {
             Distortion::RadTan { k1, k2, p1, p2, k3 } => {
                 let r2 = x * x + y * y;
                 let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-                Point2::new(
-                    x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
-                    y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
-                )
+                Point2::new(x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x), y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
             }
             Distortion::Equidistant { k1, k2, k3, k4 } => {
                 let r = (x * x + y * y).sqrt();
@@ -209,9 +206,11 @@ impl CameraModel {
             "toml" => toml::from_str::<CameraModel>(&text).map_err(|e| bad(format!("not an evrecon intrinsics TOML: {e}")))?,
             "yaml" | "yml" => parse_yaml(&text).map_err(bad)?,
             _ => {
-                let values: Vec<f64> = text.split_whitespace().map(str::parse).collect::<Result<_, _>>().map_err(|e| {
-                    bad(format!("expected `fx fy cx cy k1 k2 p1 p2 k3` numbers (ECD calib.txt): {e}"))
-                })?;
+                let values: Vec<f64> = text
+                    .split_whitespace()
+                    .map(str::parse)
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| bad(format!("expected `fx fy cx cy k1 k2 p1 p2 k3` numbers (ECD calib.txt): {e}")))?;
                 if values.len() != 4 && values.len() != 8 && values.len() != 9 {
                     return Err(bad(format!("{} numbers; ECD calib.txt has 4, 8 or 9 (fx fy cx cy k1 k2 p1 p2 [k3])", values.len())));
                 }
@@ -235,9 +234,7 @@ fn parse_yaml(text: &str) -> Result<CameraModel, String> {
     use yaml_rust2::{Yaml, YamlLoader};
     let docs = YamlLoader::load_from_str(text).map_err(|e| format!("not valid YAML: {e}"))?;
     let doc = docs.first().ok_or("empty YAML")?;
-    let floats = |y: &Yaml| -> Option<Vec<f64>> {
-        y.as_vec().map(|v| v.iter().filter_map(|e| e.as_f64().or_else(|| e.as_i64().map(|i| i as f64))).collect())
-    };
+    let floats = |y: &Yaml| -> Option<Vec<f64>> { y.as_vec().map(|v| v.iter().filter_map(|e| e.as_f64().or_else(|| e.as_i64().map(|i| i as f64))).collect()) };
     // DSEC cam_to_cam.yaml: intrinsics/cam0 {camera_matrix [fx fy cx cy], distortion_coeffs, resolution}.
     // Kalibr: cam0 {intrinsics [fu fv pu pv], distortion_model, distortion_coeffs, resolution}.
     let cam = if !doc["intrinsics"]["cam0"].is_badvalue() { &doc["intrinsics"]["cam0"] } else { &doc["cam0"] };
@@ -313,12 +310,10 @@ impl InputMapping {
         for y in 0..sh {
             for x in 0..sw {
                 let (u, v) = match camera {
-                    Some(cam) if cam.distortion != Distortion::None => {
-                        match cam.unproject_normalized(Point2::new(x as f64, y as f64)) {
-                            Some(n) => (cam.fx * n.x + cam.cx, cam.fy * n.y + cam.cy),
-                            None => continue,
-                        }
-                    }
+                    Some(cam) if cam.distortion != Distortion::None => match cam.unproject_normalized(Point2::new(x as f64, y as f64)) {
+                        Some(n) => (cam.fx * n.x + cam.cx, cam.fy * n.y + cam.cy),
+                        None => continue,
+                    },
                     _ => (x as f64, y as f64),
                 };
                 let ou = ((u + 0.5) * self.scale - self.crop_x - 0.5).round();

@@ -4,9 +4,7 @@
 use std::io::{BufRead, Write};
 use std::path::Path;
 
-use ply_rs_bw::ply::{
-    Addable, DefaultElement, ElementDef, Encoding, Ply, Property, PropertyDef, PropertyType, ScalarType,
-};
+use ply_rs_bw::ply::{Addable, DefaultElement, ElementDef, Encoding, Ply, Property, PropertyDef, PropertyType, ScalarType};
 
 /// A triangle mesh with optional per-vertex colours.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -224,7 +222,8 @@ impl TriangleMesh {
                             let n = vertices.len() as i64;
                             let idx: Vec<u32> = it
                                 .map(|s| {
-                                    let i: i64 = s.split('/').next().unwrap_or("").parse().map_err(|_| err(format!("line {}: bad face index {s:?}", ln + 1)))?;
+                                    let i: i64 =
+                                        s.split('/').next().unwrap_or("").parse().map_err(|_| err(format!("line {}: bad face index {s:?}", ln + 1)))?;
                                     let i = if i < 0 { n + i } else { i - 1 };
                                     Ok(i.max(0) as u32)
                                 })
@@ -275,7 +274,9 @@ fn read_gltf(path: &Path) -> Result<TriangleMesh, String> {
     for b in gltf.buffers() {
         let data = match b.source() {
             gltf::buffer::Source::Bin => gltf.blob.clone().ok_or("the GLB has no binary chunk")?,
-            gltf::buffer::Source::Uri(uri) if uri.starts_with("data:") => return Err("embedded data: URIs are not supported; use a GLB or an external .bin".into()),
+            gltf::buffer::Source::Uri(uri) if uri.starts_with("data:") => {
+                return Err("embedded data: URIs are not supported; use a GLB or an external .bin".into());
+            }
             gltf::buffer::Source::Uri(uri) => {
                 let p = path.parent().unwrap_or(Path::new(".")).join(uri);
                 std::fs::read(&p).map_err(|e| format!("buffer {}: {e}", p.display()))?
@@ -305,11 +306,7 @@ fn read_gltf(path: &Path) -> Result<TriangleMesh, String> {
                     Some(i) => i.into_u32().collect(),
                     None => (0..n as u32).collect(),
                 };
-                let part = TriangleMesh {
-                    vertices: verts,
-                    triangles: idx.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect(),
-                    colors: Some(colors),
-                };
+                let part = TriangleMesh { vertices: verts, triangles: idx.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect(), colors: Some(colors) };
                 part.validate()?;
                 mesh.append(&part);
             }

@@ -475,9 +475,7 @@ impl Windows {
                 }
                 Ok(Some((a, end.map_or(b, |e| b.min(e)))))
             }
-            WindowSchedule::EndingAt { length_us, frame_times_us } => {
-                Ok(frame_times_us.get(index).map(|&t| (t - length_us, t)))
-            }
+            WindowSchedule::EndingAt { length_us, frame_times_us } => Ok(frame_times_us.get(index).map(|&t| (t - length_us, t))),
         }
     }
 
@@ -612,9 +610,8 @@ mod tests {
         let lines: String = (0..1000).map(|i| format!("{} {} 0 1\n", i * 137, i % 7)).collect();
         std::fs::write(&path, format!("% geometry 8x1\n{lines}")).unwrap();
         let stream = crate::events::open(&path).unwrap();
-        let windows: Vec<Window> = Windows::new(stream, WindowSchedule::FixedRate { length_us: 5000, start_us: None, end_us: None })
-            .collect::<Result<_>>()
-            .unwrap();
+        let windows: Vec<Window> =
+            Windows::new(stream, WindowSchedule::FixedRate { length_us: 5000, start_us: None, end_us: None }).collect::<Result<_>>().unwrap();
         assert_eq!(windows.iter().map(|w| w.events.len()).sum::<usize>(), 1000);
         assert_eq!(windows.len(), (999 * 137) / 5000 + 1);
         for w in &windows {

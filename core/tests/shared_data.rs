@@ -10,9 +10,7 @@ use evrecon_core::events::{self, EventBatch, Format, Geometry, OpenOptions};
 use serde_json::Value;
 
 fn shared() -> PathBuf {
-    let dir = std::env::var_os("EVRECON_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+    let dir = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
     assert!(
         dir.join("data/ground_truth.json").is_file(),
         "the shared test data is missing: expected {}/data/ground_truth.json (set EVRECON_SHARED to its folder)",
@@ -152,10 +150,9 @@ fn dsec_seek_uses_ms_to_idx() {
 #[test]
 fn mvsec_and_monash_reproduce_the_ecd_slice() {
     let gt = truth("tub-rip-ecd-rotation/shapes_rotation/events.txt");
-    for (rel, format) in [
-        ("derived/mvsec_layout_from_ecd_shapes_rotation.hdf5", Format::Mvsec),
-        ("derived/monash_layout_from_ecd_shapes_rotation.h5", Format::Monash),
-    ] {
+    for (rel, format) in
+        [("derived/mvsec_layout_from_ecd_shapes_rotation.hdf5", Format::Mvsec), ("derived/monash_layout_from_ecd_shapes_rotation.h5", Format::Monash)]
+    {
         let (info, events, _) = decode(rel, &OpenOptions::default());
         assert_eq!(info.format, format, "{rel}");
         check_against(&events, &gt, true);

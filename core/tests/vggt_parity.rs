@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
 use evrecon_core::model::geometry::{encoding_to_matrices, unproject_depth};
-use evrecon_core::model::preprocess::{load_and_preprocess, Mode};
+use evrecon_core::model::preprocess::{Mode, load_and_preprocess};
 use evrecon_core::model::{Predictions, Vggt};
 
 const TOL: f64 = 1e-4;

@@ -15,11 +15,13 @@ use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 fn corridor_frames(n: usize, w: u32, h: u32) -> Vec<FrameGeometry> {
-    let camera = CameraModel { width: w, height: h, fx: 250.0, fy: 250.0, cx: (w as f64 - 1.0) / 2.0, cy: (h as f64 - 1.0) / 2.0, distortion: Distortion::None };
+    let camera =
+        CameraModel { width: w, height: h, fx: 250.0, fy: 250.0, cx: (w as f64 - 1.0) / 2.0, cy: (h as f64 - 1.0) / 2.0, distortion: Distortion::None };
     (0..n)
         .map(|i| {
             let yaw = 0.05 * (i as f64 * 0.05).sin();
-            let wfc = Isometry3::from_parts(Translation3::new(0.3 * (i as f64 * 0.03).sin(), 0.0, 0.05 * i as f64), UnitQuaternion::from_euler_angles(0.0, yaw, 0.0));
+            let wfc =
+                Isometry3::from_parts(Translation3::new(0.3 * (i as f64 * 0.03).sin(), 0.0, 0.05 * i as f64), UnitQuaternion::from_euler_angles(0.0, yaw, 0.0));
             let mut depth = vec![0f32; (w * h) as usize];
             let mut colors = vec![[0u8; 3]; (w * h) as usize];
             for v in 0..h as usize {
@@ -43,7 +45,15 @@ fn corridor_frames(n: usize, w: u32, h: u32) -> Vec<FrameGeometry> {
                     colors[v * w as usize + u] = if checker == 0 { [200, 180, 160] } else { [60, 70, 90] };
                 }
             }
-            FrameGeometry { index: i, t_us: i as i64 * 50_000, camera, cam_from_world: wfc.inverse(), confidence: vec![1.0; depth.len()], depth, colors: Some(colors) }
+            FrameGeometry {
+                index: i,
+                t_us: i as i64 * 50_000,
+                camera,
+                cam_from_world: wfc.inverse(),
+                confidence: vec![1.0; depth.len()],
+                depth,
+                colors: Some(colors),
+            }
         })
         .collect()
 }
@@ -67,15 +77,30 @@ fn main() {
     let ti = t.elapsed().as_secs_f64();
     let mesh = vol.extract_mesh();
     let s = t.elapsed().as_secs_f64();
-    println!("| TSDF integration ({ti:.2} s) + marching cubes | {s:.2} | {:.1} M | {} triangles, {} blocks | 4.1 |", pixels as f64 / s / 1e6, mesh.triangles.len(), vol.block_count());
+    println!(
+        "| TSDF integration ({ti:.2} s) + marching cubes | {s:.2} | {:.1} M | {} triangles, {} blocks | 4.1 |",
+        pixels as f64 / s / 1e6,
+        mesh.triangles.len(),
+        vol.block_count()
+    );
     let checked = FusionOptions { consistency: Some(ConsistencyOptions::default()), ..plain.clone() };
     let t = Instant::now();
     let (cloud, report) = fuse(&frames, &checked, |_| {});
     let s = t.elapsed().as_secs_f64();
-    println!("| + consistency check (8 neighbours, 1 px, 1 %) | {s:.2} | {:.1} M | {} points, {} rejected | goal < 5 |", pixels as f64 / s / 1e6, cloud.len(), report.inconsistent);
+    println!(
+        "| + consistency check (8 neighbours, 1 px, 1 %) | {s:.2} | {:.1} M | {} points, {} rejected | goal < 5 |",
+        pixels as f64 / s / 1e6,
+        cloud.len(),
+        report.inconsistent
+    );
     let with_outliers = FusionOptions { outliers: Some(Default::default()), ..checked };
     let t = Instant::now();
     let (cloud, report) = fuse(&frames, &with_outliers, |_| {});
     let s = t.elapsed().as_secs_f64();
-    println!("| + statistical outlier removal (20, 2.0) | {s:.2} | {:.1} M | {} points, {} outliers | - |", pixels as f64 / s / 1e6, cloud.len(), report.outliers);
+    println!(
+        "| + statistical outlier removal (20, 2.0) | {s:.2} | {:.1} M | {} points, {} outliers | - |",
+        pixels as f64 / s / 1e6,
+        cloud.len(),
+        report.outliers
+    );
 }

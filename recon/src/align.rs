@@ -149,9 +149,7 @@ pub fn robust_similarity(src: &[Point3<f64>], dst: &[Point3<f64>], confidence: &
     }
     let delta = opts.huber_relative * radius;
     let residuals = |t: &Similarity3<f64>| -> Vec<f64> { src.iter().zip(dst).map(|(x, y)| (t * x - y).norm()).collect() };
-    let huber_cost = |r: &[f64]| -> f64 {
-        r.iter().zip(confidence).map(|(r, c)| c * if *r <= delta { 0.5 * r * r } else { delta * (r - 0.5 * delta) }).sum()
-    };
+    let huber_cost = |r: &[f64]| -> f64 { r.iter().zip(confidence).map(|(r, c)| c * if *r <= delta { 0.5 * r * r } else { delta * (r - 0.5 * delta) }).sum() };
     let mut res = residuals(&transform);
     let mut cost = huber_cost(&res);
     let mut iterations = 0;
@@ -362,7 +360,14 @@ impl ChunkChainer {
         let mut counter = 0usize;
         for (a, b) in &pairs {
             if a.width() != b.width() || a.height() != b.height() {
-                return Err(AlignError(format!("frame {} has {}x{} in one chunk and {}x{} in the other", a.index, a.width(), a.height(), b.width(), b.height())));
+                return Err(AlignError(format!(
+                    "frame {} has {}x{} in one chunk and {}x{} in the other",
+                    a.index,
+                    a.width(),
+                    a.height(),
+                    b.width(),
+                    b.height()
+                )));
             }
             let (wa, wb) = (a.world_from_cam(), b.world_from_cam());
             for v in 0..a.height() {
@@ -451,7 +456,10 @@ impl ChunkChainer {
         if let Some(prev) = self.links.last() {
             let jump = link_scale / prev.scale;
             if jump > opts.max_scale_jump || jump < 1.0 / opts.max_scale_jump {
-                flags.push(format!("scale jump: link scale {link_scale:.3} vs {:.3} for the previous link (allowed factor {})", prev.scale, opts.max_scale_jump));
+                flags.push(format!(
+                    "scale jump: link scale {link_scale:.3} vs {:.3} for the previous link (allowed factor {})",
+                    prev.scale, opts.max_scale_jump
+                ));
             }
         }
         let link_rot = (self.global.isometry.rotation.inverse() * transform.isometry.rotation).angle().to_degrees();

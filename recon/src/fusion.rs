@@ -223,10 +223,25 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
             let fs = &frames[s];
             let to_s = fs.cam_from_world * wfc_r;
             let to_r = to_s.inverse();
-            (fs, to_s.rotation.to_rotation_matrix().into_inner(), to_s.translation.vector, to_r.rotation.to_rotation_matrix().into_inner(), to_r.translation.vector)
+            (
+                fs,
+                to_s.rotation.to_rotation_matrix().into_inner(),
+                to_s.translation.vector,
+                to_r.rotation.to_rotation_matrix().into_inner(),
+                to_r.translation.vector,
+            )
         })
         .collect();
-    let mut out = FramePoints { points: Vec::new(), voxels: Vec::new(), kept: 0, no_depth: 0, low_confidence: 0, out_of_range: 0, inconsistent: 0, consistent_ratio: 1.0 };
+    let mut out = FramePoints {
+        points: Vec::new(),
+        voxels: Vec::new(),
+        kept: 0,
+        no_depth: 0,
+        low_confidence: 0,
+        out_of_range: 0,
+        inconsistent: 0,
+        consistent_ratio: 1.0,
+    };
     let mut with_depth = 0u64;
     for v in 0..h {
         for u in 0..w {

@@ -292,7 +292,17 @@ pub fn geometry_metrics(points: &[[f32; 3]], mesh: &TriangleMesh, gt_samples: &[
     let (accuracy, completeness) = (mean(&acc), mean(&comp));
     let (precision, recall) = (frac(&acc), frac(&comp));
     let fscore = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
-    Some(GeometryMetrics { tau, accuracy, completeness, chamfer: 0.5 * (accuracy + completeness), precision, recall, fscore, points: points.len(), gt_samples: gt_samples.len() })
+    Some(GeometryMetrics {
+        tau,
+        accuracy,
+        completeness,
+        chamfer: 0.5 * (accuracy + completeness),
+        precision,
+        recall,
+        fscore,
+        points: points.len(),
+        gt_samples: gt_samples.len(),
+    })
 }
 
 /// Temporal alignment error (Video Depth Anything's TAE, step 2 onwards): each frame's depth
@@ -377,7 +387,9 @@ mod tests {
     #[test]
     fn trajectory_metrics_are_zero_for_a_similar_copy_and_see_a_shift() {
         let gt: Vec<Isometry3<f64>> = (0..10)
-            .map(|i| Isometry3::new(nalgebra::Vector3::new(i as f64, (i as f64 * 0.3).sin(), 0.1 * i as f64), nalgebra::Vector3::new(0.0, 0.05 * i as f64, 0.0)))
+            .map(|i| {
+                Isometry3::new(nalgebra::Vector3::new(i as f64, (i as f64 * 0.3).sin(), 0.1 * i as f64), nalgebra::Vector3::new(0.0, 0.05 * i as f64, 0.0))
+            })
             .collect();
         let sim = nalgebra::Similarity3::new(nalgebra::Vector3::new(1.0, -2.0, 0.5), nalgebra::Vector3::new(0.1, 0.2, -0.3), 0.5);
         let est: Vec<Isometry3<f64>> = gt

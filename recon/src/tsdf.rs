@@ -68,7 +68,15 @@ impl TsdfVolume {
     /// An empty volume with a voxel size (scene units).
     pub fn new(voxel: f64, options: TsdfOptions) -> Self {
         assert!(voxel > 0.0, "voxel size must be positive");
-        TsdfVolume { voxel, trunc: options.trunc_voxels * voxel, options, index: HashMap::with_hasher(FixedState::default()), blocks: Vec::new(), keys: Vec::new(), frame_conf: Vec::new() }
+        TsdfVolume {
+            voxel,
+            trunc: options.trunc_voxels * voxel,
+            options,
+            index: HashMap::with_hasher(FixedState::default()),
+            blocks: Vec::new(),
+            keys: Vec::new(),
+            frame_conf: Vec::new(),
+        }
     }
 
     /// Voxel size.

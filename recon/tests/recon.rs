@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
 use evrecon_core::sim::folder::SimFolder;
-use evrecon_recon::align::{AlignOptions, ChunkChainer, plan_chunks, robust_similarity, transform_frame, weighted_similarity, Estimator};
+use evrecon_recon::align::{AlignOptions, ChunkChainer, Estimator, plan_chunks, robust_similarity, transform_frame, weighted_similarity};
 use evrecon_recon::fusion::{ConsistencyOptions, FusionOptions, fuse};
 use evrecon_recon::metrics::{geometry_metrics, temporal_alignment_error, visible_samples};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
@@ -47,7 +47,8 @@ fn alignment_recovers_a_known_sim3_exactly_and_under_outliers() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     for trial in 0..5 {
         let truth = random_sim3(&mut rng);
-        let src: Vec<Point3<f64>> = (0..5000).map(|_| Point3::new(rng.random_range(-3.0..3.0), rng.random_range(-2.0..2.0), rng.random_range(2.0..20.0))).collect();
+        let src: Vec<Point3<f64>> =
+            (0..5000).map(|_| Point3::new(rng.random_range(-3.0..3.0), rng.random_range(-2.0..2.0), rng.random_range(2.0..20.0))).collect();
         let mut dst: Vec<Point3<f64>> = src.iter().map(|p| truth * p).collect();
         let conf: Vec<f64> = (0..src.len()).map(|_| 1.0 + rng.random_range(0.0..5.0)).collect();
         let fit = weighted_similarity(&src, &dst, &conf, Estimator::Umeyama).unwrap();
@@ -163,11 +164,7 @@ fn noisy_perturbed_chunks_still_fuse_and_outliers_are_removed() {
     assert!((link.cumulative_scale * g.scaling() - 1.0).abs() < 0.01, "scale recovered to 1%: {}", link.cumulative_scale * g.scaling());
     // Depth tolerance matched to the noise (2 % per view); statistical outlier removal off, so
     // what the gross outliers leave behind shows the consistency check alone.
-    let opts = FusionOptions {
-        consistency: Some(ConsistencyOptions { max_relative_depth: 0.05, ..Default::default() }),
-        outliers: None,
-        ..Default::default()
-    };
+    let opts = FusionOptions { consistency: Some(ConsistencyOptions { max_relative_depth: 0.05, ..Default::default() }), outliers: None, ..Default::default() };
     let tau = 0.05;
     let gt = visible_samples(&frames, tau / 2.0);
     let (cloud, report) = fuse(&aligned, &opts, |_| {});

@@ -40,8 +40,11 @@ fn samples_regenerate_byte_for_byte() {
 }
 
 fn walk(p: &Path) -> u64 {
-    std::fs::read_dir(p).unwrap().map(|e| {
-        let e = e.unwrap();
-        if e.file_type().unwrap().is_dir() { walk(&e.path()) } else { e.metadata().unwrap().len() }
-    }).sum()
+    std::fs::read_dir(p)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_dir() { walk(&e.path()) } else { e.metadata().unwrap().len() }
+        })
+        .sum()
 }

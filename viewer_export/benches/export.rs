@@ -43,7 +43,15 @@ fn main() {
     write_glb(&g, &GlbContent { cloud: Some(&c), mesh: None, cameras: &[], frustum_size: 0.1, max_points: None }).expect("glb");
     report("GLB (POSITION + COLOR_0)", &g, t.elapsed().as_secs_f64());
     // 240 frames of 504 x 252: camera, event frame, depth, confidence.
-    let cam = evrecon_core::calib::CameraModel { width: 504, height: 252, fx: 250.0, fy: 250.0, cx: 251.5, cy: 125.5, distortion: evrecon_core::calib::Distortion::None };
+    let cam = evrecon_core::calib::CameraModel {
+        width: 504,
+        height: 252,
+        fx: 250.0,
+        fy: 250.0,
+        cx: 251.5,
+        cy: 125.5,
+        distortion: evrecon_core::calib::Distortion::None,
+    };
     let frames: Vec<evrecon_core::geometry::FrameGeometry> = (0..240)
         .map(|i| evrecon_core::geometry::FrameGeometry {
             index: i,

@@ -70,7 +70,14 @@ pub fn build_model(frames: &[FrameGeometry], names: &[String], cloud: &PointClou
     for (i, f) in frames.iter().enumerate() {
         let q = f.cam_from_world.rotation.into_inner();
         let t = f.cam_from_world.translation.vector;
-        model.images.push(ColmapImage { id: i as u32 + 1, camera_id: camera_of[i], name: names[i].clone(), qvec: [q.w, q.i, q.j, q.k], tvec: [t.x, t.y, t.z], points2d: Vec::new() });
+        model.images.push(ColmapImage {
+            id: i as u32 + 1,
+            camera_id: camera_of[i],
+            name: names[i].clone(),
+            qvec: [q.w, q.i, q.j, q.k],
+            tvec: [t.x, t.y, t.z],
+            points2d: Vec::new(),
+        });
     }
     for (pi, p) in cloud.positions.iter().enumerate() {
         let pid = pi as u64 + 1;
@@ -111,7 +118,11 @@ pub fn write_model(dir: &Path, model: &ColmapModel, format: ColmapFormat) -> Res
 
 fn write_text(dir: &Path, m: &ColmapModel) -> Result<(), ExportError> {
     write_atomic(&dir.join("cameras.txt"), |w| {
-        writeln!(w, "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: {}", m.cameras.len())?;
+        writeln!(
+            w,
+            "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: {}",
+            m.cameras.len()
+        )?;
         for (id, wd, ht, p) in &m.cameras {
             writeln!(w, "{id} PINHOLE {wd} {ht} {} {} {} {}", p[0], p[1], p[2], p[3])?;
         }
@@ -134,7 +145,11 @@ fn write_text(dir: &Path, m: &ColmapModel) -> Result<(), ExportError> {
         Ok(())
     })?;
     write_atomic(&dir.join("points3D.txt"), |w| {
-        writeln!(w, "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n# Number of points: {}", m.points.len())?;
+        writeln!(
+            w,
+            "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n# Number of points: {}",
+            m.points.len()
+        )?;
         for (id, p, c, track) in &m.points {
             write!(w, "{id} {} {} {} {} {} {} 0", p[0], p[1], p[2], c[0], c[1], c[2])?;
             for (img, idx) in track {

@@ -110,12 +110,22 @@ impl Builder {
     }
 
     fn node(&mut self, name: &str, primitive: json::mesh::Primitive) -> json::Index<json::Node> {
-        let mesh = self.root.push(json::Mesh { extensions: None, extras: Default::default(), name: Some(name.to_string()), primitives: vec![primitive], weights: None });
+        let mesh = self.root.push(json::Mesh {
+            extensions: None,
+            extras: Default::default(),
+            name: Some(name.to_string()),
+            primitives: vec![primitive],
+            weights: None,
+        });
         self.root.push(json::Node { mesh: Some(mesh), name: Some(name.to_string()), ..Default::default() })
     }
 }
 
-fn primitive(mode: json::mesh::Mode, attributes: Vec<(json::mesh::Semantic, json::Index<json::Accessor>)>, indices: Option<json::Index<json::Accessor>>) -> json::mesh::Primitive {
+fn primitive(
+    mode: json::mesh::Mode,
+    attributes: Vec<(json::mesh::Semantic, json::Index<json::Accessor>)>,
+    indices: Option<json::Index<json::Accessor>>,
+) -> json::mesh::Primitive {
     json::mesh::Primitive {
         attributes: attributes.into_iter().map(|(s, a)| (Valid(s), a)).collect::<BTreeMap<_, _>>(),
         extensions: None,
@@ -151,21 +161,29 @@ fn frustum_lines(cameras: &[FrameGeometry], size: f64) -> (Vec<[f32; 3]>, Vec<u3
 /// Writes a GLB file (streamed into the file: no second copy of the binary chunk).
 pub fn write_glb(path: &Path, content: &GlbContent) -> Result<(), ExportError> {
     let (json_bytes, bin) = build(content).map_err(|e| ExportError::new(path, e))?;
-    let glb = gltf::binary::Glb { header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 }, json: Cow::Borrowed(&json_bytes), bin: Some(Cow::Borrowed(&bin)) };
+    let glb = gltf::binary::Glb {
+        header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
+        json: Cow::Borrowed(&json_bytes),
+        bin: Some(Cow::Borrowed(&bin)),
+    };
     write_atomic(path, |w| glb.to_writer(w).map_err(|e| std::io::Error::other(e.to_string())))
 }
 
 /// The GLB file's bytes.
 pub fn glb_bytes(content: &GlbContent) -> Result<Vec<u8>, String> {
     let (json_bytes, bin) = build(content)?;
-    let glb = gltf::binary::Glb { header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 }, json: Cow::Owned(json_bytes), bin: Some(Cow::Owned(bin)) };
+    let glb =
+        gltf::binary::Glb { header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 }, json: Cow::Owned(json_bytes), bin: Some(Cow::Owned(bin)) };
     glb.to_vec().map_err(|e| e.to_string())
 }
 
 /// The JSON chunk and the binary chunk.
 fn build(content: &GlbContent) -> Result<(Vec<u8>, Vec<u8>), String> {
     let points = content.cloud.map_or(0, |c| c.len());
-    let mut b = Builder { root: json::Root::default(), bin: Vec::with_capacity(points * 16 + content.mesh.map_or(0, |m| m.vertices.len() * 28 + m.triangles.len() * 12)) };
+    let mut b = Builder {
+        root: json::Root::default(),
+        bin: Vec::with_capacity(points * 16 + content.mesh.map_or(0, |m| m.vertices.len() * 28 + m.triangles.len() * 12)),
+    };
     b.root.asset = json::Asset { generator: Some(format!("evrecon {}", env!("CARGO_PKG_VERSION"))), version: "2.0".into(), ..Default::default() };
     let mut nodes = Vec::new();
     if let Some(cloud) = content.cloud.filter(|c| !c.is_empty()) {
@@ -173,7 +191,10 @@ fn build(content: &GlbContent) -> Result<(Vec<u8>, Vec<u8>), String> {
         let pts: Vec<[f32; 3]> = cloud.positions.iter().step_by(stride).map(|p| to_gltf(*p)).collect();
         let pos = b.positions(&pts);
         let col = b.colors(cloud.colors.iter().step_by(stride).copied());
-        nodes.push(b.node("point_cloud", primitive(json::mesh::Mode::Points, vec![(json::mesh::Semantic::Positions, pos), (json::mesh::Semantic::Colors(0), col)], None)));
+        nodes.push(b.node(
+            "point_cloud",
+            primitive(json::mesh::Mode::Points, vec![(json::mesh::Semantic::Positions, pos), (json::mesh::Semantic::Colors(0), col)], None),
+        ));
     }
     if let Some(mesh) = content.mesh.filter(|m| !m.triangles.is_empty()) {
         mesh.validate()?;

@@ -74,12 +74,7 @@ pub fn read_predictions(path: &Path) -> Result<(Vec<FrameGeometry>, String), Exp
     let err = |why: String| ExportError::new(path, why);
     let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
     let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| err(format!("not a safetensors file: {e}")))?;
-    let info: serde_json::Value = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("evrecon"))
-        .and_then(|v| serde_json::from_str(v).ok())
-        .unwrap_or_default();
+    let info: serde_json::Value = meta.metadata().as_ref().and_then(|m| m.get("evrecon")).and_then(|v| serde_json::from_str(v).ok()).unwrap_or_default();
     if info["format"].as_str() != Some(FORMAT) {
         return Err(err(format!("not an evrecon predictions file (metadata format {}, expected {FORMAT})", info["format"])));
     }

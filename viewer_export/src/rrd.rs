@@ -62,8 +62,14 @@ fn log_all(path: &Path, frames: &[FrameGeometry], cloud: Option<&PointCloud>, me
         let wfc = f.world_from_cam();
         let q = wfc.rotation.into_inner();
         let t = wfc.translation.vector;
-        rec.log("world/camera", &Transform3D::from_translation_rotation([t.x as f32, t.y as f32, t.z as f32], Quaternion::from_xyzw([q.i as f32, q.j as f32, q.k as f32, q.w as f32])))
-            .map_err(err)?;
+        rec.log(
+            "world/camera",
+            &Transform3D::from_translation_rotation(
+                [t.x as f32, t.y as f32, t.z as f32],
+                Quaternion::from_xyzw([q.i as f32, q.j as f32, q.k as f32, q.w as f32]),
+            ),
+        )
+        .map_err(err)?;
         let (w, h) = (f.camera.width, f.camera.height);
         // rerun puts pixel centres at +0.5 (image corner at 0), like COLMAP.
         let pinhole = Pinhole::from_focal_length_and_resolution([f.camera.fx as f32, f.camera.fy as f32], [w as f32, h as f32])
@@ -74,8 +80,11 @@ fn log_all(path: &Path, frames: &[FrameGeometry], cloud: Option<&PointCloud>, me
             rec.log("world/camera/image/frame", &Image::from_rgb24(rgb, [w, h])).map_err(err)?;
         }
         let depth: Vec<f32> = f.depth.iter().map(|d| if d.is_finite() && *d > 0.0 { *d } else { 0.0 }).collect();
-        rec.log("world/camera/image/depth", &DepthImage::from_data_type_and_bytes(bytemuck::cast_slice(&depth).to_vec(), [w, h], ChannelDatatype::F32).with_meter(1.0))
-            .map_err(err)?;
+        rec.log(
+            "world/camera/image/depth",
+            &DepthImage::from_data_type_and_bytes(bytemuck::cast_slice(&depth).to_vec(), [w, h], ChannelDatatype::F32).with_meter(1.0),
+        )
+        .map_err(err)?;
         let mut sorted: Vec<f32> = f.confidence.iter().copied().filter(|c| c.is_finite()).collect();
         let top = if sorted.is_empty() {
             1.0

@@ -79,7 +79,15 @@ fn ply_is_read_back_by_plyfile_and_ply_rs() {
         assert_eq!(head[1].parse::<usize>().unwrap(), cloud.len());
         assert_eq!(head[2], "x,y,z,nx,ny,nz,red,green,blue,confidence,views,frame");
         let vals: Vec<f64> = lines.next().unwrap().split(' ').map(|v| v.parse().unwrap()).collect();
-        let want = [cloud.positions[k][0] as f64, cloud.positions[k][1] as f64, cloud.positions[k][2] as f64, cloud.confidence[k] as f64, cloud.colors[k][0] as f64, cloud.views[k] as f64, cloud.frame[k] as f64];
+        let want = [
+            cloud.positions[k][0] as f64,
+            cloud.positions[k][1] as f64,
+            cloud.positions[k][2] as f64,
+            cloud.confidence[k] as f64,
+            cloud.colors[k][0] as f64,
+            cloud.views[k] as f64,
+            cloud.frame[k] as f64,
+        ];
         for (a, b) in vals.iter().zip(want) {
             assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "plyfile read {vals:?}, wrote {want:?}");
         }

@@ -6,7 +6,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo};
+use super::{ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo, io_error};
 
 #[derive(Clone, Copy, Debug)]
 enum Chip {

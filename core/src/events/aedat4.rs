@@ -7,7 +7,7 @@ use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 use super::aedat4_generated::aedat_4 as fb;
-use super::{io_error, DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo};
+use super::{DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo, io_error};
 
 const MAGIC: &[u8] = b"#!AER-DAT4.0\r\n";
 /// Packets of real recordings are kilobytes to a few megabytes; anything larger is corrupt.
@@ -40,8 +40,7 @@ pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
     let mut header = vec![0u8; 4 + header_len as usize];
     header[..4].copy_from_slice(&len4);
     file.read_exact(&mut header[4..]).map_err(io_error(path))?;
-    let io_header = flatbuffers::size_prefixed_root::<fb::IOHeader>(&header)
-        .map_err(|e| bad(format!("IOHeader flatbuffer at byte 14: {e}")))?;
+    let io_header = flatbuffers::size_prefixed_root::<fb::IOHeader>(&header).map_err(|e| bad(format!("IOHeader flatbuffer at byte 14: {e}")))?;
     let compression = match io_header.compression().0 {
         0 => Compression::None,
         1 | 2 => Compression::Lz4,
@@ -50,14 +49,9 @@ pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
     };
     let description = io_header.info_node().unwrap_or("");
     let streams = parse_streams(description).map_err(|e| bad(format!("stream description XML: {e}")))?;
-    let events = streams
-        .iter()
-        .find(|s| s.type_id == "EVTS")
-        .ok_or_else(|| bad("no event stream (typeIdentifier EVTS) in the file".into()))?;
+    let events = streams.iter().find(|s| s.type_id == "EVTS").ok_or_else(|| bad("no event stream (typeIdentifier EVTS) in the file".into()))?;
     let geometry = match (events.size_x, events.size_y) {
-        (Some(w), Some(h)) => Some(
-            Geometry::checked(w, h).ok_or_else(|| bad(format!("event stream claims {w}x{h} pixels")))?,
-        ),
+        (Some(w), Some(h)) => Some(Geometry::checked(w, h).ok_or_else(|| bad(format!("event stream claims {w}x{h} pixels")))?),
         _ => None,
     };
     let mut metadata = vec![("compression".to_string(), format!("{compression:?}"))];
@@ -106,15 +100,9 @@ struct StreamDesc {
 
 fn parse_streams(xml: &str) -> std::result::Result<Vec<StreamDesc>, String> {
     let doc = roxmltree::Document::parse(xml).map_err(|e| e.to_string())?;
-    let out_info = doc
-        .descendants()
-        .find(|n| n.has_tag_name("node") && n.attribute("name") == Some("outInfo"))
-        .ok_or("no outInfo node")?;
+    let out_info = doc.descendants().find(|n| n.has_tag_name("node") && n.attribute("name") == Some("outInfo")).ok_or("no outInfo node")?;
     let attr = |node: roxmltree::Node, key: &str| -> Option<String> {
-        node.children()
-            .find(|c| c.has_tag_name("attr") && c.attribute("key") == Some(key))
-            .and_then(|c| c.text())
-            .map(|s| s.trim().to_string())
+        node.children().find(|c| c.has_tag_name("attr") && c.attribute("key") == Some(key)).and_then(|c| c.text()).map(|s| s.trim().to_string())
     };
     let mut streams = Vec::new();
     for node in out_info.children().filter(|n| n.has_tag_name("node")) {
@@ -195,19 +183,15 @@ impl Aedat4Decoder {
                     self.decompressed.extend_from_slice(&self.packet);
                     Ok(0)
                 }
-                Compression::Lz4 => {
-                    lz4_flex::frame::FrameDecoder::new(&self.packet[..]).take(limit).read_to_end(&mut self.decompressed)
-                }
-                Compression::Zstd => zstd::stream::read::Decoder::new(&self.packet[..])
-                    .and_then(|d| d.take(limit).read_to_end(&mut self.decompressed)),
+                Compression::Lz4 => lz4_flex::frame::FrameDecoder::new(&self.packet[..]).take(limit).read_to_end(&mut self.decompressed),
+                Compression::Zstd => zstd::stream::read::Decoder::new(&self.packet[..]).and_then(|d| d.take(limit).read_to_end(&mut self.decompressed)),
             };
             result.map_err(|e| self.corrupt(at, format!("{:?} packet does not decompress: {e}", self.compression)))?;
             let buf = &self.decompressed;
             if buf.len() < 12 || &buf[8..12] != b"EVTS" {
                 return Err(self.corrupt(at, "event packet lacks the EVTS flatbuffer identifier".into()));
             }
-            let packet = fb::size_prefixed_root_as_event_packet(buf)
-                .map_err(|e| self.corrupt(at, format!("event packet flatbuffer: {e}")))?;
+            let packet = fb::size_prefixed_root_as_event_packet(buf).map_err(|e| self.corrupt(at, format!("event packet flatbuffer: {e}")))?;
             self.pending.clear();
             self.pending_pos = 0;
             if let Some(elements) = packet.elements() {

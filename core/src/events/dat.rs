@@ -7,7 +7,7 @@ use std::io::{Seek, SeekFrom};
 use std::path::Path;
 
 use super::raw_header::read_percent_header;
-use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result, StreamInfo};
+use super::{ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result, StreamInfo, io_error};
 
 pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
     let header = read_percent_header(path, Format::Dat)?;
@@ -28,9 +28,7 @@ pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
             return Err(EventError::BadHeader {
                 path: path.to_path_buf(),
                 format: Format::Dat,
-                why: format!(
-                    "event type {ev_type} with record size {size} at byte {offset}; only CD events (type 0 or 12, 8 bytes) are supported"
-                ),
+                why: format!("event type {ev_type} with record size {size} at byte {offset}; only CD events (type 0 or 12, 8 bytes) are supported"),
             });
         }
         ev_size = size as usize;
@@ -38,14 +36,8 @@ pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
     }
     file.seek(SeekFrom::Start(offset)).map_err(io_error(path))?;
     let info = StreamInfo { path: path.to_path_buf(), format: Format::Dat, geometry, metadata: header.entries };
-    let decoder = DatDecoder {
-        input: ChunkReader::new(file, path, offset),
-        ev_size,
-        wraps: 0,
-        last_raw: None,
-        stats: DecodeStats::default(),
-        path: path.to_path_buf(),
-    };
+    let decoder =
+        DatDecoder { input: ChunkReader::new(file, path, offset), ev_size, wraps: 0, last_raw: None, stats: DecodeStats::default(), path: path.to_path_buf() };
     Ok((info, Box::new(decoder)))
 }
 

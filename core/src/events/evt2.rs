@@ -7,7 +7,7 @@ use std::fs::File;
 use std::io::{Seek, SeekFrom};
 use std::path::Path;
 
-use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result};
+use super::{ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result, io_error};
 
 const TIME_HIGH_LOOP: i64 = 1 << 34;
 const LOOP_THRESHOLD: i64 = (TIME_HIGH_LOOP - 64) - 10 * 64;
@@ -27,10 +27,7 @@ struct Evt2State {
 impl Evt2Decoder {
     pub(crate) fn new(mut file: File, path: &Path, offset: u64) -> Result<Self> {
         file.seek(SeekFrom::Start(offset)).map_err(io_error(path))?;
-        Ok(Self {
-            input: ChunkReader::new(file, path, offset),
-            state: Evt2State { time_high: 0, have_time: false, loops: 0, stats: DecodeStats::default() },
-        })
+        Ok(Self { input: ChunkReader::new(file, path, offset), state: Evt2State { time_high: 0, have_time: false, loops: 0, stats: DecodeStats::default() } })
     }
 }
 

@@ -10,7 +10,7 @@ use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
 use std::path::Path;
 
-use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result};
+use super::{ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result, io_error};
 
 const TIME_LOOP: i64 = 1 << 24;
 /// OpenEB counts a loop when the new time base is below the previous one by at least this.
@@ -37,16 +37,7 @@ impl Evt3Decoder {
         file.seek(SeekFrom::Start(offset)).map_err(io_error(path))?;
         Ok(Self {
             input: ChunkReader::new(file, path, offset),
-            state: Evt3State {
-            time_base: 0,
-            have_time: false,
-            loops: 0,
-            t: 0,
-            y: 0,
-            base_x: 0,
-            vect_pol: 0,
-            stats: DecodeStats::default(),
-            },
+            state: Evt3State { time_base: 0, have_time: false, loops: 0, t: 0, y: 0, base_x: 0, vect_pol: 0, stats: DecodeStats::default() },
         })
     }
 }
@@ -153,14 +144,7 @@ impl Decoder for Evt3Decoder {
                 break;
             }
             let cap = max - (len - start);
-            let (used, made) = self.state.decode_words(
-                self.input.available(),
-                &mut out.t[len..],
-                &mut out.x[len..],
-                &mut out.y[len..],
-                &mut out.p[len..],
-                cap,
-            );
+            let (used, made) = self.state.decode_words(self.input.available(), &mut out.t[len..], &mut out.x[len..], &mut out.y[len..], &mut out.p[len..], cap);
             len += made;
             self.input.consume(used);
         }
@@ -188,10 +172,7 @@ pub struct Evt3Writer<W: Write> {
 impl<W: Write> Evt3Writer<W> {
     /// Starts a file: writes the `%` header for a `width` x `height` sensor.
     pub fn new(mut out: W, width: u16, height: u16) -> std::io::Result<Self> {
-        write!(
-            out,
-            "% evt 3.0\n% format EVT3;height={height};width={width}\n% geometry {width}x{height}\n% integrator_name evrecon\n% end\n"
-        )?;
+        write!(out, "% evt 3.0\n% format EVT3;height={height};width={width}\n% geometry {width}x{height}\n% integrator_name evrecon\n% end\n")?;
         Ok(Self { out, words: Vec::with_capacity(1 << 16), time_high: None, time_low: -1, y: None, last_t: i64::MIN })
     }
 

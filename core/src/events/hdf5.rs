@@ -16,10 +16,7 @@ const FILTER_BLOSC: u16 = 32001;
 
 fn open_file(path: &Path) -> Result<Hdf5File> {
     let mut registry = hdf5_reader::FilterRegistry::new();
-    registry.register(
-        FILTER_BLOSC,
-        Box::new(|_f, data, _es| super::blosc::decode(data).map_err(hdf5_reader::error::Error::FilterError)),
-    );
+    registry.register(FILTER_BLOSC, Box::new(|_f, data, _es| super::blosc::decode(data).map_err(hdf5_reader::error::Error::FilterError)));
     let options = hdf5_reader::OpenOptions::default().with_filter_registry(registry);
     Hdf5File::open_with_options(path, options).map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: "/".into(), why: e.to_string() })
 }
@@ -57,9 +54,7 @@ struct AnyInt(i64);
 struct AnyFloat(f64);
 
 fn le_bytes(bytes: &[u8], size: usize, order: ByteOrder) -> hdf5_reader::error::Result<[u8; 8]> {
-    let src = bytes
-        .get(..size)
-        .ok_or_else(|| hdf5_reader::error::Error::InvalidData(format!("expected {size} bytes, got {}", bytes.len())))?;
+    let src = bytes.get(..size).ok_or_else(|| hdf5_reader::error::Error::InvalidData(format!("expected {size} bytes, got {}", bytes.len())))?;
     let mut b = [0u8; 8];
     b[..size].copy_from_slice(src);
     if order == ByteOrder::BigEndian {
@@ -209,7 +204,8 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
             let c = |n: &str| -> Result<Column> { Ok(Column { dataset: dataset(n)?, name: format!("/{n}"), col: None }) };
             let cols = [c("events/t")?, c("events/x")?, c("events/y")?, c("events/p")?];
             if let Ok(ds) = file.dataset("t_offset") {
-                let v = ds.read_array::<AnyInt>().map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: "/t_offset".into(), why: e.to_string() })?;
+                let v =
+                    ds.read_array::<AnyInt>().map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: "/t_offset".into(), why: e.to_string() })?;
                 t_offset = v.iter().next().map(|v| v.0).unwrap_or(0);
                 metadata.push(("t_offset".to_string(), t_offset.to_string()));
             }
@@ -217,7 +213,11 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
                 let n = ds.shape().first().copied().unwrap_or(0);
                 // 8 bytes a millisecond: a 1-hour recording is 29 MB, fine to hold.
                 if n <= 1 << 24 {
-                    let v = ds.read_array::<AnyInt>().map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: "/ms_to_idx".into(), why: e.to_string() })?;
+                    let v = ds.read_array::<AnyInt>().map_err(|e| EventError::Hdf5 {
+                        path: path.to_path_buf(),
+                        dataset: "/ms_to_idx".into(),
+                        why: e.to_string(),
+                    })?;
                     ms_to_idx = Some(v.iter().map(|v| v.0).collect());
                 }
             }
@@ -239,7 +239,11 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
             let name = if has(&file, "davis/left/events") { "davis/left/events" } else { "davis/right/events" };
             let ds = dataset(name)?;
             if ds.shape().len() != 2 || ds.shape()[1] < 4 {
-                return Err(EventError::Hdf5 { path: path.to_path_buf(), dataset: format!("/{name}"), why: format!("shape {:?}, expected [N, 4] (x, y, t, p)", ds.shape()) });
+                return Err(EventError::Hdf5 {
+                    path: path.to_path_buf(),
+                    dataset: format!("/{name}"),
+                    why: format!("shape {:?}, expected [N, 4] (x, y, t, p)", ds.shape()),
+                });
             }
             let c = |k: u64| Column { dataset: ds.clone(), name: format!("/{name}[:, {k}]"), col: Some(k) };
             geometry = Some(Geometry { width: 346, height: 260 });
@@ -263,10 +267,7 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
     let t_seconds = cols[0].is_float();
     metadata.push(("events".into(), len.to_string()));
     let info = StreamInfo { path: path.to_path_buf(), format, geometry, metadata };
-    Ok((
-        info,
-        Box::new(Hdf5Decoder { path: path.to_path_buf(), format, cols, len, pos: 0, t_offset, t_seconds, ms_to_idx, stats: DecodeStats::default() }),
-    ))
+    Ok((info, Box::new(Hdf5Decoder { path: path.to_path_buf(), format, cols, len, pos: 0, t_offset, t_seconds, ms_to_idx, stats: DecodeStats::default() })))
 }
 
 impl Decoder for Hdf5Decoder {
@@ -293,7 +294,12 @@ impl Decoder for Hdf5Decoder {
         };
         let n = (end - start) as usize;
         if t.len() != n || x.len() != n || y.len() != n || p.len() != n {
-            return Err(EventError::Corrupt { path, format: self.format, location: format!("rows {start}..{end}"), why: "columns returned different lengths".into() });
+            return Err(EventError::Corrupt {
+                path,
+                format: self.format,
+                location: format!("rows {start}..{end}"),
+                why: "columns returned different lengths".into(),
+            });
         }
         for i in 0..n {
             let (xi, yi) = (x[i], y[i]);

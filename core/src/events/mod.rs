@@ -17,9 +17,9 @@ mod blosc;
 mod dat;
 mod evt2;
 mod evt3;
-mod hdf5;
 #[cfg(feature = "hdf5-write")]
 mod h5_writer;
+mod hdf5;
 #[cfg(feature = "hdf5-write")]
 pub use h5_writer::DsecWriter;
 mod nmnist;
@@ -58,12 +58,7 @@ pub struct EventBatch {
 impl EventBatch {
     /// An empty batch with room for `n` events.
     pub fn with_capacity(n: usize) -> Self {
-        Self {
-            x: Vec::with_capacity(n),
-            y: Vec::with_capacity(n),
-            t: Vec::with_capacity(n),
-            p: Vec::with_capacity(n),
-        }
+        Self { x: Vec::with_capacity(n), y: Vec::with_capacity(n), t: Vec::with_capacity(n), p: Vec::with_capacity(n) }
     }
 
     /// Number of events in the batch.
@@ -123,10 +118,7 @@ impl Geometry {
     /// Checks a claimed size against [`MAX_SENSOR_SIDE`].
     pub fn checked(width: u64, height: u64) -> Option<Geometry> {
         let max = MAX_SENSOR_SIDE as u64;
-        (width > 0 && height > 0 && width <= max && height <= max).then(|| Geometry {
-            width: width as u16,
-            height: height as u16,
-        })
+        (width > 0 && height > 0 && width <= max && height <= max).then(|| Geometry { width: width as u16, height: height as u16 })
     }
 
     /// Parses `WxH` (also `W,H` or `W H`).
@@ -288,7 +280,7 @@ pub enum EventError {
     #[error(
         "{path}: timestamps are not in time order: event {index} has t = {t_us} us after {previous_us} us \
          (a step back of {} us, more than the {tolerance_us} us tolerated); sort the file first",
-        previous_us - t_us
+        previous_us.saturating_sub(*t_us)
     )]
     NonMonotonic {
         /// The file.
@@ -363,13 +355,7 @@ pub struct OpenOptions {
 
 impl Default for OpenOptions {
     fn default() -> Self {
-        Self {
-            format: None,
-            geometry: None,
-            text: TextOptions::default(),
-            batch_events: DEFAULT_BATCH_EVENTS,
-            time_jitter_tolerance_us: 1000,
-        }
+        Self { format: None, geometry: None, text: TextOptions::default(), batch_events: DEFAULT_BATCH_EVENTS, time_jitter_tolerance_us: 1000 }
     }
 }
 
@@ -498,7 +484,7 @@ impl EventStream {
                 self.seek_to = None;
             }
             if t < self.max_t {
-                if self.max_t - t > self.tolerance_us {
+                if self.max_t.saturating_sub(t) > self.tolerance_us {
                     return Err(EventError::NonMonotonic {
                         path: self.info.path.clone(),
                         index: self.emitted + k as u64,
@@ -628,20 +614,14 @@ pub fn detect_format(path: &Path) -> Result<Format> {
         "npz" => return Ok(Format::Npz),
         "txt" | "csv" => return Ok(Format::Text),
         "raw" => {
-            return Err(EventError::UnknownFormat {
-                path: path.to_path_buf(),
-                why: "a .raw file without an `% evt` header line".into(),
-            });
+            return Err(EventError::UnknownFormat { path: path.to_path_buf(), why: "a .raw file without an `% evt` header line".into() });
         }
         _ => {}
     }
     if text::looks_like_text(&head) {
         return Ok(Format::Text);
     }
-    Err(EventError::UnknownFormat {
-        path: path.to_path_buf(),
-        why: format!("no known magic bytes and extension {:?}", ext),
-    })
+    Err(EventError::UnknownFormat { path: path.to_path_buf(), why: format!("no known magic bytes and extension {:?}", ext) })
 }
 
 /// A buffered, offset-tracking reader of a file's payload shared by the binary decoders.
@@ -660,15 +640,7 @@ impl ChunkReader {
     const CHUNK: usize = 1 << 20;
 
     pub(crate) fn new(file: File, path: &Path, offset: u64) -> Self {
-        Self {
-            file,
-            path: path.to_path_buf(),
-            buf: vec![0; Self::CHUNK],
-            start: 0,
-            end: 0,
-            base_offset: offset,
-            eof: false,
-        }
+        Self { file, path: path.to_path_buf(), buf: vec![0; Self::CHUNK], start: 0, end: 0, base_offset: offset, eof: false }
     }
 
     /// Unconsumed bytes currently buffered.
@@ -701,10 +673,7 @@ impl ChunkReader {
             self.buf.resize(min, 0);
         }
         while self.end < self.buf.len() {
-            let n = self.file.read(&mut self.buf[self.end..]).map_err(|source| EventError::Io {
-                path: self.path.clone(),
-                source,
-            })?;
+            let n = self.file.read(&mut self.buf[self.end..]).map_err(|source| EventError::Io { path: self.path.clone(), source })?;
             if n == 0 {
                 self.eof = true;
                 break;

@@ -4,7 +4,7 @@
 use std::fs::File;
 use std::path::Path;
 
-use super::{io_error, ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result, StreamInfo};
+use super::{ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result, StreamInfo, io_error};
 
 pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
     let file = File::open(path).map_err(io_error(path))?;

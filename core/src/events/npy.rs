@@ -11,7 +11,7 @@ use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-use super::{io_error, DecodeStats, Decoder, EventBatch, EventError, Format, Result, StreamInfo};
+use super::{DecodeStats, Decoder, EventBatch, EventError, Format, Result, StreamInfo, io_error};
 
 const MAX_HEADER: usize = 1 << 20;
 
@@ -296,10 +296,7 @@ struct Column {
 }
 
 fn field_named(fields: &[(String, usize, Scalar)], names: &[&str]) -> Option<Column> {
-    fields
-        .iter()
-        .find(|(n, _, _)| names.contains(&n.to_ascii_lowercase().as_str()))
-        .map(|&(_, offset, scalar)| Column { offset, scalar })
+    fields.iter().find(|(n, _, _)| names.contains(&n.to_ascii_lowercase().as_str())).map(|&(_, offset, scalar)| Column { offset, scalar })
 }
 
 const T_NAMES: &[&str] = &["t", "ts", "timestamp", "time", "t_us"];
@@ -384,9 +381,7 @@ impl Decoder for NpyDecoder {
                 let rec = |k: usize, i: usize| &streams[k].buf[i * streams[k].record..];
                 for i in 0..n {
                     match (coord(cols[1], rec(1, i)), coord(cols[2], rec(2, i))) {
-                        (Some(x), Some(y)) => {
-                            out.push(to_us(cols[0], rec(0, i), self.t_seconds), x, y, polarity(cols[3], rec(3, i)))
-                        }
+                        (Some(x), Some(y)) => out.push(to_us(cols[0], rec(0, i), self.t_seconds), x, y, polarity(cols[3], rec(3, i))),
                         _ => self.stats.outside_sensor += 1,
                     }
                 }
@@ -408,9 +403,8 @@ fn bad(path: &Path, format: Format, why: String) -> EventError {
 fn record_columns(h: &NpyHeader, path: &Path, format: Format, what: &str) -> Result<([Column; 4], u64)> {
     if !h.fields.is_empty() {
         let find = |names: &[&str], label: &str| {
-            field_named(&h.fields, names).ok_or_else(|| {
-                bad(path, format, format!("{what}: no {label} field among {:?}", h.fields.iter().map(|f| &f.0).collect::<Vec<_>>()))
-            })
+            field_named(&h.fields, names)
+                .ok_or_else(|| bad(path, format, format!("{what}: no {label} field among {:?}", h.fields.iter().map(|f| &f.0).collect::<Vec<_>>())))
         };
         let cols = [find(T_NAMES, "time")?, find(X_NAMES, "x")?, find(Y_NAMES, "y")?, find(P_NAMES, "polarity")?];
         let n = h.shape.iter().product();

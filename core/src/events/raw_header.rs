@@ -4,7 +4,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 
-use super::{io_error, Decoder, EventError, Format, Geometry, Result, StreamInfo};
+use super::{Decoder, EventError, Format, Geometry, Result, StreamInfo, io_error};
 
 /// A parsed `%`-line header.
 pub(crate) struct PercentHeader {
@@ -40,11 +40,7 @@ pub(crate) fn read_percent_header(path: &Path, format: Format) -> Result<Percent
             });
         }
         if line.last() != Some(&b'\n') {
-            return Err(EventError::Truncated {
-                path: path.to_path_buf(),
-                format,
-                why: format!("the header line at byte {} has no end", len - n as u64),
-            });
+            return Err(EventError::Truncated { path: path.to_path_buf(), format, why: format!("the header line at byte {} has no end", len - n as u64) });
         }
         let text = String::from_utf8_lossy(&line[1..]).trim().to_string();
         if text.eq_ignore_ascii_case("end") {
@@ -69,9 +65,7 @@ impl PercentHeader {
     pub(crate) fn geometry(&self, path: &Path, format: Format) -> Result<Option<Geometry>> {
         let bad = |why: String| EventError::BadHeader { path: path.to_path_buf(), format, why };
         if let Some(g) = self.get("geometry") {
-            return Geometry::parse(g)
-                .map(Some)
-                .ok_or_else(|| bad(format!("geometry {g:?} is not WIDTHxHEIGHT within {0}x{0}", super::MAX_SENSOR_SIDE)));
+            return Geometry::parse(g).map(Some).ok_or_else(|| bad(format!("geometry {g:?} is not WIDTHxHEIGHT within {0}x{0}", super::MAX_SENSOR_SIDE)));
         }
         if let Some(f) = self.get("format") {
             let mut w = None;
@@ -86,17 +80,13 @@ impl PercentHeader {
                 }
             }
             if let (Some(w), Some(h)) = (w, h) {
-                return Geometry::checked(w, h)
-                    .map(Some)
-                    .ok_or_else(|| bad(format!("format line claims {w}x{h} pixels")));
+                return Geometry::checked(w, h).map(Some).ok_or_else(|| bad(format!("format line claims {w}x{h} pixels")));
             }
         }
         if let (Some(w), Some(h)) = (self.get("width"), self.get("height")) {
             let (w, h) = (w.parse::<u64>().ok(), h.parse::<u64>().ok());
             if let (Some(w), Some(h)) = (w, h) {
-                return Geometry::checked(w, h)
-                    .map(Some)
-                    .ok_or_else(|| bad(format!("header claims {w}x{h} pixels")));
+                return Geometry::checked(w, h).map(Some).ok_or_else(|| bad(format!("header claims {w}x{h} pixels")));
             }
         }
         let plugin = self.get("plugin_name").unwrap_or("").to_ascii_lowercase();

@@ -7,7 +7,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 
-use super::{io_error, DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo};
+use super::{DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo, io_error};
 
 /// Which column holds what.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -244,12 +244,7 @@ impl TextDecoder {
             tok[n] = s;
             n += 1;
         }
-        let corrupt = |why: String| EventError::Corrupt {
-            path: self.path.clone(),
-            format: Format::Text,
-            location: format!("line {}", self.line_no),
-            why,
-        };
+        let corrupt = |why: String| EventError::Corrupt { path: self.path.clone(), format: Format::Text, location: format!("line {}", self.line_no), why };
         let [ti, xi, yi, pi] = self.columns;
         if n <= ti.max(xi).max(yi).max(pi) {
             return Err(corrupt(format!("{n} columns, expected at least 4: {l:?}")));

@@ -26,7 +26,8 @@ impl CameraHead {
     pub fn new(cfg: &VggtConfig, vb: VarBuilder) -> Result<Self> {
         let d = 2 * cfg.embed_dim;
         let h = &cfg.camera_head;
-        let spec = BlockSpec { dim: d, num_heads: h.num_heads, mlp_ratio: h.mlp_ratio, qkv_bias: true, proj_bias: true, ffn_bias: true, qk_norm: false, eps: 1e-5 };
+        let spec =
+            BlockSpec { dim: d, num_heads: h.num_heads, mlp_ratio: h.mlp_ratio, qkv_bias: true, proj_bias: true, ffn_bias: true, qk_norm: false, eps: 1e-5 };
         Ok(Self {
             trunk: (0..h.trunk_depth).map(|i| Block::new(spec, vb.pp("trunk").pp(i))).collect::<Result<_>>()?,
             token_norm: LayerNorm::new(d, 1e-5, vb.pp("token_norm"))?,

@@ -2,7 +2,7 @@
 //! pyramid, fused by RefineNet blocks, upsampled to the input size; sin/cos position
 //! embeddings added at two places; activations exp / inv_log and confidence 1 + exp.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 use super::config::DptConfig;

@@ -3,7 +3,7 @@
 //! query-tiled so long global sequences never materialise all score matrices), LayerScale and
 //! the pre-norm block. Module and key names follow the reference exactly.
 
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::weights::LoraPair;
@@ -323,11 +323,6 @@ impl Block {
 
     /// Every Linear of the block (attention and MLP), for LoRA.
     pub fn linears_mut(&mut self) -> [(&'static str, &mut Linear); 4] {
-        [
-            ("attn.qkv", &mut self.attn.qkv),
-            ("attn.proj", &mut self.attn.proj),
-            ("mlp.fc1", &mut self.mlp.fc1),
-            ("mlp.fc2", &mut self.mlp.fc2),
-        ]
+        [("attn.qkv", &mut self.attn.qkv), ("attn.proj", &mut self.attn.proj), ("mlp.fc1", &mut self.mlp.fc1), ("mlp.fc2", &mut self.mlp.fc2)]
     }
 }

@@ -137,17 +137,13 @@ impl Vggt {
     /// [+ `adapter_model.safetensors` with `adapter_config.json`, merged].
     pub fn load_dir(dir: &Path, device: &Device) -> Result<Self, ModelError> {
         let cfg_path = dir.join(CONFIG_FILE);
-        let text = std::fs::read_to_string(&cfg_path).map_err(|e| ModelError::Config {
-            path: cfg_path.clone(),
-            why: format!("{e}; a model directory holds config.json and weights.safetensors"),
+        let text = std::fs::read_to_string(&cfg_path)
+            .map_err(|e| ModelError::Config { path: cfg_path.clone(), why: format!("{e}; a model directory holds config.json and weights.safetensors") })?;
+        let config: VggtConfig =
+            serde_json::from_str(&text).map_err(|e| ModelError::Config { path: cfg_path.clone(), why: format!("not a VGGT config: {e}") })?;
+        let weights = [WEIGHTS_FILE, "model.safetensors", "weights.pt", "model.pt"].iter().map(|n| dir.join(n)).find(|p| p.exists()).ok_or_else(|| {
+            ModelError::Config { path: dir.to_path_buf(), why: format!("no {WEIGHTS_FILE} (or model.safetensors / model.pt) in the model directory") }
         })?;
-        let config: VggtConfig = serde_json::from_str(&text)
-            .map_err(|e| ModelError::Config { path: cfg_path.clone(), why: format!("not a VGGT config: {e}") })?;
-        let weights = [WEIGHTS_FILE, "model.safetensors", "weights.pt", "model.pt"]
-            .iter()
-            .map(|n| dir.join(n))
-            .find(|p| p.exists())
-            .ok_or_else(|| ModelError::Config { path: dir.to_path_buf(), why: format!("no {WEIGHTS_FILE} (or model.safetensors / model.pt) in the model directory") })?;
         let mut ckpt = Checkpoint::open(&weights)?;
         let adapter = dir.join(ADAPTER_FILE);
         if adapter.exists() {

@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use candle_core::{DType, Device, Shape, Tensor};
-use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
+use candle_nn::var_builder::SimpleBackend;
 
 /// What went wrong loading a model.
 #[derive(Debug, thiserror::Error)]
@@ -75,8 +75,8 @@ impl LoraAdapter {
         let (mut r, mut alpha) = (16usize, 32f64);
         let cfg_path = path.with_file_name("adapter_config.json");
         if let Ok(text) = std::fs::read_to_string(&cfg_path) {
-            let v: serde_json::Value = serde_json::from_str(&text)
-                .map_err(|e| WeightError::File { path: cfg_path.clone(), why: format!("not valid JSON: {e}") })?;
+            let v: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| WeightError::File { path: cfg_path.clone(), why: format!("not valid JSON: {e}") })?;
             if let Some(x) = v.get("r").and_then(|x| x.as_u64()) {
                 r = x as usize;
             }
@@ -304,8 +304,7 @@ impl Checkpoint {
         let b = &self.backend.0;
         let mut problems = b.problems.lock().unwrap().clone();
         let used = b.used.lock().unwrap();
-        let mut unexpected: Vec<&String> =
-            b.shapes.keys().filter(|k| !used.contains(*k) && !IGNORED.iter().any(|p| k.starts_with(p))).collect();
+        let mut unexpected: Vec<&String> = b.shapes.keys().filter(|k| !used.contains(*k) && !IGNORED.iter().any(|p| k.starts_with(p))).collect();
         unexpected.sort();
         for k in unexpected {
             problems.push(format!("  unexpected: {k} {:?} (not part of this architecture)", b.shapes[k]));
@@ -328,10 +327,7 @@ impl Checkpoint {
             problems.push(format!("  ... and {} more ({total} problems in all)", total - MAX_LISTED));
         }
         if missing * 2 > used.len() {
-            problems.push(format!(
-                "  most keys are missing ({missing} of {}): is this checkpoint for another architecture? pass its config.json",
-                used.len()
-            ));
+            problems.push(format!("  most keys are missing ({missing} of {}): is this checkpoint for another architecture? pass its config.json", used.len()));
         }
         Err(WeightError::Mismatch { path: b.path.clone(), problems })
     }

@@ -97,11 +97,8 @@ impl EventSimulator {
             let delta = l1 - l0;
             if delta != 0.0 {
                 loop {
-                    let (target, pol) = if l1 > self.reference[i] {
-                        (self.reference[i] + self.c_pos[i], 1u8)
-                    } else {
-                        (self.reference[i] - self.c_neg[i], 0u8)
-                    };
+                    let (target, pol) =
+                        if l1 > self.reference[i] { (self.reference[i] + self.c_pos[i], 1u8) } else { (self.reference[i] - self.c_neg[i], 0u8) };
                     let crossed = if pol == 1 { l1 >= target } else { l1 <= target };
                     if !crossed {
                         break;

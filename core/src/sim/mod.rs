@@ -150,10 +150,9 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> SimError + '_ {
 /// Builds the scene and the camera path of a config.
 pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError> {
     let (builder, default_path): (SceneBuilder, Trajectory) = match &config.scene {
-        SceneKind::Street => (
-            scene::street(config.seed),
-            Trajectory::Forward { speed: 6.0, height: 1.5, sway: 0.4, phase: (config.seed % 628) as f64 / 100.0 },
-        ),
+        SceneKind::Street => {
+            (scene::street(config.seed), Trajectory::Forward { speed: 6.0, height: 1.5, sway: 0.4, phase: (config.seed % 628) as f64 / 100.0 })
+        }
         SceneKind::Orbit => (
             scene::orbit(config.seed),
             Trajectory::Orbit { radius: 3.2, height: 1.6, target: [0.0, 0.0, 0.4], period: 8.0, phase: (config.seed % 628) as f64 / 100.0 },
@@ -176,7 +175,10 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError>
         SceneKind::Edge => {
             let mut b = SceneBuilder::default();
             // A plane at y = 4 m facing -y, step edge at x = 0.
-            b.quad([[-20.0, 4.0, -20.0], [-20.0, 4.0, 20.0], [20.0, 4.0, 20.0], [20.0, 4.0, -20.0]], Material { color: [1.0, 1.0, 1.0], pattern: Pattern::Step, seed: 0 });
+            b.quad(
+                [[-20.0, 4.0, -20.0], [-20.0, 4.0, 20.0], [20.0, 4.0, 20.0], [20.0, 4.0, -20.0]],
+                Material { color: [1.0, 1.0, 1.0], pattern: Pattern::Step, seed: 0 },
+            );
             let start = trajectory::look_at(nalgebra::Point3::new(-1.0, 0.0, 0.0), nalgebra::Point3::new(-1.0, 1.0, 0.0));
             let end = trajectory::look_at(nalgebra::Point3::new(1.0, 0.0, 0.0), nalgebra::Point3::new(1.0, 1.0, 0.0));
             (b, Trajectory::Samples(vec![(0.0, start), (config.duration_s.max(1e-3), end)]))
@@ -286,7 +288,8 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
         let name = format!("{:06}", *frame_index);
         let rgb: Vec<u8> = view.rgb.iter().flat_map(|c| c.map(srgb8)).collect();
         let png = out.join("frames").join(format!("{name}.png"));
-        image::save_buffer(&png, &rgb, w as u32, h as u32, image::ColorType::Rgb8).map_err(|e| SimError::Io { path: png.clone(), source: std::io::Error::other(e) })?;
+        image::save_buffer(&png, &rgb, w as u32, h as u32, image::ColorType::Rgb8)
+            .map_err(|e| SimError::Io { path: png.clone(), source: std::io::Error::other(e) })?;
         let npy = out.join("depth").join(format!("{name}.npy"));
         let mut f = std::io::BufWriter::new(std::fs::File::create(&npy).map_err(io(&npy))?);
         write_npy_f32(&mut f, &view.depth, h, w).map_err(io(&npy))?;

@@ -135,7 +135,11 @@ impl Material {
                 if window { 0.12 + 0.1 * n } else { 0.7 + 0.3 * n }
             }
             Pattern::Step => {
-                if u < 0.0 { 0.2 } else { 0.8 }
+                if u < 0.0 {
+                    0.2
+                } else {
+                    0.8
+                }
             }
         };
         self.color.map(|c| (c * k).clamp(0.0, 1.0))
@@ -319,7 +323,11 @@ pub fn street(seed: u64) -> SceneBuilder {
         let side = if rng.random_bool(0.5) { -1.0 } else { 1.0 };
         let x = side * rng.random_range(half_width - 2.6..half_width - 1.0);
         let (w, l, h) = (rng.random_range(1.4..2.0f32), rng.random_range(2.0..4.5f32), rng.random_range(1.0..1.8f32));
-        let m = Material { color: [rng.random_range(0.2..1.0), rng.random_range(0.2..1.0), rng.random_range(0.2..1.0)], pattern: Pattern::Checker { cell: rng.random_range(0.2..0.5) }, seed: s(&mut rng) };
+        let m = Material {
+            color: [rng.random_range(0.2..1.0), rng.random_range(0.2..1.0), rng.random_range(0.2..1.0)],
+            pattern: Pattern::Checker { cell: rng.random_range(0.2..0.5) },
+            seed: s(&mut rng),
+        };
         b.cuboid([x - w / 2.0, y, 0.0], [x + w / 2.0, y + l, h], m);
     }
     // Poles along both kerbs.

@@ -61,7 +61,9 @@ impl Shake {
     }
 
     fn angles(&self, t: f64) -> Vector3<f64> {
-        Vector3::from_fn(|a, _| (0..3).map(|k| (std::f64::consts::TAU * self.freqs[a][k] * t + self.phases[a][k]).sin() / (k + 1) as f64).sum::<f64>() * self.amplitude / 1.8)
+        Vector3::from_fn(|a, _| {
+            (0..3).map(|k| (std::f64::consts::TAU * self.freqs[a][k] * t + self.phases[a][k]).sin() / (k + 1) as f64).sum::<f64>() * self.amplitude / 1.8
+        })
     }
 }
 
