@@ -300,7 +300,9 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     write_point_cloud(&dir.join("scene.ply"), &cloud, PlyEncoding::Binary)?;
     if let Some(m) = mesh.as_ref().filter(|m| !m.triangles.is_empty()) {
         write_mesh(&dir.join("mesh.ply"), m, PlyEncoding::Binary)?;
+        write_glb(&dir.join("mesh.glb"), &GlbContent { cloud: None, mesh: Some(m), cameras: &[], frustum_size: 0.0, max_points: None })?;
         outputs.push("mesh.ply".into());
+        outputs.push("mesh.glb".into());
     }
     let content = GlbContent { cloud: Some(&cloud), mesh: mesh.as_ref(), cameras: &frames, frustum_size: 0.03 * extent, max_points: s.max_points };
     write_glb(&dir.join("scene.glb"), &content)?;

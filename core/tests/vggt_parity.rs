@@ -170,6 +170,30 @@ mod lora_and_errors {
         path
     }
 
+    /// A PyTorch `.pt` state dict of the same weights (written by a stdlib-only script in the
+    /// layout torch.save uses) gives bit-identical predictions.
+    #[test]
+    fn pytorch_pt_state_dict_loads_like_safetensors() {
+        let dir = tempfile::tempdir().unwrap();
+        let pt = dir.path().join("model.pt");
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/support/safetensors_to_pt.py");
+        let out = std::process::Command::new("python3")
+            .arg(&script)
+            .arg(fixture().join("weights.safetensors"))
+            .arg(&pt)
+            .output()
+            .expect("python3 is needed for this test");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let images = &load("input.safetensors")["images"];
+        let from = |path: &std::path::Path| {
+            let ck = Checkpoint::open(path).unwrap_or_else(|e| panic!("{e}"));
+            Vggt::new(config(), &ck, &Device::Cpu).unwrap().forward(images, false).unwrap().depth
+        };
+        let a = values(&from(&fixture().join("weights.safetensors")));
+        let b = values(&from(&pt));
+        assert_eq!(a, b, ".pt and safetensors weights must give the same depth");
+    }
+
     #[test]
     fn lora_merged_equals_unmerged_and_changes_the_output() {
         let dir = tempfile::tempdir().unwrap();
