@@ -112,7 +112,7 @@ fn without_a_model_it_says_how_to_get_one_and_writes_nothing() {
 fn settings_file_is_read_and_flags_win() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("run.toml");
-    std::fs::write(&cfg, "geometry = \"gt\"\nvoxel = 0.5\nmesh = false\n").unwrap();
+    std::fs::write(&cfg, "geometry = \"gt\"\nvoxel = 0.5\nmesh = false\n[tsdf]\ntrunc_voxels = 4.0\n[align]\nhuber_relative = 0.2\n").unwrap();
     let out_dir = tmp.path().join("o");
     let out = run(&["reconstruct", "-q", "--voxel", "0.25", "--config"], &[&cfg, &samples().join("orbit"), Path::new("--out"), &out_dir]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -120,6 +120,9 @@ fn settings_file_is_read_and_flags_win() {
     assert_eq!(report["settings"]["voxel"], 0.25, "the flag wins over the file");
     assert_eq!(report["fusion"]["voxel"], 0.25);
     assert_eq!(report["settings"]["mesh"], false, "the file's setting is used");
+    assert_eq!(report["settings"]["tsdf"]["trunc_voxels"], 4.0, "a partial table keeps the other defaults");
+    assert_eq!(report["settings"]["tsdf"]["allocation_stride"], 4);
+    assert_eq!(report["settings"]["align"]["huber_relative"], 0.2);
     assert!(!out_dir.join("mesh.ply").exists());
     // --scale multiplies the geometry (a known metric scale) and the report says so.
     let scaled = tmp.path().join("scaled");

@@ -23,6 +23,7 @@ pub enum Estimator {
 
 /// Settings of one alignment.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct AlignOptions {
     /// Scale estimator.
     pub estimator: Estimator,

@@ -16,6 +16,7 @@ use rayon::prelude::*;
 
 /// Multi-view geometric consistency settings (MVSNet defaults).
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ConsistencyOptions {
     /// Source frames checked per reference frame (nearest in the sequence).
     pub neighbours: usize,
@@ -35,6 +36,7 @@ impl Default for ConsistencyOptions {
 
 /// Statistical outlier removal settings (Open3D semantics).
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct OutlierOptions {
     /// Neighbours (the point itself included).
     pub neighbours: usize,
@@ -50,6 +52,7 @@ impl Default for OutlierOptions {
 
 /// Fusion settings.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct FusionOptions {
     /// Drop pixels below this percentile of their frame's confidence (0 = off).
     pub conf_percentile: f64,

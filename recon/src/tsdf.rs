@@ -18,6 +18,7 @@ const BLOCK_VOXELS: usize = (BLOCK * BLOCK * BLOCK) as usize;
 
 /// TSDF settings.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct TsdfOptions {
     /// Voxel size (scene units); `None` = scene extent / 512.
     pub voxel: Option<f64>,
