@@ -340,79 +340,175 @@ fn normal_at(f: &FrameGeometry, u: usize, v: usize) -> Option<Vector3<f64>> {
     Some(n)
 }
 
-/// Fuses frames (already in one global frame) into a point cloud.
+/// Fuses frames (already in one global frame) into a point cloud: [`Fusion`] over all of
+/// them, with the automatic voxel size from all frames' extent.
 pub fn fuse(frames: &[FrameGeometry], opts: &FusionOptions, mut progress: impl FnMut(usize)) -> (PointCloud, FusionReport) {
-    let mut report = FusionReport { frames: frames.len(), ..Default::default() };
-    report.scene_extent = sample_extent(frames);
-    let voxel = match opts.voxel {
-        Some(v) => v.max(0.0),
-        None => report.scene_extent / 1024.0,
-    };
-    report.voxel = voxel;
-    let mut grid: VoxelMap = HashMap::with_hasher(FixedState::default());
-    let mut raw = PointCloud::default();
-    let batch = (rayon::current_num_threads() * 2).max(2);
-    for start in (0..frames.len()).step_by(batch) {
-        let end = (start + batch).min(frames.len());
-        let results: Vec<FramePoints> = (start..end).into_par_iter().map(|r| frame_points(frames, r, opts, voxel)).collect();
-        for (k, fp) in results.into_iter().enumerate() {
-            let frame_index = frames[start + k].index as u32;
-            report.pixels += frames[start + k].depth.len() as u64;
-            report.no_depth += fp.no_depth;
-            report.low_confidence += fp.low_confidence;
-            report.out_of_range += fp.out_of_range;
-            report.inconsistent += fp.inconsistent;
-            report.consistent_ratio.push(fp.consistent_ratio);
-            report.points_before_voxel += fp.kept;
-            for (key, v) in fp.voxels {
-                let e = grid.entry(key).or_insert(VoxelSum { frame: v.frame, ..Default::default() });
-                for a in 0..3 {
-                    e.pos[a] += v.pos[a];
-                    e.color[a] += v.color[a];
-                    e.normal[a] += v.normal[a];
-                }
-                e.conf += v.conf;
-                e.views = e.views.max(v.views);
-                e.count += v.count;
-            }
-            for (p, color, normal, conf, views) in fp.points {
-                raw.positions.push([p.x as f32, p.y as f32, p.z as f32]);
-                raw.colors.push(color);
-                raw.normals.push(normal);
-                raw.confidence.push(conf);
-                raw.views.push(views);
-                raw.frame.push(frame_index);
-            }
-            progress(start + k + 1);
+    let extent = sample_extent(frames);
+    let mut fusion = Fusion::new(opts.clone(), extent);
+    for f in frames {
+        fusion.push(f.clone());
+        progress(fusion.report.frames);
+    }
+    let out = fusion.finish();
+    progress(frames.len());
+    out
+}
+
+/// Streaming fusion: frames arrive in sequence order; each is checked against its
+/// `neighbours` nearest frames once those have arrived, merged into the voxel grid, and
+/// dropped when no later frame needs it. Memory: the voxel grid plus `2 x neighbours + batch`
+/// frames, whatever the sequence length. Gives the same bytes as [`fuse`] with the same voxel.
+pub struct Fusion {
+    opts: FusionOptions,
+    voxel: f64,
+    /// Frames not yet dropped; `window[0]` is the frame at sequence position `front`.
+    window: std::collections::VecDeque<FrameGeometry>,
+    front: usize,
+    /// Sequence position of the next frame to fuse.
+    next: usize,
+    received: usize,
+    grid: VoxelMap,
+    raw: PointCloud,
+    /// Counters so far (`frames` counts frames fused).
+    pub report: FusionReport,
+}
+
+impl Fusion {
+    /// A fusion with these settings; `scene_extent` sizes the automatic voxel (extent / 1024)
+    /// when `opts.voxel` is `None` (estimate it from the first frames when streaming).
+    pub fn new(opts: FusionOptions, scene_extent: f64) -> Self {
+        let voxel = match opts.voxel {
+            Some(v) => v.max(0.0),
+            None => scene_extent / 1024.0,
+        };
+        let report = FusionReport { scene_extent, voxel, ..Default::default() };
+        Fusion {
+            opts,
+            voxel,
+            window: std::collections::VecDeque::new(),
+            front: 0,
+            next: 0,
+            received: 0,
+            grid: HashMap::with_hasher(FixedState::default()),
+            raw: PointCloud::default(),
+            report,
         }
     }
-    let mut cloud = if voxel > 0.0 {
-        let mut cells: Vec<([i64; 3], VoxelSum)> = grid.into_iter().collect();
-        cells.sort_unstable_by_key(|c| c.0);
-        let mut pc = PointCloud::default();
-        for (_, c) in cells {
-            let n = c.count as f64;
-            pc.positions.push([(c.pos[0] / n) as f32, (c.pos[1] / n) as f32, (c.pos[2] / n) as f32]);
-            pc.colors.push([(c.color[0] as f64 / n).round() as u8, (c.color[1] as f64 / n).round() as u8, (c.color[2] as f64 / n).round() as u8]);
-            let nv = Vector3::new(c.normal[0], c.normal[1], c.normal[2]);
-            let len = nv.norm();
-            pc.normals.push(if len > 0.0 { [nv.x / len, nv.y / len, nv.z / len] } else { [0.0; 3] });
-            pc.confidence.push((c.conf / n) as f32);
-            pc.views.push(c.views);
-            pc.frame.push(c.frame);
-        }
-        pc
-    } else {
-        raw
-    };
-    report.points_after_voxel = cloud.len() as u64;
-    if let Some(o) = &opts.outliers {
-        let keep = statistical_inliers(&cloud.positions, o);
-        report.outliers = keep.iter().filter(|k| !**k).count() as u64;
-        cloud.retain_mask(&keep);
+
+    /// Frames currently held (bounded by `2 x neighbours + 2 x threads`, not by the sequence).
+    pub fn frames_held(&self) -> usize {
+        self.window.len()
     }
-    report.points = cloud.len() as u64;
-    (cloud, report)
+
+    fn reach(&self) -> usize {
+        self.opts.consistency.as_ref().map_or(0, |c| c.neighbours)
+    }
+
+    /// Adds the next frame of the sequence.
+    pub fn push(&mut self, frame: FrameGeometry) {
+        self.window.push_back(frame);
+        self.received += 1;
+        let batch = (rayon::current_num_threads() * 2).max(2);
+        // Frame p is ready once frame p + reach has arrived: its nearest neighbours are then known.
+        let ready = self.received.saturating_sub(self.reach()).saturating_sub(self.next);
+        if ready >= batch {
+            self.process(self.next + ready);
+        }
+    }
+
+    /// Fuses what is left and returns the cloud (voxel-averaged, outliers removed).
+    pub fn finish(mut self) -> (PointCloud, FusionReport) {
+        self.process(self.received);
+        let mut report = self.report;
+        let mut cloud = if self.voxel > 0.0 {
+            let mut cells: Vec<([i64; 3], VoxelSum)> = self.grid.into_iter().collect();
+            cells.sort_unstable_by_key(|c| c.0);
+            let mut pc = PointCloud::default();
+            for (_, c) in cells {
+                let n = c.count as f64;
+                pc.positions.push([(c.pos[0] / n) as f32, (c.pos[1] / n) as f32, (c.pos[2] / n) as f32]);
+                pc.colors.push([(c.color[0] as f64 / n).round() as u8, (c.color[1] as f64 / n).round() as u8, (c.color[2] as f64 / n).round() as u8]);
+                let nv = Vector3::new(c.normal[0], c.normal[1], c.normal[2]);
+                let len = nv.norm();
+                pc.normals.push(if len > 0.0 { [nv.x / len, nv.y / len, nv.z / len] } else { [0.0; 3] });
+                pc.confidence.push((c.conf / n) as f32);
+                pc.views.push(c.views);
+                pc.frame.push(c.frame);
+            }
+            pc
+        } else {
+            self.raw
+        };
+        report.points_after_voxel = cloud.len() as u64;
+        if let Some(o) = &self.opts.outliers {
+            let keep = statistical_inliers(&cloud.positions, o);
+            report.outliers = keep.iter().filter(|k| !**k).count() as u64;
+            cloud.retain_mask(&keep);
+        }
+        report.points = cloud.len() as u64;
+        (cloud, report)
+    }
+
+    /// Fuses the frames at positions `next..until` (in parallel batches), then drops the
+    /// frames no later frame can have as a neighbour.
+    fn process(&mut self, until: usize) {
+        let reach = self.reach();
+        let batch = (rayon::current_num_threads() * 2).max(2);
+        let window: &[FrameGeometry] = self.window.make_contiguous();
+        let front = self.front;
+        while self.next < until {
+            let end = (self.next + batch).min(until);
+            let results: Vec<FramePoints> = (self.next..end)
+                .into_par_iter()
+                .map(|p| {
+                    // The frames within `reach` of p: its nearest neighbours are among them.
+                    let lo = p.saturating_sub(reach).max(front);
+                    let hi = (p + reach + 1).min(front + window.len());
+                    frame_points(&window[lo - front..hi - front], p - lo, &self.opts, self.voxel)
+                })
+                .collect();
+            for (k, fp) in results.into_iter().enumerate() {
+                let f = &window[self.next + k - front];
+                merge(&mut self.grid, &mut self.raw, &mut self.report, f, fp);
+            }
+            self.next = end;
+        }
+        let keep_from = self.next.saturating_sub(reach);
+        while self.front < keep_from && !self.window.is_empty() {
+            self.window.pop_front();
+            self.front += 1;
+        }
+    }
+}
+
+fn merge(grid: &mut VoxelMap, raw: &mut PointCloud, report: &mut FusionReport, f: &FrameGeometry, fp: FramePoints) {
+    report.frames += 1;
+    report.pixels += f.depth.len() as u64;
+    report.no_depth += fp.no_depth;
+    report.low_confidence += fp.low_confidence;
+    report.out_of_range += fp.out_of_range;
+    report.inconsistent += fp.inconsistent;
+    report.consistent_ratio.push(fp.consistent_ratio);
+    report.points_before_voxel += fp.kept;
+    for (key, v) in fp.voxels {
+        let e = grid.entry(key).or_insert(VoxelSum { frame: v.frame, ..Default::default() });
+        for a in 0..3 {
+            e.pos[a] += v.pos[a];
+            e.color[a] += v.color[a];
+            e.normal[a] += v.normal[a];
+        }
+        e.conf += v.conf;
+        e.views = e.views.max(v.views);
+        e.count += v.count;
+    }
+    for (p, color, normal, conf, views) in fp.points {
+        raw.positions.push([p.x as f32, p.y as f32, p.z as f32]);
+        raw.colors.push(color);
+        raw.normals.push(normal);
+        raw.confidence.push(conf);
+        raw.views.push(views);
+        raw.frame.push(f.index as u32);
+    }
 }
 
 /// Open3D's `remove_statistical_outlier`: mean distance to the k nearest points (the point

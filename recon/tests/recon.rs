@@ -6,7 +6,7 @@ use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
 use evrecon_core::sim::folder::SimFolder;
 use evrecon_recon::align::{AlignOptions, ChunkChainer, Estimator, plan_chunks, robust_similarity, transform_frame, weighted_similarity};
-use evrecon_recon::fusion::{ConsistencyOptions, FusionOptions, fuse};
+use evrecon_recon::fusion::{ConsistencyOptions, Fusion, FusionOptions, fuse, sample_extent};
 use evrecon_recon::metrics::{geometry_metrics, temporal_alignment_error, visible_samples};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
 use nalgebra::{Point3, Similarity3, Vector3};
@@ -207,4 +207,34 @@ fn tsdf_mesh_of_ground_truth_lies_on_the_ground_truth_mesh() {
     });
     let ratio = facing.count() as f64 / out.vertices.len() as f64;
     assert!(ratio > 0.6, "only {ratio:.2} of the vertex normals face the first camera");
+}
+
+#[test]
+fn streaming_fusion_holds_a_window_and_gives_the_same_cloud() {
+    let (frames, _) = sample("street");
+    let opts = FusionOptions::default();
+    // What the all-frames-at-once implementation rejected on this sample (before streaming).
+    assert_eq!(fuse(&frames, &opts, |_| {}).1.inconsistent, 27029);
+    // A longer sequence (the sample three times over), fused with different thread counts:
+    // batch sizes differ, so frames are fused and dropped on different schedules.
+    let n = frames.len();
+    let mut long: Vec<FrameGeometry> = Vec::new();
+    for k in 0..3 {
+        long.extend(frames.iter().map(|f| FrameGeometry { index: f.index + k * n, ..f.clone() }));
+    }
+    let pool = |n: usize| rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
+    let (batch, _) = pool(1).install(|| fuse(&long, &opts, |_| {}));
+    let (streamed, report, most) = pool(3).install(|| {
+        let mut stream = Fusion::new(opts.clone(), sample_extent(&long));
+        let mut most = 0;
+        for f in &long {
+            stream.push(f.clone());
+            most = most.max(stream.frames_held());
+        }
+        let (c, r) = stream.finish();
+        (c, r, most)
+    });
+    assert_eq!(streamed, batch, "same points, same order, same bytes");
+    assert_eq!(report.frames, long.len());
+    assert!(most <= 2 * 8 + 2 * 3 + 1, "held {most} of {} frames", long.len());
 }
