@@ -113,6 +113,9 @@ pub struct ReconstructArgs {
     /// Voxel size of the fused cloud (scene units) [scene extent / 1024].
     #[arg(long)]
     pub voxel: Option<f64>,
+    /// Geometry source: depth (depth head + cameras) or point-head (the point map) [depth].
+    #[arg(long)]
+    pub points: Option<String>,
     /// A known metric scale: multiply the network's geometry by this (e.g. true camera height
     /// / predicted height). Without it the output is up to scale.
     #[arg(long)]

@@ -59,6 +59,10 @@ pub struct Settings {
     pub max_points: Option<usize>,
     /// Known metric scale applied to the network's geometry.
     pub scale: Option<f64>,
+    /// Where per-pixel geometry comes from: `depth` (depth head + cameras, the default, as
+    /// VGGT recommends) or `point-head` (the point map, turned into depth along each
+    /// predicted camera's axis so alignment, checks and meshing work the same).
+    pub points: String,
     /// Write the mesh.
     pub mesh: bool,
     /// Chunk alignment.
@@ -85,6 +89,7 @@ impl Default for Settings {
             threads: None,
             max_points: None,
             scale: None,
+            points: "depth".into(),
             mesh: true,
             align: AlignOptions::default(),
             fusion: None,
@@ -107,7 +112,7 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
     macro_rules! flag {
         ($($f:ident),*) => { $( if let Some(v) = &args.$f { s.$f = v.clone(); } )* };
     }
-    flag!(window_ms, repr, chunk, overlap);
+    flag!(window_ms, repr, chunk, overlap, points);
     macro_rules! opt_flag {
         ($($f:ident),*) => { $( if args.$f.is_some() { s.$f = args.$f.clone(); } )* };
     }
@@ -117,6 +122,9 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
     }
     if !matches!(s.geometry.as_str(), "model" | "gt") {
         return Err(user_error(format!("--geometry {:?}: use model or gt", s.geometry)));
+    }
+    if !matches!(s.points.as_str(), "depth" | "point-head") {
+        return Err(user_error(format!("--points {:?}: use depth or point-head", s.points)));
     }
     if !(s.window_ms > 0.0 && s.window_ms.is_finite()) {
         return Err(user_error(format!("--window-ms {} must be a positive number", s.window_ms)));
@@ -496,7 +504,7 @@ fn run_network(
     let bar = progress::counter(quiet, "frames");
     let mut run_chunk = |buffer: &[EventFrame], first: usize, next_overlap: usize, out: &mut Vec<FrameGeometry>, clock: &mut Stopwatch| -> anyhow::Result<()> {
         clock.lap("event_frames");
-        let geoms = predict_chunk(model, buffer, first, width, height)?;
+        let geoms = predict_chunk(model, buffer, first, width, height, s.points == "point-head")?;
         clock.lap("network");
         out.extend(chainer.push(geoms, next_overlap)?);
         clock.lap("alignment");
@@ -536,8 +544,10 @@ fn run_network(
     Ok(NetworkRun { frames: out, links, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height], images })
 }
 
-/// One network pass over a chunk of event frames: per frame, depth, confidence and camera.
-fn predict_chunk(model: &Vggt, frames: &[EventFrame], first: usize, width: u32, height: u32) -> anyhow::Result<Vec<FrameGeometry>> {
+/// One network pass over a chunk of event frames: per frame, depth, confidence and camera
+/// (with `point_head`, depth = z of the point map in the frame's predicted camera and the
+/// point map's confidence).
+fn predict_chunk(model: &Vggt, frames: &[EventFrame], first: usize, width: u32, height: u32, point_head: bool) -> anyhow::Result<Vec<FrameGeometry>> {
     let (w, h) = (width as usize, height as usize);
     let mut data = Vec::with_capacity(frames.len() * 3 * w * h);
     for f in frames {
@@ -547,7 +557,8 @@ fn predict_chunk(model: &Vggt, frames: &[EventFrame], first: usize, width: u32, 
     let p = model.forward(&images, false)?;
     let s = frames.len();
     let depth: Vec<f32> = p.depth.flatten_all()?.to_vec1()?;
-    let conf: Vec<f32> = p.depth_conf.flatten_all()?.to_vec1()?;
+    let conf: Vec<f32> = if point_head { p.world_points_conf.flatten_all()?.to_vec1()? } else { p.depth_conf.flatten_all()?.to_vec1()? };
+    let points: Vec<f32> = if point_head { p.world_points.flatten_all()?.to_vec1()? } else { Vec::new() };
     let enc: Vec<f32> = p.pose_enc_list.last().context("no pose encoding")?.flatten_all()?.to_vec1()?;
     let px = w * h;
     let mut out = Vec::with_capacity(s);
@@ -555,7 +566,17 @@ fn predict_chunk(model: &Vggt, frames: &[EventFrame], first: usize, width: u32, 
         let e: [f32; 9] = enc[k * 9..k * 9 + 9].try_into().expect("9 values");
         let cam = PredictedCamera::from_encoding(&e, h, w)
             .ok_or_else(|| anyhow::anyhow!("the network predicted an invalid camera for frame {} (pose encoding {e:?})", first + k))?;
-        let d = &depth[k * px..(k + 1) * px];
+        let d: Vec<f32> = if point_head {
+            (0..px)
+                .map(|i| {
+                    let o = (k * px + i) * 3;
+                    let xw = nalgebra::Point3::new(points[o] as f64, points[o + 1] as f64, points[o + 2] as f64);
+                    (cam.cam_from_world * xw).z as f32
+                })
+                .collect()
+        } else {
+            depth[k * px..(k + 1) * px].to_vec()
+        };
         if d.iter().any(|v| !v.is_finite()) {
             anyhow::bail!("the network's depth for frame {} has non-finite values (broken weights?)", first + k);
         }
@@ -564,7 +585,7 @@ fn predict_chunk(model: &Vggt, frames: &[EventFrame], first: usize, width: u32, 
             t_us: f.t_end_us,
             camera: cam.intrinsics,
             cam_from_world: cam.cam_from_world,
-            depth: d.to_vec(),
+            depth: d,
             confidence: conf[k * px..(k + 1) * px].to_vec(),
             colors: Some(f.to_rgb8().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()),
         });

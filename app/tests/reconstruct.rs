@@ -180,6 +180,17 @@ fn the_network_path_runs_chunks_and_reports_every_link() {
     let text = String::from_utf8_lossy(&v.stdout);
     assert!(text.starts_with("errors=0 warnings=0"), "glTF-Validator on the reconstruct output: {text}");
     let eval = json_of(&run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("street")]));
+    // The point-head branch runs the same pipeline.
+    let ph = tmp.path().join("ph");
+    let out = run(
+        &["reconstruct", "-q", "--json", "--no-mesh", "--no-rrd", "--points", "point-head", "--chunk", "8", "--overlap", "3", "--model"],
+        &[&model, &samples().join("street"), Path::new("--out"), &ph],
+    );
+    assert_eq!(json_of(&out)["frames"], 25);
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(ph.join("report.json")).unwrap()).unwrap();
+    assert_eq!(r["settings"]["points"], "point-head");
+    let out = run(&["reconstruct", "--points", "pointmap", "--model"], &[&model, &samples().join("street"), Path::new("--out"), &tmp.path().join("bad")]);
+    assert_eq!(out.status.code(), Some(2));
     // Windows end at 50, 100, ... 1250 ms; GT frames are at 0, 100, ... 1200 ms.
     assert_eq!(eval["frames_matched"], 12, "GT frames at 10 Hz match every other 50 ms window");
 }
