@@ -116,12 +116,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         if cloud_path.is_file() && mesh_path.is_file() {
             let cloud = TriangleMesh::read_vertices(&cloud_path).map_err(|e| user_error(e.to_string()))?;
             let gt_mesh = TriangleMesh::read(&mesh_path).map_err(|e| user_error(e.to_string()))?;
-            let sim3 = evrecon_recon::align::weighted_similarity(
-                &est.iter().map(|p| nalgebra::Point3::from(p.translation.vector)).collect::<Vec<_>>(),
-                &gt.iter().map(|p| nalgebra::Point3::from(p.translation.vector)).collect::<Vec<_>>(),
-                &vec![1.0; est.len()],
-                evrecon_recon::align::Estimator::Umeyama,
-            );
+            let sim3 = traj.as_ref().map(|t| t.alignment);
             if let Some(sim3) = sim3 {
                 let pts: Vec<[f32; 3]> = cloud
                     .vertices

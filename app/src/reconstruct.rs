@@ -179,7 +179,8 @@ impl Stopwatch {
     fn lap(&mut self, name: &str) {
         let now = Instant::now();
         let s = (now - self.1).as_secs_f64();
-        *self.0.entry(name).or_insert(0.0.into()) = (self.0.get(name).and_then(|v| v.as_f64()).unwrap_or(0.0) + s).into();
+        let total = self.0.get(name).and_then(|v| v.as_f64()).unwrap_or(0.0) + s;
+        self.0.insert(name.to_string(), total.into());
         self.1 = now;
     }
 }

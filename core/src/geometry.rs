@@ -143,19 +143,6 @@ impl PointCloud {
         filt(&mut self.frame, keep);
     }
 
-    /// Axis-aligned bounds `(min, max)`, `None` when empty.
-    pub fn bounds(&self) -> Option<(Point3<f32>, Point3<f32>)> {
-        let first = self.positions.first()?;
-        let (mut lo, mut hi) = (*first, *first);
-        for p in &self.positions {
-            for k in 0..3 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        Some((Point3::from(lo), Point3::from(hi)))
-    }
-
     /// The scene-size statistic of the design note: `|p95 - p5|` of the per-axis percentiles.
     pub fn robust_extent(&self) -> f64 {
         robust_extent(self.positions.iter().map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)))

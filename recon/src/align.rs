@@ -279,14 +279,6 @@ fn collinear(points: &[Point3<f64>]) -> bool {
     !(ev[1] > 1e-6 * ev[2].max(1e-300))
 }
 
-fn percentile(values: &mut [f32], q: f64) -> f32 {
-    if values.is_empty() {
-        return 0.0;
-    }
-    let k = ((values.len() - 1) as f64 * q / 100.0).round() as usize;
-    *values.select_nth_unstable_by(k, f32::total_cmp).1
-}
-
 impl ChunkChainer {
     /// A chainer with these settings.
     pub fn new(options: AlignOptions) -> Self {
@@ -350,8 +342,8 @@ impl ChunkChainer {
             return Err(AlignError(format!("chunks {from_chunk} and {} share no frame: use an overlap of at least 1 frame", self.chunks)));
         }
         let gate = |frames: &mut dyn Iterator<Item = &FrameGeometry>| -> f32 {
-            let mut all: Vec<f32> = frames.flat_map(|f| f.confidence.iter().copied()).step_by(7).collect();
-            percentile(&mut all, opts.gate_percentile)
+            let all: Vec<f32> = frames.flat_map(|f| f.confidence.iter().copied()).step_by(7).collect();
+            crate::fusion::percentile(&all, opts.gate_percentile)
         };
         let gate_src = gate(&mut pairs.iter().map(|p| p.0));
         let gate_dst = gate(&mut pairs.iter().map(|p| p.1));

@@ -147,7 +147,9 @@ pub fn sample_extent(frames: &[FrameGeometry]) -> f64 {
     robust_extent(pts.into_iter())
 }
 
-fn percentile(values: &[f32], q: f64) -> f32 {
+/// The `q`-th percentile (0..100) of the finite values; -inf when there are none or `q <= 0`
+/// (so a gate at it keeps everything).
+pub(crate) fn percentile(values: &[f32], q: f64) -> f32 {
     let mut v: Vec<f32> = values.iter().copied().filter(|c| c.is_finite()).collect();
     if v.is_empty() || q <= 0.0 {
         return f32::NEG_INFINITY;

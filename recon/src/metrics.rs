@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
-use nalgebra::{Isometry3, Point3};
+use nalgebra::{Isometry3, Point3, Similarity3};
 use parry3d::query::PointQuery;
 use rayon::prelude::*;
 
@@ -195,6 +195,9 @@ pub struct TrajectoryMetrics {
     pub rpe_rot: f64,
     /// Scale of the alignment (estimate -> GT).
     pub scale: f64,
+    /// The alignment itself (estimate -> GT), to bring the estimate's geometry along.
+    #[serde(skip)]
+    pub alignment: Similarity3<f64>,
 }
 
 /// ATE / RPE of estimated world-from-camera poses against GT ones (same length, same frames).
@@ -225,7 +228,7 @@ pub fn trajectory_metrics(est: &[Isometry3<f64>], gt: &[Isometry3<f64>]) -> Opti
         rot += e.rotation.angle().to_degrees().powi(2);
     }
     let m = (est.len() - 1) as f64;
-    Some(TrajectoryMetrics { poses: est.len(), ate, rpe_trans: (tr / m).sqrt(), rpe_rot: (rot / m).sqrt(), scale: s })
+    Some(TrajectoryMetrics { poses: est.len(), ate, rpe_trans: (tr / m).sqrt(), rpe_rot: (rot / m).sqrt(), scale: s, alignment: sim })
 }
 
 /// Geometry against ground truth (T&T / DTU conventions).

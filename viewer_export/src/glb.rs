@@ -169,14 +169,6 @@ pub fn write_glb(path: &Path, content: &GlbContent) -> Result<(), ExportError> {
     write_atomic(path, |w| glb.to_writer(w).map_err(|e| std::io::Error::other(e.to_string())))
 }
 
-/// The GLB file's bytes.
-pub fn glb_bytes(content: &GlbContent) -> Result<Vec<u8>, String> {
-    let (json_bytes, bin) = build(content)?;
-    let glb =
-        gltf::binary::Glb { header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 }, json: Cow::Owned(json_bytes), bin: Some(Cow::Owned(bin)) };
-    glb.to_vec().map_err(|e| e.to_string())
-}
-
 /// The JSON chunk and the binary chunk.
 fn build(content: &GlbContent) -> Result<(Vec<u8>, Vec<u8>), String> {
     let points = content.cloud.map_or(0, |c| c.len());
