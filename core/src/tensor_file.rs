@@ -163,3 +163,23 @@ mod tests {
         assert_eq!(entries.len(), 1, "no spool or partial file left: {entries:?}");
     }
 }
+
+/// Writes `bytes` to `path` through a temporary name beside it, so a crash never leaves a
+/// half-written file under the final name. The error names the file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    let tmp = path.with_extension(format!("{}.partial", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
+    std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path)).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        format!("{}: {e}", path.display())
+    })
+}
+
+/// Saves named tensors as safetensors (candle's writer: entries in a fixed order, so the
+/// same tensors give the same bytes), atomically like [`write_atomic`].
+pub fn write_safetensors_atomic(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>) -> Result<(), String> {
+    let tmp = path.with_extension("safetensors.partial");
+    candle_core::safetensors::save(tensors, &tmp).and_then(|_| std::fs::rename(&tmp, path).map_err(candle_core::Error::from)).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        format!("{}: {e}", path.display())
+    })
+}

@@ -82,11 +82,12 @@ fn run(model: &Vggt, images: &Tensor, prefix: &str, out: &HashMap<String, Tensor
     let p = model.forward(images, true).unwrap();
     let get = |k: &str| out.get(&format!("{prefix}{k}")).cloned();
     let agg = &p.aggregated;
+    let dino = agg.dino.as_ref().expect("forward from images keeps the DINO outputs");
     for (name, t) in [
-        ("patch_tokens", agg.dino.patch_tokens.clone()),
-        ("patch_embed_cls", agg.dino.cls.clone()),
-        ("patch_embed_reg", agg.dino.registers.clone()),
-        ("patch_embed_prenorm", agg.dino.prenorm.clone()),
+        ("patch_tokens", dino.patch_tokens.clone()),
+        ("patch_embed_cls", dino.cls.clone()),
+        ("patch_embed_reg", dino.registers.clone()),
+        ("patch_embed_prenorm", dino.prenorm.clone()),
         ("pose_enc", p.pose_enc().clone()),
         ("depth", p.depth.clone()),
         ("depth_conf", p.depth_conf.clone()),

@@ -37,8 +37,8 @@ pub struct AggregatorOutput {
     pub layers: Vec<Option<Tensor>>,
     /// Index of the first patch token (1 + registers).
     pub patch_start_idx: usize,
-    /// The DINOv2 outputs (for parity checks).
-    pub dino: DinoOutput,
+    /// The DINOv2 outputs (for parity checks); `None` when the tokens came from outside.
+    pub dino: Option<DinoOutput>,
 }
 
 impl Aggregator {
@@ -84,13 +84,28 @@ impl Aggregator {
 
     /// images: [B, S, 3, H, W] in [0, 1]. `keep[i]` says whether layer i's output is returned.
     pub fn forward(&self, images: &Tensor, keep: &[bool]) -> Result<AggregatorOutput> {
+        let (b, s, _, hh, ww) = images.dims5()?;
+        let dino = self.embed(images)?;
+        let mut out = self.attend(&dino.patch_tokens, b, s, hh, ww, keep)?;
+        out.dino = Some(dino);
+        Ok(out)
+    }
+
+    /// The DINOv2 patch embed of [B, S, 3, H, W] images in [0, 1]: the per-frame features
+    /// `f_i` that cross-modal mixing swaps between modalities.
+    pub fn embed(&self, images: &Tensor) -> Result<DinoOutput> {
         let (b, s, ch, hh, ww) = images.dims5()?;
         let dev = images.device();
-        let mean = Tensor::new(&RESNET_MEAN, dev)?.reshape((1, 1, 3, 1, 1))?;
-        let std = Tensor::new(&RESNET_STD, dev)?.reshape((1, 1, 3, 1, 1))?;
+        let mean = Tensor::new(&RESNET_MEAN, dev)?.reshape((1, 1, 3, 1, 1))?.to_dtype(images.dtype())?;
+        let std = Tensor::new(&RESNET_STD, dev)?.reshape((1, 1, 3, 1, 1))?.to_dtype(images.dtype())?;
         let x = images.broadcast_sub(&mean)?.broadcast_div(&std)?.reshape((b * s, ch, hh, ww))?;
-        let dino = self.patch_embed.forward(&x)?;
-        let patches = &dino.patch_tokens; // (B*S, P, C)
+        self.patch_embed.forward(&x)
+    }
+
+    /// Alternating attention over patch tokens [B*S, P, C] of `b` sequences of `s` frames of
+    /// `hh x ww` pixels (camera and register tokens are prepended here).
+    pub fn attend(&self, patches: &Tensor, b: usize, s: usize, hh: usize, ww: usize, keep: &[bool]) -> Result<AggregatorOutput> {
+        let dev = patches.device();
         let (_, p, c) = patches.dims3()?;
         let cam = self.special(&self.camera_token, s)?; // (S, 1, C)
         let reg = self.special(&self.register_token, s)?; // (S, R, C)
@@ -123,6 +138,6 @@ impl Aggregator {
                 None
             });
         }
-        Ok(AggregatorOutput { layers, patch_start_idx: 1 + self.registers, dino })
+        Ok(AggregatorOutput { layers, patch_start_idx: 1 + self.registers, dino: None })
     }
 }

@@ -114,7 +114,7 @@ impl DinoVisionTransformer {
         let cls = self.pos_embed.narrow(1, 0, 1)?;
         let grid = self.pos_embed.narrow(1, 1, g * g)?.reshape((g, g, c))?.permute((2, 0, 1))?.contiguous()?; // (C, g, g)
         let dev = grid.device();
-        let to_t = |v: Vec<f64>, r: usize, k: usize| Tensor::from_vec(v.into_iter().map(|x| x as f32).collect::<Vec<_>>(), (r, k), dev);
+        let to_t = |v: Vec<f64>, r: usize, k: usize| Tensor::from_vec(v.into_iter().map(|x| x as f32).collect::<Vec<_>>(), (r, k), dev)?.to_dtype(grid.dtype());
         let wr = to_t(bicubic_aa_weights(g, h), h, g)?; // (h, g)
         let wc = to_t(bicubic_aa_weights(g, w), w, g)?; // (w, g)
         let out = wr.broadcast_matmul(&grid)?.broadcast_matmul(&wc.t()?)?; // (C, h, w)

@@ -20,6 +20,8 @@ fn conv(i: usize, o: usize, k: usize, stride: usize, padding: usize, bias: bool,
 /// (gigabytes at 518 x 518 x 128 x 9) and runs thin-output convs at ~12 GFLOP/s.
 struct Conv {
     inner: Conv2d,
+    stride: usize,
+    padding: usize,
     /// Per tap (dy * 3 + dx): the [co, ci] weight slice, for the 3 x 3 path.
     taps: Option<Vec<Tensor>>,
 }
@@ -32,13 +34,34 @@ impl Conv {
         } else {
             None
         };
-        Ok(Conv { inner, taps })
+        Ok(Conv { inner, taps, stride, padding })
+    }
+}
+
+impl Conv {
+    /// A strided convolution as the stride-1 one, subsampled: candle's backward pass of a
+    /// strided conv2d returns a wrongly sized input gradient when the input size is odd
+    /// (no output padding), which a 2 x 3 patch grid hits.
+    fn strided_differentiable(&self, x: &Tensor) -> Result<Tensor> {
+        let cfg = Conv2dConfig { padding: self.padding, ..Default::default() };
+        let full = Conv2d::new(self.inner.weight().clone(), self.inner.bias().cloned(), cfg).forward(x)?;
+        let (_, _, h, w) = full.dims4()?;
+        let pick = |n: usize| Tensor::from_vec((0..n).step_by(self.stride).map(|i| i as u32).collect::<Vec<_>>(), n.div_ceil(self.stride), x.device());
+        full.index_select(&pick(h)?, 2)?.index_select(&pick(w)?, 3)
     }
 }
 
 impl Module for Conv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let Some(taps) = &self.taps else { return self.inner.forward(x) };
+        // The tap path works on f32 host buffers, outside candle's graph: training (a tracked
+        // input or weight) and f64 gradient checks take candle's differentiable convolution.
+        let tracked = x.track_op() || self.inner.weight().track_op();
+        if tracked && self.stride > 1 {
+            return self.strided_differentiable(x);
+        }
+        let Some(taps) = self.taps.as_ref().filter(|_| x.dtype() == candle_core::DType::F32 && !tracked) else {
+            return self.inner.forward(x);
+        };
         let (n, c, h, w) = x.dims4()?;
         let co = taps[0].dim(0)?;
         let wp = w + 2;
@@ -101,6 +124,31 @@ impl Module for Conv {
     }
 }
 
+/// Bilinear resize with `align_corners = true`: candle's kernel at inference; as two
+/// interpolation matmuls (same arithmetic, differentiable) inside a training graph, where
+/// candle's upsample has no backward pass.
+fn upsample_bilinear(x: &Tensor, th: usize, tw: usize) -> Result<Tensor> {
+    if !x.track_op() && x.dtype() == candle_core::DType::F32 {
+        return x.upsample_bilinear2d(th, tw, true);
+    }
+    let (_, _, h, w) = x.dims4()?;
+    let weights = |input: usize, output: usize| -> Result<Tensor> {
+        let mut m = vec![0f64; output * input];
+        for o in 0..output {
+            let src = if output > 1 { o as f64 * (input - 1) as f64 / (output - 1) as f64 } else { 0.0 };
+            let i0 = (src.floor() as usize).min(input - 1);
+            let i1 = (i0 + 1).min(input - 1);
+            let f = src - i0 as f64;
+            m[o * input + i0] += 1.0 - f;
+            m[o * input + i1] += f;
+        }
+        Tensor::from_vec(m, (output, input), x.device())?.to_dtype(x.dtype())
+    };
+    let rows = weights(h, th)?; // (th, h)
+    let cols = weights(w, tw)?; // (tw, w)
+    rows.broadcast_matmul(&x.contiguous()?)?.broadcast_matmul(&cols.t()?)
+}
+
 /// `RCU(x) = relu(x) + conv2(relu(conv1(relu(x))))`: the reference's in-place ReLU overwrites
 /// x before the residual add.
 struct ResidualConvUnit {
@@ -143,7 +191,7 @@ impl FeatureFusionBlock {
         let y = self.res_conf_unit2.forward(&y)?;
         let (_, _, h, w) = y.dims4()?;
         let (th, tw) = size.unwrap_or((2 * h, 2 * w));
-        let y = y.upsample_bilinear2d(th, tw, true)?;
+        let y = upsample_bilinear(&y, th, tw)?;
         self.out_conv.forward(&y)
     }
 }
@@ -285,7 +333,7 @@ impl DptHead {
             let x = x.transpose(1, 2)?.reshape((b * n, c, h, w))?;
             let mut x = self.projects[k].forward(&x)?;
             if self.cfg.pos_embed {
-                x = x.broadcast_add(&pos_embed(h, w, self.cfg.out_channels[k], aspect, x.device())?)?;
+                x = x.broadcast_add(&pos_embed(h, w, self.cfg.out_channels[k], aspect, x.device())?.to_dtype(x.dtype())?)?;
             }
             let x = match &self.resize[k] {
                 Resize::Up(c) => c.forward(&x)?,
@@ -301,9 +349,9 @@ impl DptHead {
         let y = self.refinenet[0].forward(&y, Some(&feats[0]), None)?;
         let y = self.output_conv1.forward(&y)?;
         let (oh, ow) = (h * self.patch / self.cfg.down_ratio, w * self.patch / self.cfg.down_ratio);
-        let mut y = y.upsample_bilinear2d(oh, ow, true)?;
+        let mut y = upsample_bilinear(&y, oh, ow)?;
         if self.cfg.pos_embed {
-            y = y.broadcast_add(&pos_embed(oh, ow, self.cfg.features / 2, aspect, y.device())?)?;
+            y = y.broadcast_add(&pos_embed(oh, ow, self.cfg.features / 2, aspect, y.device())?.to_dtype(y.dtype())?)?;
         }
         let y = self.output_conv2_2.forward(&self.output_conv2_0.forward(&y)?.relu()?)?; // (N, out, H, W)
         let y = y.permute((0, 2, 3, 1))?; // (N, H, W, out)

@@ -73,7 +73,8 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if let (Some(w), Some(b)) = (&self.weight, &self.bias) {
-            if x.dtype() == DType::F32 && x.is_contiguous() {
+            // The fused kernel has no backward pass: training takes the composed ops below.
+            if x.dtype() == DType::F32 && x.is_contiguous() && !x.track_op() && !w.track_op() {
                 return candle_nn::ops::layer_norm(x, w, b, self.eps as f32);
             }
         }
@@ -157,7 +158,9 @@ impl Rope2d {
     }
 
     fn rotate(u: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-        // u: (B, H, N, m); rotate-half pairs (j, j + m/2).
+        // u: (B, H, N, m); rotate-half pairs (j, j + m/2). Tables are f32 (as the reference
+        // builds them) and follow u's dtype for f64 gradient checks.
+        let (cos, sin) = (&cos.to_dtype(u.dtype())?, &sin.to_dtype(u.dtype())?);
         let m = u.dim(D::Minus1)?;
         let a = u.narrow(D::Minus1, 0, m / 2)?;
         let b = u.narrow(D::Minus1, m / 2, m / 2)?;
@@ -175,6 +178,12 @@ impl Rope2d {
     }
 }
 
+/// Softmax over the last dimension: candle's fused kernel at inference, the composed
+/// (differentiable) form when the scores are part of a training graph.
+fn softmax_last_dim(s: &Tensor) -> Result<Tensor> {
+    if s.track_op() { candle_nn::ops::softmax(s, D::Minus1) } else { candle_nn::ops::softmax_last_dim(s) }
+}
+
 /// Rows of queries processed at once: bounds the score matrix of one head to
 /// `QUERY_TILE x N` floats (15,672 tokens -> 64 MB at 1024 rows).
 pub const QUERY_TILE: usize = 1024;
@@ -187,7 +196,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let q = (q * scale)?;
     if n <= QUERY_TILE {
         let s = q.matmul(&k.t()?.contiguous()?)?;
-        let p = candle_nn::ops::softmax_last_dim(&s)?;
+        let p = softmax_last_dim(&s)?;
         return p.matmul(v);
     }
     let kt = k.t()?.contiguous()?;
@@ -202,7 +211,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
             while start < n {
                 let len = QUERY_TILE.min(n - start);
                 let s = qh.narrow(0, start, len)?.contiguous()?.matmul(&kh)?; // (tile, N)
-                let p = candle_nn::ops::softmax_last_dim(&s)?;
+                let p = softmax_last_dim(&s)?;
                 tiles.push(p.matmul(&vh)?);
                 start += len;
             }

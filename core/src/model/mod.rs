@@ -14,11 +14,13 @@ pub mod dpt;
 pub mod geometry;
 pub mod layers;
 pub mod preprocess;
+pub mod train;
 pub mod weights;
 
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
 
 pub use config::VggtConfig;
 pub use weights::{Checkpoint, LoraAdapter, LoraMode, WeightError};
@@ -100,6 +102,7 @@ pub struct Vggt {
     /// Point head.
     pub point_head: DptHead,
     device: Device,
+    dtype: DType,
 }
 
 /// File names of a model directory.
@@ -114,23 +117,29 @@ impl Vggt {
     pub fn new(config: VggtConfig, checkpoint: &Checkpoint, device: &Device) -> Result<Self, ModelError> {
         config.validate().map_err(|why| ModelError::Config { path: checkpoint.path().to_path_buf(), why })?;
         let vb = checkpoint.var_builder(DType::F32, device);
-        let dim_in = 2 * config.embed_dim;
-        let build = || -> candle_core::Result<Self> {
-            Ok(Vggt {
-                aggregator: Aggregator::new(&config, vb.pp("aggregator"))?,
-                camera_head: CameraHead::new(&config, vb.pp("camera_head"))?,
-                depth_head: DptHead::new(&config.depth_head, dim_in, config.patch_size, vb.pp("depth_head"))?,
-                point_head: DptHead::new(&config.point_head, dim_in, config.patch_size, vb.pp("point_head"))?,
-                config: config.clone(),
-                device: device.clone(),
-            })
-        };
+        let build = || Self::from_var_builder(&config, vb, device);
         let mut model = build()?;
         checkpoint.finish()?;
         if let Some(adapter) = checkpoint.separate_lora() {
             model.attach_lora(adapter);
         }
         Ok(model)
+    }
+
+    /// Builds the network from any VarBuilder, unchecked: training builds it over a `VarMap`
+    /// (the variables are the weights, named as the checkpoint keys) and in f64 for gradient
+    /// checks. The dtype is the VarBuilder's.
+    pub fn from_var_builder(config: &VggtConfig, vb: VarBuilder, device: &Device) -> candle_core::Result<Self> {
+        let dim_in = 2 * config.embed_dim;
+        Ok(Vggt {
+            aggregator: Aggregator::new(config, vb.pp("aggregator"))?,
+            camera_head: CameraHead::new(config, vb.pp("camera_head"))?,
+            depth_head: DptHead::new(&config.depth_head, dim_in, config.patch_size, vb.pp("depth_head"))?,
+            point_head: DptHead::new(&config.point_head, dim_in, config.patch_size, vb.pp("point_head"))?,
+            config: config.clone(),
+            device: device.clone(),
+            dtype: vb.dtype(),
+        })
     }
 
     /// Loads a model directory: `config.json` + `weights.safetensors` (or `weights.pt`)
@@ -152,7 +161,8 @@ impl Vggt {
         Self::new(config, &ckpt, device)
     }
 
-    fn attach_lora(&mut self, adapter: &LoraAdapter) {
+    /// Attaches LoRA pairs kept beside the weights (adapter switching and training).
+    pub fn attach_lora(&mut self, adapter: &LoraAdapter) {
         let attach = |prefix: String, blocks: &mut Vec<layers::Block>| {
             for (i, b) in blocks.iter_mut().enumerate() {
                 for (name, lin) in b.linears_mut() {
@@ -203,7 +213,7 @@ impl Vggt {
         }
         let clock = std::time::Instant::now();
         let mut timings = StageTimings::default();
-        let agg = self.aggregator.forward(&images.to_dtype(DType::F32)?, &keep)?;
+        let agg = self.aggregator.forward(&images.to_dtype(self.dtype)?, &keep)?;
         timings.aggregator_s = clock.elapsed().as_secs_f64();
         let clock = std::time::Instant::now();
         let pose_enc_list = self.camera_head.forward(agg.layers[depth - 1].as_ref().expect("last layer kept"))?;

@@ -1,0 +1,241 @@
+//! Training data from simulator folders: per frame the RGB image (teacher input), the event
+//! frame of the window that ends at the frame (student input), metric depth and the camera,
+//! all at the network's input size through the same resize-and-crop mapping `reconstruct`
+//! uses, so the model trains on what it will see.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use nalgebra::{Isometry3, Point3};
+
+use crate::calib::{CameraModel, InputMapping};
+use crate::geometry::FrameGeometry;
+use crate::model::preprocess::{Rgb8, open_rgb, resize_bicubic};
+use crate::repr::{FrameBuilder, Representation, WindowSchedule, Windows};
+use crate::sim::folder::{SimFolder, read_npy_f32};
+
+/// One frame at network size.
+#[derive(Clone, Debug)]
+pub struct TrainingFrame {
+    /// RGB in [0, 1], channel-major [3, H, W].
+    pub rgb: Vec<f32>,
+    /// Event frame, channel-major [3, H, W].
+    pub events: Vec<f32>,
+    /// Metric depth [H, W], 0 where invalid (sky).
+    pub depth: Vec<f32>,
+    /// World-to-camera pose.
+    pub cam_from_world: Isometry3<f64>,
+}
+
+/// The frames of one recording (simulator folder) at network size.
+#[derive(Clone, Debug)]
+pub struct TrainingRecording {
+    /// Where it came from.
+    pub dir: PathBuf,
+    /// Intrinsics at network size.
+    pub camera: CameraModel,
+    /// Frames in time order.
+    pub frames: Vec<TrainingFrame>,
+}
+
+/// A data problem, naming the file.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {why}")]
+pub struct DataError {
+    /// The file or folder at fault.
+    pub path: PathBuf,
+    /// What is wrong.
+    pub why: String,
+}
+
+fn data_err(path: &Path, why: impl std::fmt::Display) -> DataError {
+    DataError { path: path.to_path_buf(), why: why.to_string() }
+}
+
+/// Resizes and centre-crops an RGB image with [`InputMapping::cover`]'s geometry (bicubic,
+/// PIL's filter), to [3, H, W] in [0, 1].
+pub fn map_rgb(img: &Rgb8, mapping: &InputMapping) -> Vec<f32> {
+    let rw = (img.width as f64 * mapping.scale).round().max(mapping.width as f64) as usize;
+    let rh = (img.height as f64 * mapping.scale).round().max(mapping.height as f64) as usize;
+    let r = resize_bicubic(img, rw, rh);
+    let (w, h) = (mapping.width as usize, mapping.height as usize);
+    let (x0, y0) = ((rw - w) / 2, (rh - h) / 2);
+    let mut out = vec![0f32; 3 * w * h];
+    for c in 0..3 {
+        for y in 0..h {
+            for x in 0..w {
+                out[(c * h + y) * w + x] = r.data[((y0 + y) * rw + x0 + x) * 3 + c] as f32 / 255.0;
+            }
+        }
+    }
+    out
+}
+
+/// Nearest-neighbour depth at each output pixel's centre under `mapping`.
+pub fn map_depth(depth: &[f32], src_w: usize, src_h: usize, mapping: &InputMapping) -> Vec<f32> {
+    let (w, h) = (mapping.width as usize, mapping.height as usize);
+    let mut out = vec![0f32; w * h];
+    for y in 0..h {
+        let sy = (((y as f64 + 0.5 + mapping.crop_y) / mapping.scale).floor() as usize).min(src_h - 1);
+        for x in 0..w {
+            let sx = (((x as f64 + 0.5 + mapping.crop_x) / mapping.scale).floor() as usize).min(src_w - 1);
+            let d = depth[sy * src_w + sx];
+            out[y * w + x] = if d.is_finite() && d > 0.0 { d } else { 0.0 };
+        }
+    }
+    out
+}
+
+impl TrainingRecording {
+    /// Loads a simulator folder at `width x height`: frame k (k >= 1) pairs the RGB image and
+    /// depth at `t_k` with the event frame of the window `[t_k - window, t_k)`.
+    pub fn from_sim_folder(dir: &Path, width: u32, height: u32, window_us: i64, representation: Representation) -> Result<Self, DataError> {
+        let sim = SimFolder::open(dir).map_err(|e| data_err(&e.path, e.why))?;
+        let (sw, sh) = (sim.camera.width, sim.camera.height);
+        let mapping = InputMapping::cover(sw, sh, width, height);
+        let camera = mapping.output_camera(&sim.camera, true);
+        let events_path = ["events.raw", "events.txt", "events.h5"]
+            .iter()
+            .map(|n| dir.join(n))
+            .find(|p| p.is_file())
+            .ok_or_else(|| data_err(dir, "no events.raw, events.txt or events.h5"))?;
+        let stream = crate::events::open(&events_path).map_err(|e| data_err(&events_path, e))?;
+        let map = mapping.pixel_map(sw, sh, Some(&sim.camera));
+        let mut builder = FrameBuilder::new(representation, map);
+        let t0 = sim.frames[0].t_us;
+        let schedule = WindowSchedule::FixedRate { length_us: window_us, start_us: Some(t0), end_us: None };
+        let mut windows = Windows::new(stream, schedule);
+        let mut event_frames = Vec::new();
+        while let Some(w) = windows.next_window().map_err(|e| data_err(&events_path, e))? {
+            event_frames.push(builder.build(&w.events, w.t_start_us, w.t_end_us));
+        }
+        let mut frames = Vec::new();
+        for f in sim.frames.iter().skip(1) {
+            // The window that ends at this frame.
+            let Some(ev) = event_frames.iter().find(|e| e.t_end_us == f.t_us) else { continue };
+            let rgb = open_rgb(&f.rgb).map_err(|e| data_err(&f.rgb, e))?;
+            let depth = read_npy_f32(&f.depth, sh as usize, sw as usize).map_err(|e| data_err(&e.path, e.why))?;
+            frames.push(TrainingFrame {
+                rgb: map_rgb(&rgb, &mapping),
+                events: ev.data.clone(),
+                depth: map_depth(&depth, sw as usize, sh as usize, &mapping),
+                cam_from_world: f.cam_from_world,
+            });
+        }
+        if frames.is_empty() {
+            return Err(data_err(dir, format!("no frame time matches the end of a {} ms event window: simulate with --fps {}", window_us / 1000, 1e6 / window_us as f64)));
+        }
+        Ok(TrainingRecording { dir: dir.to_path_buf(), camera, frames })
+    }
+
+    /// Start indices of the sequences of `len` frames, `stride` apart.
+    pub fn sequence_starts(&self, len: usize, stride: usize) -> Vec<usize> {
+        if self.frames.len() < len {
+            return Vec::new();
+        }
+        (0..=self.frames.len() - len).step_by(stride.max(1)).collect()
+    }
+}
+
+/// One training sequence as tensors, with the ground truth in VGGT's convention: the first
+/// camera is the world, and the scene is scaled so the mean distance of valid points to it
+/// is 1.
+pub struct SequenceBatch {
+    /// [1, S, 3, H, W].
+    pub rgb: Tensor,
+    /// [1, S, 3, H, W].
+    pub events: Tensor,
+    /// Normalised depth [S, H, W, 1].
+    pub depth: Tensor,
+    /// Normalised points in the first camera's frame [S, H, W, 3].
+    pub points: Tensor,
+    /// 1 where depth is valid [S, H, W].
+    pub mask: Tensor,
+    /// Pose encodings [1, S, 9] (T, quaternion xyzw, fov_h, fov_w).
+    pub pose_enc: Tensor,
+    /// The metric-to-normalised scale divisor.
+    pub scale: f64,
+}
+
+/// VGGT's `extri_intri_to_pose_encoding` for one camera.
+pub fn pose_encoding(cam_from_world: &Isometry3<f64>, camera: &CameraModel) -> [f64; 9] {
+    let t = cam_from_world.translation.vector;
+    let q = cam_from_world.rotation.quaternion();
+    let fov_h = 2.0 * ((camera.height as f64 / 2.0) / camera.fy).atan();
+    let fov_w = 2.0 * ((camera.width as f64 / 2.0) / camera.fx).atan();
+    [t.x, t.y, t.z, q.i, q.j, q.k, q.w, fov_h, fov_w]
+}
+
+impl SequenceBatch {
+    /// Frames `[start, start + len)` of a recording, in `dtype`.
+    pub fn new(rec: &TrainingRecording, start: usize, len: usize, dtype: DType, device: &Device) -> candle_core::Result<Self> {
+        let frames = &rec.frames[start..start + len];
+        let cam = &rec.camera;
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let first = frames[0].cam_from_world;
+        let first_from_world = first;
+        // Points of every frame in the first camera's frame, and their mean distance.
+        let mut points = vec![0f32; len * h * w * 3];
+        let mut mask = vec![0f32; len * h * w];
+        let (mut sum, mut n) = (0f64, 0usize);
+        for (i, f) in frames.iter().enumerate() {
+            let first_from_cam = first_from_world * f.cam_from_world.inverse();
+            for y in 0..h {
+                for x in 0..w {
+                    let d = f.depth[y * w + x] as f64;
+                    if d <= 0.0 {
+                        continue;
+                    }
+                    let pc = Point3::new((x as f64 - cam.cx) / cam.fx * d, (y as f64 - cam.cy) / cam.fy * d, d);
+                    let p = first_from_cam * pc;
+                    let k = (i * h + y) * w + x;
+                    points[k * 3..k * 3 + 3].copy_from_slice(&[p.x as f32, p.y as f32, p.z as f32]);
+                    mask[k] = 1.0;
+                    sum += p.coords.norm();
+                    n += 1;
+                }
+            }
+        }
+        let scale = if n > 0 && sum > 0.0 { sum / n as f64 } else { 1.0 };
+        let depth: Vec<f32> = frames.iter().flat_map(|f| f.depth.iter().map(|d| (*d as f64 / scale) as f32)).collect();
+        for p in &mut points {
+            *p = (*p as f64 / scale) as f32;
+        }
+        let mut enc = Vec::with_capacity(len * 9);
+        for f in frames {
+            let mut rel = f.cam_from_world * first_from_world.inverse();
+            rel.translation.vector /= scale;
+            enc.extend(pose_encoding(&rel, cam).map(|v| v as f32));
+        }
+        let image = |pick: fn(&TrainingFrame) -> &Vec<f32>| -> candle_core::Result<Tensor> {
+            let data: Vec<f32> = frames.iter().flat_map(|f| pick(f).iter().copied()).collect();
+            Tensor::from_vec(data, (1, len, 3, h, w), device)?.to_dtype(dtype)
+        };
+        Ok(SequenceBatch {
+            rgb: image(|f| &f.rgb)?,
+            events: image(|f| &f.events)?,
+            depth: Tensor::from_vec(depth, (len, h, w, 1), device)?.to_dtype(dtype)?,
+            points: Tensor::from_vec(points, (len, h, w, 3), device)?.to_dtype(dtype)?,
+            mask: Tensor::from_vec(mask, (len, h, w), device)?.to_dtype(dtype)?,
+            pose_enc: Tensor::from_vec(enc, (1, len, 9), device)?.to_dtype(dtype)?,
+            scale,
+        })
+    }
+}
+
+/// Ground truth of a recording's frames as [`FrameGeometry`] at network size, for metrics.
+pub fn ground_truth_geometry(rec: &TrainingRecording, start: usize, len: usize) -> Vec<FrameGeometry> {
+    rec.frames[start..start + len]
+        .iter()
+        .enumerate()
+        .map(|(i, f)| FrameGeometry {
+            index: start + i,
+            t_us: 0,
+            camera: rec.camera,
+            cam_from_world: f.cam_from_world,
+            depth: f.depth.clone(),
+            confidence: f.depth.iter().map(|d| if *d > 0.0 { 1.0 } else { 0.0 }).collect(),
+            colors: None,
+        })
+        .collect()
+}

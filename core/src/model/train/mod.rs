@@ -1,0 +1,314 @@
+//! Training the network in candle: supervised training of a (small) teacher on simulator RGB
+//! frames with VGGT's losses, and EventVGGT's cross-modal distillation of an event student
+//! from a frozen teacher (CMFM + STFD + TCD), with LoRA or full fine-tuning.
+//!
+//! The model trains through the same modules that run inference: the layers switch to their
+//! differentiable forms when a tensor is part of a training graph.
+
+pub mod data;
+pub mod losses;
+pub mod optim;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{D, DType, Device, Result, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::weights::{LoraAdapter, LoraPair};
+use super::{Vggt, VggtConfig};
+use data::SequenceBatch;
+
+/// A network whose weights are variables, named exactly as the checkpoint keys.
+pub struct TrainableModel {
+    /// The variables.
+    pub varmap: VarMap,
+    /// The network reading them.
+    pub model: Vggt,
+}
+
+/// Deterministic per-purpose random stream: (seed, step, purpose) -> RNG, so a resumed run
+/// draws what an uninterrupted one would.
+pub fn rng_for(seed: u64, step: u64, purpose: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ purpose.wrapping_mul(0xD6E8_FEB8_6659_FD93))
+}
+
+fn normal(rng: &mut ChaCha8Rng, n: usize, std: f64) -> Vec<f64> {
+    let dist = rand_distr::Normal::new(0.0, std).expect("finite std");
+    (0..n).map(|_| rng.sample(dist)).collect()
+}
+
+/// The initial value of one parameter, chosen by its key (VGGT / DINOv2 / PyTorch defaults,
+/// LayerScale 0.1 so small models from scratch learn in few steps).
+fn initial_value(name: &str, dims: &[usize], rng: &mut ChaCha8Rng) -> Vec<f64> {
+    let n: usize = dims.iter().product();
+    let leaf = name.rsplit('.').next().unwrap_or("");
+    let module = name.rsplit('.').nth(1).unwrap_or("");
+    if leaf == "gamma" {
+        return vec![0.1; n];
+    }
+    if leaf == "bias" || name.ends_with("empty_pose_tokens") {
+        return vec![0.0; n];
+    }
+    if leaf == "weight" && dims.len() == 1 && module.contains("norm") {
+        return vec![1.0; n];
+    }
+    if leaf == "weight" && dims.len() == 4 {
+        // PyTorch's default conv init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+        let fan_in = (dims[1] * dims[2] * dims[3]).max(1) as f64;
+        let b = 1.0 / fan_in.sqrt();
+        return (0..n).map(|_| rng.random_range(-b..b)).collect();
+    }
+    // Linear weights, tokens and position embeddings: truncated-normal-like N(0, 0.02^2).
+    normal(rng, n, 0.02).into_iter().map(|v| v.clamp(-0.04, 0.04)).collect()
+}
+
+impl TrainableModel {
+    /// A freshly initialised network of `config` (deterministic in `seed`).
+    pub fn init(config: &VggtConfig, seed: u64, dtype: DType, device: &Device) -> Result<Self> {
+        config.validate().map_err(candle_core::Error::Msg)?;
+        let varmap = VarMap::new();
+        let model = Vggt::from_var_builder(config, VarBuilder::from_varmap(&varmap, dtype, device), device)?;
+        let mut names: Vec<(String, Var)> = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        names.sort_by(|a, b| a.0.cmp(&b.0));
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for (name, var) in names {
+            let values = initial_value(&name, var.dims(), &mut rng);
+            var.set(&Tensor::from_vec(values, var.dims(), device)?.to_dtype(dtype)?)?;
+        }
+        Ok(TrainableModel { varmap, model })
+    }
+
+    /// A network of `config` whose variables start from `weights` (full fine-tuning).
+    pub fn from_weights(config: &VggtConfig, weights: &HashMap<String, Tensor>, dtype: DType, device: &Device) -> Result<Self> {
+        let t = Self::init(config, 0, dtype, device)?;
+        for (name, var) in t.varmap.data().lock().unwrap().iter() {
+            let w = weights.get(name).ok_or_else(|| candle_core::Error::Msg(format!("the starting weights have no {name}")))?;
+            if w.dims() != var.dims() {
+                candle_core::bail!("starting weight {name} has shape {:?}, the network {:?}", w.dims(), var.dims());
+            }
+            var.set(&w.to_dtype(dtype)?.to_device(device)?)?;
+        }
+        Ok(t)
+    }
+
+    /// Variables by name, sorted.
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        let mut v: Vec<(String, Var)> = self.varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// The weights as named tensors (checkpoint keys) in `dtype`.
+    pub fn weights(&self, dtype: DType) -> Result<HashMap<String, Tensor>> {
+        self.named_vars().into_iter().map(|(k, v)| Ok((k, v.as_tensor().detach().to_dtype(dtype)?))).collect()
+    }
+}
+
+/// LoRA variables attached to a frozen base network.
+pub struct LoraTrainer {
+    /// The A/B variables, named as PEFT saves them (without the `base_model.model.` prefix).
+    pub vars: Vec<(String, Var)>,
+    /// Rank.
+    pub r: usize,
+    /// Alpha.
+    pub alpha: f64,
+}
+
+impl LoraTrainer {
+    /// Attaches fresh LoRA pairs (A Kaiming-uniform, B zero, so the start equals the base) to
+    /// the attention and MLP Linears of the aggregator's patch-embed, frame and global blocks.
+    pub fn attach(model: &mut Vggt, r: usize, alpha: f64, seed: u64) -> Result<Self> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut adapter = LoraAdapter { pairs: HashMap::new(), r, alpha };
+        let mut vars = Vec::new();
+        let dev = model.device().clone();
+        let groups: [(&str, &Vec<super::layers::Block>); 3] = [
+            ("aggregator.patch_embed.blocks", &model.aggregator.patch_embed.blocks),
+            ("aggregator.frame_blocks", &model.aggregator.frame_blocks),
+            ("aggregator.global_blocks", &model.aggregator.global_blocks),
+        ];
+        for (prefix, blocks) in groups {
+            for (i, block) in blocks.iter().enumerate() {
+                let linears = [("attn.qkv", &block.attn.qkv), ("attn.proj", &block.attn.proj), ("mlp.fc1", &block.mlp.fc1), ("mlp.fc2", &block.mlp.fc2)];
+                for (name, lin) in linears {
+                    let (out_dim, in_dim) = lin.weight.dims2()?;
+                    let dtype = lin.weight.dtype();
+                    let bound = (1.0 / in_dim as f64).sqrt();
+                    let a: Vec<f64> = (0..r * in_dim).map(|_| rng.random_range(-bound..bound)).collect();
+                    let a = Var::from_tensor(&Tensor::from_vec(a, (r, in_dim), &dev)?.to_dtype(dtype)?)?;
+                    let b = Var::from_tensor(&Tensor::zeros((out_dim, r), dtype, &dev)?)?;
+                    let key = format!("{prefix}.{i}.{name}");
+                    adapter.pairs.insert(format!("{key}.weight"), LoraPair { a: a.as_tensor().clone(), b: b.as_tensor().clone(), scale: alpha / r as f64 });
+                    vars.push((format!("{key}.lora_A.weight"), a));
+                    vars.push((format!("{key}.lora_B.weight"), b));
+                }
+            }
+        }
+        model.attach_lora(&adapter);
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(LoraTrainer { vars, r, alpha })
+    }
+
+    /// Writes `adapter_model.safetensors` (PEFT key layout, `base_model.model.` prefix) and
+    /// `adapter_config.json` into `dir`.
+    pub fn save(&self, dir: &Path, dtype: DType) -> std::result::Result<(), String> {
+        let tensors: HashMap<String, Tensor> = self
+            .vars
+            .iter()
+            .map(|(k, v)| Ok((format!("base_model.model.{k}"), v.as_tensor().detach().to_dtype(dtype)?)))
+            .collect::<Result<_>>()
+            .map_err(|e| e.to_string())?;
+        let targets = ["qkv", "proj", "fc1", "fc2"];
+        let cfg = serde_json::json!({"peft_type": "LORA", "r": self.r, "lora_alpha": self.alpha, "target_modules": targets, "bias": "none"});
+        crate::tensor_file::write_safetensors_atomic(&dir.join(super::ADAPTER_FILE), &tensors)?;
+        crate::tensor_file::write_atomic(&dir.join("adapter_config.json"), serde_json::to_string_pretty(&cfg).unwrap().as_bytes())
+    }
+}
+
+/// One loss evaluation: the weighted total and every term (unweighted) for logs and checks.
+pub struct LossTerms {
+    /// What the optimizer minimises.
+    pub total: Tensor,
+    /// (name, unweighted term).
+    pub terms: Vec<(&'static str, Tensor)>,
+}
+
+impl LossTerms {
+    /// Term values as numbers.
+    pub fn values(&self) -> Result<Vec<(&'static str, f64)>> {
+        self.terms.iter().map(|(n, t)| Ok((*n, t.to_dtype(DType::F64)?.to_scalar::<f64>()?))).collect()
+    }
+}
+
+/// Weights of the supervised (teacher) losses.
+#[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
+pub struct TeacherLossConfig {
+    /// Camera loss weight (VGGT: 5).
+    pub camera: f64,
+    /// Depth loss weight.
+    pub depth: f64,
+    /// Point-map loss weight.
+    pub points: f64,
+    /// Confidence regulariser alpha.
+    pub alpha: f64,
+    /// Camera iteration discount.
+    pub gamma: f64,
+}
+
+impl Default for TeacherLossConfig {
+    fn default() -> Self {
+        TeacherLossConfig { camera: 5.0, depth: 1.0, points: 1.0, alpha: 0.2, gamma: 0.6 }
+    }
+}
+
+fn per_frame(t: &Tensor) -> Result<Tensor> {
+    // [1, S, H, W, ...] -> [S, H, W, ...]
+    t.squeeze(0)
+}
+
+/// VGGT's supervised loss of `model` on the RGB frames of `batch`.
+pub fn teacher_loss(model: &Vggt, batch: &SequenceBatch, cfg: &TeacherLossConfig) -> std::result::Result<LossTerms, super::ModelError> {
+    let p = model.forward(&batch.rgb, false)?;
+    let camera = losses::camera_loss(&p.pose_enc_list, &batch.pose_enc, cfg.gamma)?;
+    let depth = losses::conf_regression(&per_frame(&p.depth)?, &batch.depth, &per_frame(&p.depth_conf)?, &batch.mask, cfg.alpha)?;
+    let points = losses::conf_regression(&per_frame(&p.world_points)?, &batch.points, &per_frame(&p.world_points_conf)?, &batch.mask, cfg.alpha)?;
+    let total = (((&camera * cfg.camera)? + (&depth * cfg.depth)?)? + (&points * cfg.points)?)?;
+    Ok(LossTerms { total, terms: vec![("camera", camera), ("depth", depth), ("points", points)] })
+}
+
+/// Weights and switches of the distillation losses.
+#[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
+pub struct DistillLossConfig {
+    /// Fraction of frames whose RGB features are replaced by event features in CMFM.
+    pub mix_rate: f64,
+    /// CMFM weight (paper: 1).
+    pub cmfm: f64,
+    /// STFD weight (paper: 0.1).
+    pub stfd: f64,
+    /// TCD weight (paper: 0.2).
+    pub tcd: f64,
+    /// Confidence regulariser alpha of CMFM.
+    pub alpha: f64,
+    /// Camera distillation (Huber between the student's pose encoding on events and the
+    /// teacher's on RGB). Not in the paper (weight 0 there): the paper's losses never reach
+    /// the camera head, which a small student trained from scratch needs.
+    pub camera: f64,
+}
+
+impl Default for DistillLossConfig {
+    fn default() -> Self {
+        DistillLossConfig { mix_rate: 0.25, cmfm: 1.0, stfd: 0.1, tcd: 0.2, alpha: 0.2, camera: 0.0 }
+    }
+}
+
+/// The patch tokens of the layers the depth head reads: [B, S, P, 2C] each.
+fn patch_features(layers: &[Option<Tensor>], idx: &[usize], patch_start: usize) -> Result<Vec<Tensor>> {
+    let mut out = Vec::new();
+    for &i in idx {
+        let l = layers[i].as_ref().ok_or_else(|| candle_core::Error::Msg(format!("layer {i} not kept")))?;
+        let p = l.dim(2)?;
+        out.push(l.narrow(2, patch_start, p - patch_start)?);
+    }
+    Ok(out)
+}
+
+/// Which frames CMFM gives event features: `round(rate * S)` of them (at least one),
+/// uniformly at random.
+pub fn mixed_frames(s: usize, rate: f64, rng: &mut ChaCha8Rng) -> Vec<bool> {
+    let k = ((rate * s as f64).round() as usize).clamp(1, s);
+    let mut order: Vec<usize> = (0..s).collect();
+    for i in (1..s).rev() {
+        let j = rng.random_range(0..=i);
+        order.swap(i, j);
+    }
+    let mut mask = vec![false; s];
+    for &i in &order[..k] {
+        mask[i] = true;
+    }
+    mask
+}
+
+/// EventVGGT's distillation loss of `student` (events) against the frozen `teacher` (RGB) on
+/// `batch`; `mixed[i]` marks the frames whose features CMFM takes from the events.
+pub fn distill_loss(student: &Vggt, teacher: &Vggt, batch: &SequenceBatch, cfg: &DistillLossConfig, mixed: &[bool]) -> std::result::Result<LossTerms, super::ModelError> {
+    let (b, s, _, h, w) = batch.rgb.dims5()?;
+    let depth_layers = student.config.depth_head.intermediate_layer_idx;
+    let last = student.config.aggregator.depth - 1;
+    let mut keep = vec![false; student.config.aggregator.depth];
+    for i in depth_layers.iter().chain([&last]) {
+        keep[*i] = true;
+    }
+    // The teacher: a constant graph (its weights are not variables).
+    let t = teacher.forward(&batch.rgb, false)?;
+    let f_img = &t.aggregated.dino.as_ref().expect("forward from images keeps the DINO outputs").patch_tokens; // (S, P, C)
+    let d_img = per_frame(&t.depth)?; // (S, H, W, 1)
+    let conf_img = per_frame(&t.depth_conf)?; // (S, H, W)
+    let start = student.config.patch_start_idx();
+    // Student event features, then the mixed sequence through the student's aggregator and depth head.
+    let f_evt = student.aggregator.embed(&batch.events)?.patch_tokens;
+    let frames: Vec<Tensor> = (0..b * s).map(|i| if mixed[i % s] { f_evt.narrow(0, i, 1) } else { f_img.narrow(0, i, 1) }).collect::<Result<_>>()?;
+    let f_mix = Tensor::cat(&frames, 0)?;
+    let agg_mix = student.aggregator.attend(&f_mix, b, s, h, w, &keep)?;
+    let mix = student.depth_head.forward(&agg_mix.layers, start, h, w, 0, b * s)?;
+    let ones = conf_img.ones_like()?;
+    let cmfm = losses::conf_regression(&mix.value, &d_img, &conf_img, &ones, cfg.alpha)?;
+    let tcd = losses::tcd(&mix.value.squeeze(D::Minus1)?, &d_img.squeeze(D::Minus1)?)?;
+    let mut terms = vec![("cmfm", cmfm.clone()), ("tcd", tcd.clone())];
+    let mut total = ((cmfm * cfg.cmfm)? + (tcd * cfg.tcd)?)?;
+    if cfg.stfd != 0.0 || cfg.camera != 0.0 {
+        let agg_evt = student.aggregator.attend(&f_evt, b, s, h, w, &keep)?;
+        let stfd = losses::stfd(&patch_features(&agg_evt.layers, &depth_layers, start)?, &patch_features(&t.aggregated.layers, &depth_layers, start)?)?;
+        total = (total + (&stfd * cfg.stfd)?)?;
+        terms.push(("stfd", stfd));
+        if cfg.camera != 0.0 {
+            let poses = student.camera_head.forward(agg_evt.layers[last].as_ref().expect("last layer kept"))?;
+            let camera = losses::camera_loss(&poses, t.pose_enc(), 0.6)?;
+            total = (total + (&camera * cfg.camera)?)?;
+            terms.push(("camera", camera));
+        }
+    }
+    Ok(LossTerms { total, terms })
+}

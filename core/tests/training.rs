@@ -1,0 +1,227 @@
+//! Training: every loss's autograd gradient matches central finite differences on a tiny
+//! f64 network (relative error < 1e-3), for the teacher's supervised losses and the
+//! distillation losses, with full fine-tuning and with LoRA; the optimizer resumes exactly.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarBuilder;
+use evrecon_core::calib::{CameraModel, Distortion};
+use evrecon_core::model::train::data::{SequenceBatch, TrainingFrame, TrainingRecording};
+use evrecon_core::model::train::optim::{AdamW, AdamWConfig};
+use evrecon_core::model::train::{self, DistillLossConfig, LoraTrainer, LossTerms, TeacherLossConfig, TrainableModel};
+use evrecon_core::model::{Vggt, VggtConfig};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+
+/// A network small enough for finite differences: 16-wide tokens, 1 DINO block, 2 + 2
+/// aggregator blocks, 1 camera trunk block, 8-wide DPT heads, 28 x 42 input (2 x 3 patches).
+pub fn tiny_config() -> VggtConfig {
+    let mut c = VggtConfig::vggt_1b();
+    c.img_size = 28;
+    c.embed_dim = 16;
+    c.dino.depth = 1;
+    c.dino.num_heads = 2;
+    c.dino.num_register_tokens = 1;
+    c.aggregator.depth = 2;
+    c.aggregator.num_heads = 2;
+    c.aggregator.num_register_tokens = 1;
+    c.camera_head.trunk_depth = 1;
+    c.camera_head.num_heads = 2;
+    c.camera_num_iterations = 2;
+    for head in [&mut c.depth_head, &mut c.point_head] {
+        head.features = 8;
+        head.out_channels = [4, 8, 8, 8];
+        head.intermediate_layer_idx = [0, 1, 1, 1];
+    }
+    c
+}
+
+const W: usize = 42;
+const H: usize = 28;
+
+fn recording(seed: u64) -> TrainingRecording {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let camera = CameraModel { width: W as u32, height: H as u32, fx: 30.0, fy: 30.0, cx: 20.5, cy: 13.5, distortion: Distortion::None };
+    let frames = (0..3)
+        .map(|i| TrainingFrame {
+            rgb: (0..3 * H * W).map(|_| rng.random_range(0.0..1.0)).collect(),
+            events: (0..3 * H * W).map(|_| rng.random_range(0.0..1.0)).collect(),
+            depth: (0..H * W).map(|_| if rng.random_range(0.0..1.0) < 0.1 { 0.0 } else { rng.random_range(1.0..5.0) }).collect(),
+            cam_from_world: Isometry3::from_parts(
+                Translation3::new(0.1 * i as f64, -0.05 * i as f64, 0.2 * i as f64),
+                UnitQuaternion::from_scaled_axis(Vector3::new(0.02 * i as f64, -0.03 * i as f64, 0.01)),
+            ),
+        })
+        .collect();
+    TrainingRecording { dir: "synthetic".into(), camera, frames }
+}
+
+/// Candidate parameters to probe, from every part of the network.
+const PROBES: &[&str] = &[
+    "aggregator.patch_embed.patch_embed.proj.weight",
+    "aggregator.patch_embed.blocks.0.attn.qkv.weight",
+    "aggregator.frame_blocks.0.mlp.fc1.weight",
+    "aggregator.global_blocks.1.attn.proj.weight",
+    "aggregator.frame_blocks.1.attn.q_norm.weight",
+    "aggregator.camera_token",
+    "camera_head.pose_branch.fc2.weight",
+    "camera_head.trunk.0.mlp.fc1.weight",
+    "depth_head.projects.0.weight",
+    "depth_head.scratch.refinenet2.resConfUnit1.conv1.weight",
+    "depth_head.scratch.output_conv2.2.weight",
+    "point_head.resize_layers.0.weight",
+    "point_head.scratch.output_conv1.bias",
+];
+
+fn scalar(t: &Tensor) -> f64 {
+    t.to_scalar::<f64>().unwrap()
+}
+
+/// Compares autograd with central differences for one loss term over `vars`; returns how
+/// many entries were compared (those with a gradient above noise).
+fn check_term(name: &str, vars: &[(String, Var)], eval: &dyn Fn() -> LossTerms) -> usize {
+    let pick = |terms: &LossTerms| terms.terms.iter().find(|(n, _)| *n == name).map(|(_, t)| t.clone()).unwrap();
+    let loss = pick(&eval());
+    let grads = loss.backward().unwrap();
+    let mut compared = 0;
+    let eps = 1e-6;
+    for (key, var) in vars {
+        let Some(g) = grads.get(var.as_tensor()) else { continue };
+        let g: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
+        let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        // The largest-gradient entry and one from the middle.
+        let big = (0..g.len()).max_by(|a, b| g[*a].abs().total_cmp(&g[*b].abs())).unwrap();
+        for idx in [big, g.len() / 2] {
+            // Below ~1e-5 the central difference's rounding error (1e-16 |L| / eps) is no
+            // longer small against the gradient.
+            if g[idx].abs() < 1e-5 {
+                continue;
+            }
+            let at = |delta: f64| {
+                let mut v = base.clone();
+                v[idx] += delta;
+                var.set(&Tensor::from_vec(v, var.dims(), &Device::Cpu).unwrap()).unwrap();
+                scalar(&pick(&eval()))
+            };
+            let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+            var.set(&Tensor::from_vec(base.clone(), var.dims(), &Device::Cpu).unwrap()).unwrap();
+            let rel = (fd - g[idx]).abs() / fd.abs().max(g[idx].abs());
+            assert!(rel < 1e-3, "{name}: d/d {key}[{idx}]: autograd {} vs finite differences {fd} (rel err {rel:.2e})", g[idx]);
+            compared += 1;
+        }
+    }
+    compared
+}
+
+fn probes(model: &TrainableModel) -> Vec<(String, Var)> {
+    let all: HashMap<String, Var> = model.named_vars().into_iter().collect();
+    PROBES.iter().map(|k| (k.to_string(), all.get(*k).unwrap_or_else(|| panic!("no parameter {k}")).clone())).collect()
+}
+
+#[test]
+fn teacher_losses_match_finite_differences() {
+    let cfg = tiny_config();
+    let model = TrainableModel::init(&cfg, 3, DType::F64, &Device::Cpu).unwrap();
+    let batch = SequenceBatch::new(&recording(1), 0, 3, DType::F64, &Device::Cpu).unwrap();
+    let loss_cfg = TeacherLossConfig::default();
+    let vars = probes(&model);
+    let eval = || train::teacher_loss(&model.model, &batch, &loss_cfg).unwrap();
+    for term in ["camera", "depth", "points"] {
+        let n = check_term(term, &vars, &eval);
+        println!("{term}: {n} gradient entries match");
+        assert!(n >= 4, "{term}: only {n} entries had a gradient to compare");
+    }
+}
+
+/// A frozen teacher (constant tensors) and a student starting from it, both f64.
+fn teacher_and_student() -> (Vggt, TrainableModel) {
+    let cfg = tiny_config();
+    let t = TrainableModel::init(&cfg, 5, DType::F64, &Device::Cpu).unwrap();
+    let weights = t.weights(DType::F64).unwrap();
+    let teacher = Vggt::from_var_builder(&cfg, VarBuilder::from_tensors(weights.clone(), DType::F64, &Device::Cpu), &Device::Cpu).unwrap();
+    let student = TrainableModel::from_weights(&cfg, &weights, DType::F64, &Device::Cpu).unwrap();
+    // Move the student off the teacher so feature and depth differences are not zero.
+    for (_, v) in student.named_vars() {
+        let noise = (Tensor::randn(0.0, 0.01, v.dims(), &Device::Cpu).unwrap()).to_dtype(DType::F64).unwrap();
+        v.set(&(v.as_tensor() + noise).unwrap()).unwrap();
+    }
+    (teacher, student)
+}
+
+#[test]
+fn distillation_losses_match_finite_differences() {
+    let (teacher, student) = teacher_and_student();
+    let batch = SequenceBatch::new(&recording(2), 0, 3, DType::F64, &Device::Cpu).unwrap();
+    let cfg = DistillLossConfig { camera: 1.0, ..Default::default() };
+    let mixed = [false, true, false];
+    let vars = probes(&student);
+    let eval = || train::distill_loss(&student.model, &teacher, &batch, &cfg, &mixed).unwrap();
+    for term in ["cmfm", "stfd", "tcd", "camera"] {
+        let n = check_term(term, &vars, &eval);
+        println!("{term}: {n} gradient entries match");
+        assert!(n >= 4, "{term}: only {n} entries had a gradient to compare");
+    }
+}
+
+#[test]
+fn lora_distillation_gradients_match_finite_differences() {
+    let cfg = tiny_config();
+    let t = TrainableModel::init(&cfg, 7, DType::F64, &Device::Cpu).unwrap();
+    let weights = t.weights(DType::F64).unwrap();
+    let build = || Vggt::from_var_builder(&cfg, VarBuilder::from_tensors(weights.clone(), DType::F64, &Device::Cpu), &Device::Cpu).unwrap();
+    let teacher = build();
+    let mut student = build();
+    let lora = LoraTrainer::attach(&mut student, 4, 8.0, 1).unwrap();
+    assert_eq!(lora.vars.len(), (1 + 2 + 2) * 4 * 2, "A and B for 4 Linears of every DINO / frame / global block");
+    // B starts at zero (the adapter is the identity): give it values so A has a gradient.
+    for (k, v) in &lora.vars {
+        if k.ends_with("lora_B.weight") {
+            v.set(&Tensor::randn(0.0, 0.5, v.dims(), &Device::Cpu).unwrap().to_dtype(DType::F64).unwrap()).unwrap();
+        }
+    }
+    let batch = SequenceBatch::new(&recording(3), 0, 3, DType::F64, &Device::Cpu).unwrap();
+    let dcfg = DistillLossConfig::default();
+    let mixed = [true, false, false];
+    let probe: Vec<(String, Var)> = lora.vars.iter().filter(|(k, _)| k.contains("attn.qkv") || k.contains("mlp.fc2")).cloned().collect();
+    let eval = || train::distill_loss(&student, &teacher, &batch, &dcfg, &mixed).unwrap();
+    for term in ["cmfm", "stfd"] {
+        let n = check_term(term, &probe, &eval);
+        println!("LoRA {term}: {n} gradient entries match");
+        assert!(n >= 4, "{term}: only {n} LoRA entries had a gradient");
+    }
+}
+
+#[test]
+fn optimizer_resumes_exactly() {
+    // Two steps in one go equal one step, a save/restore of the state, and another step.
+    let cfg = tiny_config();
+    let batch = SequenceBatch::new(&recording(4), 0, 3, DType::F32, &Device::Cpu).unwrap();
+    let loss_cfg = TeacherLossConfig::default();
+    let run = |split: bool| -> Vec<f32> {
+        let m = TrainableModel::init(&cfg, 9, DType::F32, &Device::Cpu).unwrap();
+        let mut opt = AdamW::new(m.named_vars(), AdamWConfig { lr: 1e-3, ..Default::default() }).unwrap();
+        let step = |opt: &mut AdamW| {
+            let l = train::teacher_loss(&m.model, &batch, &loss_cfg).unwrap();
+            opt.step(&l.total.backward().unwrap()).unwrap();
+        };
+        step(&mut opt);
+        if split {
+            let state = opt.state();
+            let mut fresh = AdamW::new(m.named_vars(), opt.config).unwrap();
+            fresh.restore(&state, opt.step).unwrap();
+            opt = fresh;
+        }
+        step(&mut opt);
+        m.named_vars().iter().flat_map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect()
+    };
+    let (a, b) = (run(false), run(true));
+    assert_eq!(a, b);
+    let start: Vec<f32> = TrainableModel::init(&cfg, 9, DType::F32, &Device::Cpu)
+        .unwrap()
+        .named_vars()
+        .iter()
+        .flat_map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        .collect();
+    assert_ne!(a, start, "the steps changed the weights");
+}
