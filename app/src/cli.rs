@@ -46,6 +46,138 @@ pub enum Command {
     /// Compare a `reconstruct` output with ground truth (a simulator folder): depth,
     /// trajectory, geometry and temporal metrics.
     Eval(EvalArgs),
+    /// Train a (small) VGGT-architecture teacher from scratch on simulator RGB frames with
+    /// their ground-truth depth, cameras and points (VGGT's losses). Only needed because no
+    /// VGGT-1B weights can be had here: with them, distil from VGGT-1B directly.
+    TrainTeacher(TrainTeacherArgs),
+    /// Distil an event student from a frozen RGB teacher as EventVGGT does (CMFM + STFD +
+    /// TCD), with LoRA (r 16, alpha 32) or full fine-tuning; writes the adapter and/or a model
+    /// directory `reconstruct --model` loads.
+    Distill(DistillArgs),
+}
+
+/// Flags every training run shares.
+#[derive(Debug, Args)]
+pub struct TrainRunArgs {
+    /// Training data: simulator folders (RGB frames at the event window rate: `simulate --fps
+    /// 20` for 50 ms windows), or folders holding them.
+    #[arg(long, required = true, num_args = 1..)]
+    pub data: Vec<PathBuf>,
+    /// Held-out simulator folders to evaluate on at the end (depth metrics and ATE).
+    #[arg(long, num_args = 1..)]
+    pub eval: Vec<PathBuf>,
+    /// Run folder: checkpoints, losses.csv, losses.png, eval.json and the trained model.
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Continue the run in --out from its last checkpoint (same data and flags).
+    #[arg(long)]
+    pub resume: bool,
+    /// Optimizer steps.
+    #[arg(long, default_value_t = 2000)]
+    pub steps: usize,
+    /// Stop this session after this step (checkpoint written); `--resume` continues. For
+    /// long runs split across sessions; the schedule still follows --steps.
+    #[arg(long)]
+    pub stop_after: Option<usize>,
+    /// Frames per training sequence (the paper: 24).
+    #[arg(long, default_value_t = 24)]
+    pub frames: usize,
+    /// Frames between consecutive training sequences of a recording.
+    #[arg(long, default_value_t = 4)]
+    pub stride: usize,
+    /// Peak learning rate (AdamW).
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// AdamW weight decay.
+    #[arg(long, default_value_t = 0.01)]
+    pub weight_decay: f64,
+    /// Clip the global gradient norm to this (0: off).
+    #[arg(long, default_value_t = 1.0)]
+    pub clip: f64,
+    /// Linear warm-up steps (then cosine decay to 10 %).
+    #[arg(long, default_value_t = 100)]
+    pub warmup: usize,
+    /// Seed of initialisation, sequence order and CMFM frame choice.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 250)]
+    pub checkpoint_every: usize,
+    /// Event window (ms) paired with each RGB frame.
+    #[arg(long, default_value_t = 50.0)]
+    pub window_ms: f64,
+    /// Event representation of the student's input.
+    #[arg(long, default_value = "tencode")]
+    pub repr: String,
+    /// Store the final weights as f16 (half the size; loads as f32).
+    #[arg(long)]
+    pub half: bool,
+    /// Worker threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+/// `evrecon train-teacher`.
+#[derive(Debug, Args)]
+pub struct TrainTeacherArgs {
+    #[command(flatten)]
+    pub run: TrainRunArgs,
+    /// Architecture: a config.json or the preset `evrecon-small`.
+    #[arg(long, default_value = "evrecon-small")]
+    pub model_config: String,
+    /// Camera loss weight.
+    #[arg(long, default_value_t = 5.0)]
+    pub camera_weight: f64,
+    /// Depth loss weight.
+    #[arg(long, default_value_t = 1.0)]
+    pub depth_weight: f64,
+    /// Point-map loss weight.
+    #[arg(long, default_value_t = 1.0)]
+    pub point_weight: f64,
+    /// Confidence regulariser alpha.
+    #[arg(long, default_value_t = 0.2)]
+    pub conf_alpha: f64,
+}
+
+/// `evrecon distill`.
+#[derive(Debug, Args)]
+pub struct DistillArgs {
+    #[command(flatten)]
+    pub run: TrainRunArgs,
+    /// The frozen RGB teacher: a model directory (config.json + weights.safetensors), e.g.
+    /// VGGT-1B converted, or a `train-teacher` run's `model/`.
+    #[arg(long)]
+    pub teacher: PathBuf,
+    /// Train every weight of the student (small models) instead of a LoRA adapter.
+    #[arg(long)]
+    pub full: bool,
+    /// LoRA rank.
+    #[arg(long, default_value_t = 16)]
+    pub rank: usize,
+    /// LoRA alpha.
+    #[arg(long, default_value_t = 32.0)]
+    pub alpha: f64,
+    /// With LoRA: also write `merged/`, a model directory with the adapter merged.
+    #[arg(long)]
+    pub merged: bool,
+    /// Fraction of frames whose RGB features CMFM replaces by event features.
+    #[arg(long, default_value_t = 0.25)]
+    pub mix_rate: f64,
+    /// CMFM weight.
+    #[arg(long, default_value_t = 1.0)]
+    pub cmfm: f64,
+    /// STFD weight.
+    #[arg(long, default_value_t = 0.1)]
+    pub stfd: f64,
+    /// TCD weight.
+    #[arg(long, default_value_t = 0.2)]
+    pub tcd: f64,
+    /// Camera distillation weight (not in the paper; 0 = the paper's losses).
+    #[arg(long, default_value_t = 0.0)]
+    pub camera: f64,
+    /// CMFM confidence regulariser alpha.
+    #[arg(long, default_value_t = 0.2)]
+    pub conf_alpha: f64,
 }
 
 /// `evrecon reconstruct`.

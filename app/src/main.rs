@@ -8,9 +8,11 @@ mod frames;
 mod inspect;
 mod model_cmd;
 mod output;
+mod plot;
 mod progress;
 mod reconstruct;
 mod simulate;
+mod train;
 
 use std::process::ExitCode;
 
@@ -40,7 +42,21 @@ pub fn user_error(msg: impl Into<String>) -> anyhow::Error {
     anyhow::Error::new(UserError(msg.into()))
 }
 
+/// Keeps glibc from returning every large freed tensor buffer to the OS: candle allocates a
+/// fresh buffer per op, and with glibc's default mmap threshold each one costs page faults
+/// (a third of a training step's time went to the kernel). The heap then stays at its peak.
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
+}
+
 fn main() -> ExitCode {
+    tune_allocator();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
@@ -68,6 +84,8 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Reconstruct(args) => reconstruct::reconstruct(args, quiet),
         Command::Eval(args) => eval::eval(args),
         Command::Batch(args) => batch::batch(args, quiet),
+        Command::TrainTeacher(args) => train::train_teacher(args, quiet),
+        Command::Distill(args) => train::distill(args, quiet),
     }
 }
 
@@ -80,6 +98,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
             || cause.is::<evrecon_core::model::ModelError>()
             || cause.is::<evrecon_core::model::WeightError>()
             || cause.is::<evrecon_core::sim::folder::FolderError>()
+            || cause.is::<evrecon_core::model::train::data::DataError>()
         {
             return match cause.downcast_ref::<evrecon_core::events::EventError>() {
                 Some(evrecon_core::events::EventError::Io { source, .. })

@@ -225,3 +225,23 @@ fn optimizer_resumes_exactly() {
         .collect();
     assert_ne!(a, start, "the steps changed the weights");
 }
+
+#[test]
+fn training_forward_equals_inference_forward() {
+    // The differentiable paths (composed softmax / LayerNorm, im2col convs, matmul bilinear,
+    // patchify) compute what the inference kernels compute.
+    let cfg = tiny_config();
+    let trainable = TrainableModel::init(&cfg, 11, DType::F32, &Device::Cpu).unwrap();
+    let weights = trainable.weights(DType::F32).unwrap();
+    let frozen = Vggt::from_var_builder(&cfg, VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu), &Device::Cpu).unwrap();
+    let images = Tensor::rand(0f32, 1f32, (3, 3, H, W), &Device::Cpu).unwrap();
+    let a = trainable.model.forward(&images, false).unwrap();
+    let b = frozen.forward(&images, false).unwrap();
+    for (name, x, y) in [("depth", &a.depth, &b.depth), ("points", &a.world_points, &b.world_points), ("pose", a.pose_enc(), b.pose_enc())] {
+        let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+        let scale = y.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        let err = x.iter().zip(&y).fold(0f32, |m, (p, q)| m.max((p - q).abs())) / scale;
+        assert!(err < 1e-5, "{name}: training vs inference forward differ by {err:.2e} (relative to the largest value)");
+    }
+}

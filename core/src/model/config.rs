@@ -238,10 +238,36 @@ impl VggtConfig {
         }
     }
 
-    /// A named preset (`vggt-1b`).
+    /// The small VGGT-architecture network `evrecon train-teacher` trains from scratch on a
+    /// CPU (no VGGT-1B weights can be had here): 96-wide tokens, 2 DINO blocks, 4 + 4
+    /// aggregator blocks, 1 camera trunk block with 2 refinements, 32-wide DPT heads, 112 px
+    /// input width. About 2.6 M parameters.
+    pub fn small() -> Self {
+        let mut c = Self::vggt_1b();
+        c.img_size = 112;
+        c.embed_dim = 96;
+        c.dino.depth = 2;
+        c.dino.num_heads = 4;
+        c.dino.num_register_tokens = 2;
+        c.aggregator.depth = 4;
+        c.aggregator.num_heads = 4;
+        c.aggregator.num_register_tokens = 2;
+        c.camera_head.trunk_depth = 1;
+        c.camera_head.num_heads = 4;
+        c.camera_num_iterations = 2;
+        for head in [&mut c.depth_head, &mut c.point_head] {
+            head.features = 32;
+            head.out_channels = [24, 48, 96, 96];
+            head.intermediate_layer_idx = [0, 1, 2, 3];
+        }
+        c
+    }
+
+    /// A named preset (`vggt-1b`, `evrecon-small`).
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "vggt-1b" | "vggt_1b" | "VGGT-1B" => Some(Self::vggt_1b()),
+            "evrecon-small" | "small" => Some(Self::small()),
             _ => None,
         }
     }

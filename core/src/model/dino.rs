@@ -122,11 +122,26 @@ impl DinoVisionTransformer {
         Tensor::cat(&[&cls, &out], 1)
     }
 
+    /// The patch conv (kernel = stride = patch) as a reshape and one matmul, for training:
+    /// candle's conv2d backward pass runs direct loops.
+    fn patchify(&self, x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+        let (n, ci, _, _) = x.dims4()?;
+        let p = self.patch;
+        let wt = self.proj.weight();
+        let co = wt.dim(0)?;
+        let cols = x.reshape((n, ci, h, p, w, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((n * h * w, ci * p * p))?;
+        let mut y = cols.matmul(&wt.reshape((co, ci * p * p))?.t()?)?;
+        if let Some(b) = self.proj.bias() {
+            y = y.broadcast_add(b)?;
+        }
+        y.reshape((n, h, w, co))?.permute((0, 3, 1, 2))
+    }
+
     /// x: normalised images [N, 3, H, W].
     pub fn forward(&self, x: &Tensor) -> Result<DinoOutput> {
         let (n, _, hh, ww) = x.dims4()?;
         let (h, w) = (hh / self.patch, ww / self.patch);
-        let t = self.proj.forward(x)?; // (N, C, h, w)
+        let t = if x.track_op() || self.proj.weight().track_op() { self.patchify(x, h, w)? } else { self.proj.forward(x)? }; // (N, C, h, w)
         let c = t.dim(1)?;
         let t = t.flatten_from(2)?.transpose(1, 2)?; // (N, P, C)
         let cls = self.cls_token.broadcast_as((n, 1, c))?;

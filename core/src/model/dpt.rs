@@ -39,15 +39,33 @@ impl Conv {
 }
 
 impl Conv {
-    /// A strided convolution as the stride-1 one, subsampled: candle's backward pass of a
-    /// strided conv2d returns a wrongly sized input gradient when the input size is odd
-    /// (no output padding), which a 2 x 3 patch grid hits.
-    fn strided_differentiable(&self, x: &Tensor) -> Result<Tensor> {
-        let cfg = Conv2dConfig { padding: self.padding, ..Default::default() };
-        let full = Conv2d::new(self.inner.weight().clone(), self.inner.bias().cloned(), cfg).forward(x)?;
-        let (_, _, h, w) = full.dims4()?;
-        let pick = |n: usize| Tensor::from_vec((0..n).step_by(self.stride).map(|i| i as u32).collect::<Vec<_>>(), n.div_ceil(self.stride), x.device());
-        full.index_select(&pick(h)?, 2)?.index_select(&pick(w)?, 3)
+    /// The convolution as shifted views and one matmul (im2col from `narrow`s), for training:
+    /// every op has a backward pass that is a copy or a matmul, where candle's conv2d backward
+    /// runs direct loops (most of a training step) and returns a wrongly sized input gradient
+    /// for strided convs of odd inputs. Strided convs are the stride-1 one, subsampled.
+    fn forward_differentiable(&self, x: &Tensor) -> Result<Tensor> {
+        let w = self.inner.weight();
+        let (co, ci, k, _) = w.dims4()?;
+        let (n, _, h, wd) = x.dims4()?;
+        let p = self.padding;
+        let x = if p > 0 { x.pad_with_zeros(2, p, p)?.pad_with_zeros(3, p, p)? } else { x.clone() };
+        let (ho, wo) = (h + 2 * p + 1 - k, wd + 2 * p + 1 - k);
+        let cols = if k == 1 {
+            x.reshape((n, ci, ho * wo))?
+        } else {
+            let taps: Vec<Tensor> = (0..k * k).map(|t| x.narrow(2, t / k, ho)?.narrow(3, t % k, wo)).collect::<Result<_>>()?;
+            Tensor::stack(&taps, 2)?.reshape((n, ci * k * k, ho * wo))?
+        };
+        let mut y = w.reshape((co, ci * k * k))?.broadcast_matmul(&cols)?.reshape((n, co, ho, wo))?;
+        if let Some(b) = self.inner.bias() {
+            y = y.broadcast_add(&b.reshape((1, co, 1, 1))?)?;
+        }
+        if self.stride > 1 {
+            let pick =
+                |len: usize| Tensor::from_vec((0..len).step_by(self.stride).map(|i| i as u32).collect::<Vec<_>>(), len.div_ceil(self.stride), x.device());
+            y = y.index_select(&pick(ho)?, 2)?.index_select(&pick(wo)?, 3)?;
+        }
+        Ok(y)
     }
 }
 
@@ -56,8 +74,8 @@ impl Module for Conv {
         // The tap path works on f32 host buffers, outside candle's graph: training (a tracked
         // input or weight) and f64 gradient checks take candle's differentiable convolution.
         let tracked = x.track_op() || self.inner.weight().track_op();
-        if tracked && self.stride > 1 {
-            return self.strided_differentiable(x);
+        if tracked {
+            return self.forward_differentiable(x);
         }
         let Some(taps) = self.taps.as_ref().filter(|_| x.dtype() == candle_core::DType::F32 && !tracked) else {
             return self.inner.forward(x);

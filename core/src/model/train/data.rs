@@ -123,7 +123,10 @@ impl TrainingRecording {
             });
         }
         if frames.is_empty() {
-            return Err(data_err(dir, format!("no frame time matches the end of a {} ms event window: simulate with --fps {}", window_us / 1000, 1e6 / window_us as f64)));
+            return Err(data_err(
+                dir,
+                format!("no frame time matches the end of a {} ms event window: simulate with --fps {}", window_us / 1000, 1e6 / window_us as f64),
+            ));
         }
         Ok(TrainingRecording { dir: dir.to_path_buf(), camera, frames })
     }

@@ -20,6 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use super::weights::{LoraAdapter, LoraPair};
 use super::{Vggt, VggtConfig};
 use data::SequenceBatch;
+use optim::{AdamW, AdamWConfig};
 
 /// A network whose weights are variables, named exactly as the checkpoint keys.
 pub struct TrainableModel {
@@ -273,7 +274,13 @@ pub fn mixed_frames(s: usize, rate: f64, rng: &mut ChaCha8Rng) -> Vec<bool> {
 
 /// EventVGGT's distillation loss of `student` (events) against the frozen `teacher` (RGB) on
 /// `batch`; `mixed[i]` marks the frames whose features CMFM takes from the events.
-pub fn distill_loss(student: &Vggt, teacher: &Vggt, batch: &SequenceBatch, cfg: &DistillLossConfig, mixed: &[bool]) -> std::result::Result<LossTerms, super::ModelError> {
+pub fn distill_loss(
+    student: &Vggt,
+    teacher: &Vggt,
+    batch: &SequenceBatch,
+    cfg: &DistillLossConfig,
+    mixed: &[bool],
+) -> std::result::Result<LossTerms, super::ModelError> {
     let (b, s, _, h, w) = batch.rgb.dims5()?;
     let depth_layers = student.config.depth_head.intermediate_layer_idx;
     let last = student.config.aggregator.depth - 1;
@@ -311,4 +318,184 @@ pub fn distill_loss(student: &Vggt, teacher: &Vggt, batch: &SequenceBatch, cfg: 
         }
     }
     Ok(LossTerms { total, terms })
+}
+
+/// What a training run optimises.
+pub enum Task<'a> {
+    /// Supervised training on RGB frames with ground truth.
+    Teacher(TeacherLossConfig),
+    /// Distillation of an event student from a frozen teacher.
+    Distill {
+        /// The frozen RGB teacher.
+        teacher: &'a Vggt,
+        /// Loss weights.
+        loss: DistillLossConfig,
+    },
+}
+
+/// Settings of a training run.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct TrainOptions {
+    /// Optimizer steps in all.
+    pub steps: usize,
+    /// Frames per sequence.
+    pub frames: usize,
+    /// Frames between the starts of consecutive training sequences of a recording.
+    pub stride: usize,
+    /// AdamW (its `lr` is the peak learning rate).
+    pub optimizer: AdamWConfig,
+    /// Linear warm-up steps, then cosine decay to 10 % of the peak.
+    pub warmup: usize,
+    /// Seed of sequence order and CMFM frame choice.
+    pub seed: u64,
+}
+
+/// One step's numbers.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct StepReport {
+    /// Step number (1-based, after the update).
+    pub step: usize,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Weighted total loss.
+    pub total: f64,
+    /// Unweighted terms.
+    pub terms: Vec<(&'static str, f64)>,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+/// Drives training one step at a time (the caller shows progress and writes checkpoints).
+pub struct Trainer<'a> {
+    model: &'a Vggt,
+    /// The optimizer (its state goes into checkpoints).
+    pub opt: AdamW,
+    task: Task<'a>,
+    data: &'a [data::TrainingRecording],
+    sequences: Vec<(usize, usize)>,
+    /// The run's settings.
+    pub options: TrainOptions,
+}
+
+impl<'a> Trainer<'a> {
+    /// A trainer of `vars` (the parameters `model` reads) over the sequences of `data`.
+    pub fn new(
+        model: &'a Vggt,
+        vars: Vec<(String, Var)>,
+        task: Task<'a>,
+        data: &'a [data::TrainingRecording],
+        options: TrainOptions,
+    ) -> std::result::Result<Self, String> {
+        let sequences: Vec<(usize, usize)> =
+            data.iter().enumerate().flat_map(|(r, rec)| rec.sequence_starts(options.frames, options.stride).into_iter().map(move |s| (r, s))).collect();
+        if sequences.is_empty() {
+            return Err(format!("no recording has {} frames for a training sequence", options.frames));
+        }
+        let opt = AdamW::new(vars, options.optimizer).map_err(|e| e.to_string())?;
+        Ok(Trainer { model, opt, task, data, sequences, options })
+    }
+
+    /// Training sequences available.
+    pub fn sequences(&self) -> usize {
+        self.sequences.len()
+    }
+
+    /// The learning rate at (0-based) step `step`.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        let peak = self.options.optimizer.lr;
+        let warm = self.options.warmup.max(1);
+        if step < warm {
+            return peak * (step + 1) as f64 / warm as f64;
+        }
+        let span = self.options.steps.saturating_sub(warm).max(1) as f64;
+        let progress = ((step - warm) as f64 / span).min(1.0);
+        peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+    }
+
+    /// The loss on sequence `index` (`None`: the step's own draw) at step `step`, without
+    /// an update (evaluation, gradient checks).
+    pub fn loss(&self, step: usize, index: Option<usize>) -> std::result::Result<LossTerms, super::ModelError> {
+        let mut rng = rng_for(self.options.seed, step as u64, 1);
+        let i = index.unwrap_or_else(|| rng.random_range(0..self.sequences.len()));
+        let (r, start) = self.sequences[i];
+        let dtype = self.model.aggregator.patch_embed.blocks.first().map(|b| b.attn.qkv.weight.dtype()).unwrap_or(DType::F32);
+        let batch = SequenceBatch::new(&self.data[r], start, self.options.frames, dtype, self.model.device())?;
+        match &self.task {
+            Task::Teacher(cfg) => teacher_loss(self.model, &batch, cfg),
+            Task::Distill { teacher, loss } => {
+                let mixed = mixed_frames(self.options.frames, loss.mix_rate, &mut rng_for(self.options.seed, step as u64, 2));
+                distill_loss(self.model, teacher, &batch, loss, &mixed)
+            }
+        }
+    }
+
+    /// One optimizer step (the next one after `self.opt.step`).
+    pub fn step(&mut self) -> std::result::Result<StepReport, super::ModelError> {
+        let step = self.opt.step;
+        let lr = self.lr_at(step);
+        self.opt.config.lr = lr;
+        let loss = self.loss(step, None)?;
+        let total = loss.total.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        if !total.is_finite() {
+            return Err(super::ModelError::Input(format!("step {}: the loss is {total}; lower the learning rate", step + 1)));
+        }
+        let grads = loss.total.backward()?;
+        let grad_norm = self.opt.step(&grads)?;
+        Ok(StepReport { step: self.opt.step, lr, total, terms: loss.values()?, grad_norm })
+    }
+}
+
+/// File names inside a training checkpoint directory.
+pub const CHECKPOINT_TENSORS: &str = "checkpoint.safetensors";
+/// See [`CHECKPOINT_TENSORS`].
+pub const CHECKPOINT_STATE: &str = "checkpoint.json";
+
+/// Writes the variables and the optimizer state to `dir` (atomically, file by file; the JSON
+/// with the step goes last so a checkpoint is complete when it exists).
+pub fn save_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &AdamW, extra: serde_json::Value) -> std::result::Result<(), String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let mut tensors = opt.state();
+    for (k, v) in vars {
+        tensors.insert(format!("param.{k}"), v.as_tensor().detach());
+    }
+    crate::tensor_file::write_safetensors_atomic(&dir.join(CHECKPOINT_TENSORS), &tensors)?;
+    let state = serde_json::json!({"step": opt.step, "run": extra});
+    crate::tensor_file::write_atomic(&dir.join(CHECKPOINT_STATE), serde_json::to_string_pretty(&state).unwrap().as_bytes())
+}
+
+/// Restores variables and optimizer state saved by [`save_checkpoint`]; returns the step.
+pub fn load_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &mut AdamW) -> std::result::Result<usize, String> {
+    let state_path = dir.join(CHECKPOINT_STATE);
+    let text = std::fs::read_to_string(&state_path).map_err(|e| format!("{}: {e} (not a training checkpoint?)", state_path.display()))?;
+    let state: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", state_path.display()))?;
+    let step = state["step"].as_u64().ok_or_else(|| format!("{}: no step", state_path.display()))? as usize;
+    let path = dir.join(CHECKPOINT_TENSORS);
+    let dev = vars.first().map(|(_, v)| v.device().clone()).unwrap_or(Device::Cpu);
+    let tensors = candle_core::safetensors::load(&path, &dev).map_err(|e| format!("{}: {e}", path.display()))?;
+    for (k, v) in vars {
+        let t = tensors.get(&format!("param.{k}")).ok_or_else(|| format!("{}: no parameter {k} (a checkpoint of another model?)", path.display()))?;
+        if t.dims() != v.dims() {
+            return Err(format!("{}: parameter {k} has shape {:?}, the model {:?}", path.display(), t.dims(), v.dims()));
+        }
+        v.set(&t.to_dtype(v.dtype()).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+    }
+    opt.restore(&tensors, step).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(step)
+}
+
+impl LoraTrainer {
+    /// The base weights with the adapter merged: `W + (alpha / r) B A` on every target.
+    pub fn merged(&self, base: &HashMap<String, Tensor>) -> Result<HashMap<String, Tensor>> {
+        let mut out = base.clone();
+        let scale = self.alpha / self.r as f64;
+        for (k, a) in self.vars.iter().filter(|(k, _)| k.ends_with(".lora_A.weight")) {
+            let m = k.trim_end_matches(".lora_A.weight");
+            let b = &self.vars.iter().find(|(kb, _)| kb == &format!("{m}.lora_B.weight")).expect("A and B come in pairs").1;
+            let key = format!("{m}.weight");
+            let w = out.get(&key).ok_or_else(|| candle_core::Error::Msg(format!("base has no {key}")))?;
+            let delta = (b.as_tensor().matmul(a.as_tensor())? * scale)?.to_dtype(w.dtype())?;
+            out.insert(key, (w + delta)?);
+        }
+        Ok(out)
+    }
 }

@@ -1,0 +1,167 @@
+//! `evrecon train-teacher` and `evrecon distill` end to end on the shipped samples with a tiny
+//! network: outputs, finite falling losses, resumed runs identical to uninterrupted ones,
+//! LoRA adapter + merged model loadable, bad input refused.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use evrecon_core::model::VggtConfig;
+
+fn samples() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+}
+
+fn evrecon(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_evrecon")).args(args).output().unwrap()
+}
+
+fn ok(out: std::process::Output) -> std::process::Output {
+    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn tiny_config(dir: &Path) -> PathBuf {
+    let mut c = VggtConfig::small();
+    c.img_size = 28;
+    c.embed_dim = 16;
+    c.dino.depth = 1;
+    c.dino.num_heads = 2;
+    c.aggregator.depth = 2;
+    c.aggregator.num_heads = 2;
+    c.camera_head.num_heads = 2;
+    for head in [&mut c.depth_head, &mut c.point_head] {
+        head.features = 8;
+        head.out_channels = [4, 8, 8, 8];
+        head.intermediate_layer_idx = [0, 1, 1, 1];
+    }
+    let path = dir.join("tiny.json");
+    std::fs::write(&path, serde_json::to_string(&c).unwrap()).unwrap();
+    path
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn losses(run: &Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(run.join("losses.csv")).unwrap();
+    text.lines().skip(1).map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap()).collect()).collect()
+}
+
+#[test]
+fn teacher_then_student_train_resume_and_load() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(tmp.path());
+    let street = samples().join("street");
+    let orbit = samples().join("orbit");
+    let teacher = tmp.path().join("teacher");
+    let common = ["--frames", "4", "--stride", "2", "--lr", "3e-3", "--warmup", "2", "--checkpoint-every", "3", "--threads", "2", "-q"];
+    let mut args = vec!["train-teacher", "--model-config", s(&cfg), "--data", s(&street), "--eval", s(&orbit), "--out", s(&teacher), "--steps", "12"];
+    args.extend(common);
+    ok(evrecon(&args));
+    for f in [
+        "model/config.json",
+        "model/weights.safetensors",
+        "losses.csv",
+        "losses.png",
+        "train.json",
+        "checkpoint/checkpoint.safetensors",
+        "checkpoint/checkpoint.json",
+    ] {
+        assert!(teacher.join(f).is_file(), "teacher run lacks {f}");
+    }
+    let rows = losses(&teacher);
+    assert_eq!(rows.len(), 12);
+    assert!(rows.iter().all(|r| r.iter().all(|v| v.is_finite())), "non-finite loss: {rows:?}");
+    let first3: f64 = rows[..3].iter().map(|r| r[2]).sum();
+    let last3: f64 = rows[9..].iter().map(|r| r[2]).sum();
+    assert!(last3 < first3, "the teacher's loss did not fall: {first3} -> {last3}");
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(teacher.join("train.json")).unwrap()).unwrap();
+    let d1 = summary["eval"]["teacher_rgb"]["delta1"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&d1), "delta1 {d1}");
+    assert!(std::fs::read(teacher.join("losses.png")).unwrap().starts_with(b"\x89PNG"));
+
+    // A run stopped after 7 steps and resumed ends with the same bytes as the uninterrupted one.
+    let split = tmp.path().join("split");
+    let mut a = vec!["train-teacher", "--model-config", s(&cfg), "--data", s(&street), "--out", s(&split), "--steps", "12", "--stop-after", "7"];
+    a.extend(common);
+    ok(evrecon(&a));
+    assert!(!split.join("model").exists(), "a stopped run writes no final model");
+    let mut again = vec!["train-teacher", "--model-config", s(&cfg), "--data", s(&street), "--out", s(&split)];
+    let refused = evrecon(&again);
+    assert_eq!(refused.status.code(), Some(2), "an existing run without --resume is refused");
+    again.extend(["--steps", "12", "--resume"]);
+    again.extend(common);
+    ok(evrecon(&again));
+    assert_eq!(
+        std::fs::read(teacher.join("model/weights.safetensors")).unwrap(),
+        std::fs::read(split.join("model/weights.safetensors")).unwrap(),
+        "resumed training differs from uninterrupted training"
+    );
+    assert_eq!(losses(&split), rows);
+
+    // Distillation with LoRA, merged model written, loadable by the model loader.
+    let student = tmp.path().join("student");
+    let teacher_model = teacher.join("model");
+    let mut d = vec![
+        "distill",
+        "--teacher",
+        s(&teacher_model),
+        "--data",
+        s(&street),
+        "--eval",
+        s(&orbit),
+        "--out",
+        s(&student),
+        "--steps",
+        "6",
+        "--rank",
+        "4",
+        "--alpha",
+        "8",
+        "--merged",
+        "--camera",
+        "1",
+    ];
+    d.extend(common);
+    ok(evrecon(&d));
+    for f in ["adapter/adapter_model.safetensors", "adapter/adapter_config.json", "merged/config.json", "merged/weights.safetensors", "train.json"] {
+        assert!(student.join(f).is_file(), "student run lacks {f}");
+    }
+    let header = std::fs::read_to_string(student.join("losses.csv")).unwrap().lines().next().unwrap().to_string();
+    assert_eq!(header, "step,lr,total,cmfm,tcd,stfd,camera,grad_norm");
+    let merged = student.join("merged");
+    ok(evrecon(&["model", "info", "--model", s(&merged)]));
+    ok(evrecon(&["model", "info", "--model", s(&teacher_model), "--lora", s(&student.join("adapter/adapter_model.safetensors"))]));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(student.join("train.json")).unwrap()).unwrap();
+    for k in ["student_events", "teacher_rgb", "teacher_events"] {
+        assert!(summary["eval"][k]["abs_30"].as_f64().unwrap().is_finite(), "{k} has no 30 m error");
+    }
+
+    // Full fine-tuning with f16 weights.
+    let full = tmp.path().join("full");
+    let mut f = vec!["distill", "--teacher", s(&teacher_model), "--data", s(&street), "--out", s(&full), "--steps", "3", "--full", "--half"];
+    f.extend(common);
+    ok(evrecon(&f));
+    let bytes = std::fs::read(full.join("model/weights.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    assert!(st.tensors().iter().all(|(_, t)| t.dtype() == safetensors::Dtype::F16));
+    ok(evrecon(&["model", "info", "--model", s(&full.join("model"))]));
+}
+
+#[test]
+fn training_refuses_bad_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    // Not a simulator folder.
+    let r = evrecon(&["train-teacher", "--data", s(tmp.path()), "--out", s(&out), "--steps", "1", "-q"]);
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("simulator folder"), "{}", String::from_utf8_lossy(&r.stderr));
+    // Sequences longer than the recordings.
+    let r = evrecon(&["train-teacher", "--data", s(&samples().join("street")), "--out", s(&out), "--steps", "1", "--frames", "50", "-q"]);
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("50 frames"), "{}", String::from_utf8_lossy(&r.stderr));
+    // A teacher directory without weights.
+    let r = evrecon(&["distill", "--teacher", s(tmp.path()), "--data", s(&samples().join("street")), "--out", s(&out), "-q"]);
+    assert_eq!(r.status.code(), Some(2));
+}
