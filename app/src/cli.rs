@@ -188,8 +188,9 @@ pub struct ReconstructArgs {
     /// Output folder (must not exist unless --force).
     #[arg(long, short)]
     pub out: PathBuf,
-    /// Where the geometry comes from: model (the network; needs --model or --weights) or gt
-    /// (a simulator folder's ground-truth depth and poses, to check fusion and exports).
+    /// Where the geometry comes from: model (the network: --model / --weights, else the
+    /// shipped samples/models/eventvggt-small or $EVRECON_MODEL) or gt (a simulator folder's
+    /// ground-truth depth and poses, to check fusion and exports).
     #[arg(long, default_value = "model")]
     pub geometry: String,
     /// Model directory: config.json + weights.safetensors [+ LoRA adapter].

@@ -185,10 +185,31 @@ impl Stopwatch {
     }
 }
 
-const NO_MODEL: &str = "no model given: evrecon ships no trained weights yet. Pass --model DIR (config.json + weights.safetensors \
+const NO_MODEL: &str = "no model given and the shipped one (samples/models/eventvggt-small) is not found. Pass --model DIR (config.json + weights.safetensors \
 [+ LoRA adapter]) or --weights FILE (e.g. facebook/VGGT-1B's model.pt, which you download yourself; \
 --model-config vggt-1b is the default) [--lora adapter_model.safetensors]. For a simulator folder, \
 --geometry gt fuses its ground truth instead";
+
+/// Where the shipped model lives in a checkout (committed with its model card).
+pub const SHIPPED_MODEL: &str = "samples/models/eventvggt-small";
+
+/// The model `reconstruct` runs when none is given: `EVRECON_MODEL` if set, else the shipped
+/// model of this checkout, looked up beside the binary (`target/<profile>/evrecon`) and at
+/// the path the binary was built from.
+pub fn default_model_dir() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("EVRECON_MODEL") {
+        let p = PathBuf::from(p);
+        return p.join(evrecon_core::model::CONFIG_FILE).is_file().then_some(p);
+    }
+    let mut candidates = Vec::new();
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(root) = exe.parent().and_then(Path::parent).and_then(Path::parent) {
+            candidates.push(root.join(SHIPPED_MODEL));
+        }
+    }
+    candidates.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(SHIPPED_MODEL));
+    candidates.into_iter().find(|d| d.join(evrecon_core::model::CONFIG_FILE).is_file())
+}
 
 /// Entry point of `evrecon reconstruct`.
 pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
@@ -208,6 +229,10 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         )));
     }
     let model_src = match (&args.model, &args.weights) {
+        (None, None) if s.geometry == "model" => default_model_dir().map(|dir| {
+            info!(model = %dir.display(), "no --model given: using the shipped model");
+            ModelSourceArgs { model: Some(dir), weights: None, config: args.model_config.clone(), lora: None }
+        }),
         (None, None) => None,
         _ => Some(ModelSourceArgs { model: args.model.clone(), weights: args.weights.clone(), config: args.model_config.clone(), lora: args.lora.clone() }),
     };

@@ -90,7 +90,15 @@ fn same_input_gives_the_same_bytes() {
 fn without_a_model_it_says_how_to_get_one_and_writes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let out_dir = tmp.path().join("x");
-    let out = run(&["reconstruct"], &[&samples().join("street/events.raw"), Path::new("--out"), &out_dir]);
+    // No shipped model to fall back on (EVRECON_MODEL points nowhere).
+    let out = bin()
+        .env("EVRECON_MODEL", tmp.path().join("none"))
+        .args(["reconstruct"])
+        .arg(samples().join("street/events.raw"))
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--model") && err.contains("--weights") && err.contains("--geometry gt"), "{err}");

@@ -245,3 +245,43 @@ fn training_forward_equals_inference_forward() {
         assert!(err < 1e-5, "{name}: training vs inference forward differ by {err:.2e} (relative to the largest value)");
     }
 }
+
+#[test]
+fn simulator_folders_become_paired_training_frames() {
+    use evrecon_core::repr::Representation;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../samples/street");
+    let rec = TrainingRecording::from_sim_folder(&dir, 112, 84, 50_000, Representation::from_name("tencode").unwrap()).unwrap();
+    // 13 frames at 10 Hz: every frame but the first ends a 50 ms window.
+    assert_eq!(rec.frames.len(), 12);
+    assert_eq!((rec.camera.width, rec.camera.height), (112, 84));
+    // 168x126 -> 112x84 is a pure 2/3 scale: fx scales, the centre moves with pixel centres.
+    let sim = evrecon_core::sim::folder::SimFolder::open(&dir).unwrap();
+    assert!((rec.camera.fx - sim.camera.fx * 2.0 / 3.0).abs() < 1e-9);
+    for f in &rec.frames {
+        assert_eq!((f.rgb.len(), f.events.len(), f.depth.len()), (3 * 112 * 84, 3 * 112 * 84, 112 * 84));
+        assert!(f.events.iter().any(|v| *v > 0.0), "an event frame with no events");
+        assert!(f.depth.iter().filter(|d| **d > 0.0).count() > 112 * 84 / 2, "most pixels have depth");
+    }
+    let batch = SequenceBatch::new(&rec, 2, 4, DType::F32, &Device::Cpu).unwrap();
+    let enc: Vec<f32> = batch.pose_enc.flatten_all().unwrap().to_vec1().unwrap();
+    // The first camera is the world: zero translation, identity quaternion.
+    for (i, want) in [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0].iter().enumerate() {
+        assert!((enc[i] - want).abs() < 1e-6, "pose encoding of frame 0: {:?}", &enc[..9]);
+    }
+    // Points of valid pixels have mean distance 1 after normalisation.
+    let pts: Vec<f32> = batch.points.flatten_all().unwrap().to_vec1().unwrap();
+    let mask: Vec<f32> = batch.mask.flatten_all().unwrap().to_vec1().unwrap();
+    let (sum, n) = pts
+        .chunks(3)
+        .zip(&mask)
+        .filter(|(_, m)| **m > 0.0)
+        .fold((0f64, 0usize), |(s, n), (p, _)| (s + ((p[0] * p[0] + p[1] * p[1] + p[2] * p[2]) as f64).sqrt(), n + 1));
+    assert!((sum / n as f64 - 1.0).abs() < 1e-4, "mean point distance {}", sum / n as f64);
+    // Frame 0's normalised depth is the z of its points.
+    let depth: Vec<f32> = batch.depth.flatten_all().unwrap().to_vec1().unwrap();
+    for k in (0..112 * 84).step_by(97) {
+        if mask[k] > 0.0 {
+            assert!((depth[k] - pts[k * 3 + 2]).abs() < 1e-5);
+        }
+    }
+}

@@ -300,8 +300,11 @@ pub fn distill_loss(
     let f_mix = Tensor::cat(&frames, 0)?;
     let agg_mix = student.aggregator.attend(&f_mix, b, s, h, w, &keep)?;
     let mix = student.depth_head.forward(&agg_mix.layers, start, h, w, 0, b * s)?;
-    let ones = conf_img.ones_like()?;
-    let cmfm = losses::conf_regression(&mix.value, &d_img, &conf_img, &ones, cfg.alpha)?;
+    // Sky / invalid pixels (no ground-truth depth) are kept out of supervision, as the paper
+    // masks the sky; without any ground truth every pixel counts.
+    let has_mask = batch.mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? > 0.0;
+    let mask = if has_mask { batch.mask.clone() } else { conf_img.ones_like()? };
+    let cmfm = losses::conf_regression(&mix.value, &d_img, &conf_img, &mask, cfg.alpha)?;
     let tcd = losses::tcd(&mix.value.squeeze(D::Minus1)?, &d_img.squeeze(D::Minus1)?)?;
     let mut terms = vec![("cmfm", cmfm.clone()), ("tcd", tcd.clone())];
     let mut total = ((cmfm * cfg.cmfm)? + (tcd * cfg.tcd)?)?;
