@@ -99,13 +99,29 @@ impl Default for Settings {
 }
 
 fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
-    let mut s = match &args.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| user_error(format!("{}: {e}", p.display())))?;
-            toml::from_str::<Settings>(&text).map_err(|e| user_error(format!("{}: {e}", p.display())))?
-        }
-        None => Settings::default(),
+    // Layers, later wins: defaults, the model directory's `reconstruct.toml` (settings the
+    // model was trained for, e.g. its sequence length as the chunk), --config, flags.
+    let read_table = |p: &Path| -> anyhow::Result<toml::Table> {
+        let text = std::fs::read_to_string(p).map_err(|e| user_error(format!("{}: {e}", p.display())))?;
+        toml::from_str::<toml::Table>(&text).map_err(|e| user_error(format!("{}: {e}", p.display())))
     };
+    let config = args.config.as_deref().map(read_table).transpose()?;
+    let geometry = match config.as_ref().and_then(|c| c.get("geometry")).and_then(|g| g.as_str()) {
+        Some(g) if args.geometry == "model" => g.to_string(),
+        _ => args.geometry.clone(),
+    };
+    let model_dir = if geometry == "model" { args.model.clone().or_else(|| if args.weights.is_none() { default_model_dir() } else { None }) } else { None };
+    let mut table = toml::Table::new();
+    let mut sources = Vec::new();
+    if let Some(p) = model_dir.map(|d| d.join(MODEL_SETTINGS)).filter(|p| p.is_file()) {
+        table.extend(read_table(&p)?);
+        sources.push(p.display().to_string());
+    }
+    if let (Some(c), Some(p)) = (config, &args.config) {
+        table.extend(c);
+        sources.push(p.display().to_string());
+    }
+    let mut s: Settings = table.try_into().map_err(|e| user_error(format!("{}: {e}", sources.join(" + "))))?;
     if args.geometry != "model" || args.config.is_none() {
         s.geometry = args.geometry.clone();
     }
@@ -189,6 +205,9 @@ const NO_MODEL: &str = "no model given and the shipped one (samples/models/event
 [+ LoRA adapter]) or --weights FILE (e.g. facebook/VGGT-1B's model.pt, which you download yourself; \
 --model-config vggt-1b is the default) [--lora adapter_model.safetensors]. For a simulator folder, \
 --geometry gt fuses its ground truth instead";
+
+/// Optional file in a model directory with the `reconstruct` settings it was made for.
+pub const MODEL_SETTINGS: &str = "reconstruct.toml";
 
 /// Where the shipped model lives in a checkout (committed with its model card).
 pub const SHIPPED_MODEL: &str = "samples/models/eventvggt-small";
@@ -591,7 +610,7 @@ fn predict_chunk(model: &Vggt, frames: &[EventFrame], first: usize, width: u32, 
     for (k, f) in frames.iter().enumerate() {
         let e: [f32; 9] = enc[k * 9..k * 9 + 9].try_into().expect("9 values");
         let cam = PredictedCamera::from_encoding(&e, h, w)
-            .ok_or_else(|| anyhow::anyhow!("the network predicted an invalid camera for frame {} (pose encoding {e:?})", first + k))?;
+            .ok_or_else(|| user_error(format!("the network predicted an invalid camera for frame {} (pose encoding {e:?}, a field of view must be in (0, pi)): the model does not fit this input; an RGB model (VGGT-1B, a train-teacher run) needs an event student (evrecon distill) for event frames", first + k)))?;
         let d: Vec<f32> = if point_head {
             (0..px)
                 .map(|i| {

@@ -291,3 +291,26 @@ fn hdf5_simulator_output_reconstructs_or_says_how_to_build_it() {
         assert!(!sim.exists());
     }
 }
+
+#[test]
+fn the_shipped_model_reconstructs_the_street_sample() {
+    // The README's main job: no model flags, so the shipped eventvggt-small runs (with the
+    // chunking of its reconstruct.toml). samples/street (seed 7, contrast 0.4) was never
+    // trained on. The numbers measured when it shipped: delta1 0.885, abs_30 1.02 m, ATE 0.57 m.
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("street");
+    let out = run(&["reconstruct", "-q", "--json"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
+    let summary = json_of(&out);
+    assert_eq!(summary["frames"], 25);
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    assert!(report["model"]["source"].as_str().unwrap().contains("eventvggt-small"), "{}", report["model"]);
+    assert_eq!(report["settings"]["chunk"], 8, "the model directory's reconstruct.toml applies");
+    assert!(report["fusion"]["points"].as_u64().unwrap() > 5_000);
+    let eval = json_of(&run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("street")]));
+    let d1 = eval["depth"]["delta1"].as_f64().unwrap();
+    let abs30 = eval["depth"]["abs_30"].as_f64().unwrap();
+    let ate = eval["trajectory"]["ate"].as_f64().unwrap();
+    assert!(d1 >= 0.85, "depth delta1 {d1}");
+    assert!(abs30 < 1.2, "mean abs depth error at 30 m {abs30}");
+    assert!(ate < 0.8, "ATE {ate}");
+}
