@@ -88,8 +88,9 @@ fn prepare_out(run: &TrainRunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs the steps with progress, CSV log, plot and checkpoints; returns seconds spent.
-fn run_loop(trainer: &mut Trainer, vars: &[(String, Var)], run: &TrainRunArgs, what: &str, quiet: bool) -> anyhow::Result<f64> {
+/// Runs the steps with progress, CSV log, plot and checkpoints; returns the seconds spent, or
+/// `None` when `--stop-after` ended the session before the last step.
+fn run_loop(trainer: &mut Trainer, vars: &[(String, Var)], run: &TrainRunArgs, what: &str, quiet: bool) -> anyhow::Result<Option<f64>> {
     let ckpt_dir = run.out.join("checkpoint");
     let csv_path = run.out.join("losses.csv");
     if run.resume {
@@ -133,7 +134,13 @@ fn run_loop(trainer: &mut Trainer, vars: &[(String, Var)], run: &TrainRunArgs, w
     if trainer.opt.step == last && last > 0 && !run.out.join("losses.png").exists() {
         write_plot(&csv_path, &run.out.join("losses.png"))?;
     }
-    Ok(clock.elapsed().as_secs_f64())
+    if trainer.opt.step < run.steps {
+        if !quiet {
+            eprintln!("stopped after step {} of {}; continue with --resume", trainer.opt.step, run.steps);
+        }
+        return Ok(None);
+    }
+    Ok(Some(clock.elapsed().as_secs_f64()))
 }
 
 fn write_plot(csv: &Path, png: &Path) -> anyhow::Result<()> {
@@ -274,13 +281,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
     if !quiet {
         eprintln!("train-teacher: {} recordings, {} sequences of {} frames, {params} parameters", data.len(), trainer.sequences(), run.frames);
     }
-    let seconds = run_loop(&mut trainer, &vars, run, "teacher", quiet)?;
-    if trainer.opt.step < run.steps {
-        if !quiet {
-            eprintln!("stopped after step {} of {}; continue with --resume", trainer.opt.step, run.steps);
-        }
-        return Ok(());
-    }
+    let Some(seconds) = run_loop(&mut trainer, &vars, run, "teacher", quiet)? else { return Ok(()) };
     let dtype = if run.half { DType::F16 } else { DType::F32 };
     write_model_dir(&run.out.join("model"), &config, &model.weights(dtype)?)?;
     let mut summary = serde_json::json!({
@@ -345,13 +346,7 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
             if args.full { "full fine-tuning" } else { "LoRA" }
         );
     }
-    let seconds = run_loop(&mut trainer, &vars, run, "distill", quiet)?;
-    if trainer.opt.step < run.steps {
-        if !quiet {
-            eprintln!("stopped after step {} of {}; continue with --resume", trainer.opt.step, run.steps);
-        }
-        return Ok(());
-    }
+    let Some(seconds) = run_loop(&mut trainer, &vars, run, "distill", quiet)? else { return Ok(()) };
     let dtype = if run.half { DType::F16 } else { DType::F32 };
     match (&student_full, &student_lora) {
         (Some(m), _) => write_model_dir(&run.out.join("model"), &config, &m.weights(dtype)?)?,

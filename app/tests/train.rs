@@ -21,21 +21,8 @@ fn ok(out: std::process::Output) -> std::process::Output {
 }
 
 fn tiny_config(dir: &Path) -> PathBuf {
-    let mut c = VggtConfig::small();
-    c.img_size = 28;
-    c.embed_dim = 16;
-    c.dino.depth = 1;
-    c.dino.num_heads = 2;
-    c.aggregator.depth = 2;
-    c.aggregator.num_heads = 2;
-    c.camera_head.num_heads = 2;
-    for head in [&mut c.depth_head, &mut c.point_head] {
-        head.features = 8;
-        head.out_channels = [4, 8, 8, 8];
-        head.intermediate_layer_idx = [0, 1, 1, 1];
-    }
     let path = dir.join("tiny.json");
-    std::fs::write(&path, serde_json::to_string(&c).unwrap()).unwrap();
+    std::fs::write(&path, serde_json::to_string(&VggtConfig::tiny()).unwrap()).unwrap();
     path
 }
 

@@ -47,7 +47,7 @@ fn main() {
     let params: usize = teacher.named_vars().iter().map(|(_, v)| v.elem_count()).sum();
     let mut opt = AdamW::new(teacher.named_vars(), AdamWConfig::default()).expect("optimizer");
     let loss = TeacherLossConfig::default();
-    let mut time = |f: &mut dyn FnMut()| {
+    let time = |f: &mut dyn FnMut()| {
         f(); // warm-up
         let t = Instant::now();
         for _ in 0..steps {

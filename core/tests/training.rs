@@ -14,27 +14,8 @@ use evrecon_core::model::{Vggt, VggtConfig};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 
-/// A network small enough for finite differences: 16-wide tokens, 1 DINO block, 2 + 2
-/// aggregator blocks, 1 camera trunk block, 8-wide DPT heads, 28 x 42 input (2 x 3 patches).
-pub fn tiny_config() -> VggtConfig {
-    let mut c = VggtConfig::vggt_1b();
-    c.img_size = 28;
-    c.embed_dim = 16;
-    c.dino.depth = 1;
-    c.dino.num_heads = 2;
-    c.dino.num_register_tokens = 1;
-    c.aggregator.depth = 2;
-    c.aggregator.num_heads = 2;
-    c.aggregator.num_register_tokens = 1;
-    c.camera_head.trunk_depth = 1;
-    c.camera_head.num_heads = 2;
-    c.camera_num_iterations = 2;
-    for head in [&mut c.depth_head, &mut c.point_head] {
-        head.features = 8;
-        head.out_channels = [4, 8, 8, 8];
-        head.intermediate_layer_idx = [0, 1, 1, 1];
-    }
-    c
+fn tiny_config() -> VggtConfig {
+    VggtConfig::tiny()
 }
 
 const W: usize = 42;

@@ -263,11 +263,34 @@ impl VggtConfig {
         c
     }
 
-    /// A named preset (`vggt-1b`, `evrecon-small`).
+    /// A network small enough for finite-difference gradient checks and quick end-to-end
+    /// tests: 16-wide tokens, 1 DINO block, 2 + 2 aggregator blocks, 8-wide DPT heads,
+    /// 28 px input width (2 x 2 or 2 x 3 patches).
+    pub fn tiny() -> Self {
+        let mut c = Self::small();
+        c.img_size = 28;
+        c.embed_dim = 16;
+        c.dino.depth = 1;
+        c.dino.num_heads = 2;
+        c.dino.num_register_tokens = 1;
+        c.aggregator.depth = 2;
+        c.aggregator.num_heads = 2;
+        c.aggregator.num_register_tokens = 1;
+        c.camera_head.num_heads = 2;
+        for head in [&mut c.depth_head, &mut c.point_head] {
+            head.features = 8;
+            head.out_channels = [4, 8, 8, 8];
+            head.intermediate_layer_idx = [0, 1, 1, 1];
+        }
+        c
+    }
+
+    /// A named preset (`vggt-1b`, `evrecon-small`, `evrecon-tiny`).
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "vggt-1b" | "vggt_1b" | "VGGT-1B" => Some(Self::vggt_1b()),
             "evrecon-small" | "small" => Some(Self::small()),
+            "evrecon-tiny" | "tiny" => Some(Self::tiny()),
             _ => None,
         }
     }

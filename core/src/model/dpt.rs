@@ -36,9 +36,7 @@ impl Conv {
         };
         Ok(Conv { inner, taps, stride, padding })
     }
-}
 
-impl Conv {
     /// The convolution as shifted views and one matmul (im2col from `narrow`s), for training:
     /// every op has a backward pass that is a copy or a matmul, where candle's conv2d backward
     /// runs direct loops (most of a training step) and returns a wrongly sized input gradient
@@ -72,12 +70,11 @@ impl Conv {
 impl Module for Conv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // The tap path works on f32 host buffers, outside candle's graph: training (a tracked
-        // input or weight) and f64 gradient checks take candle's differentiable convolution.
-        let tracked = x.track_op() || self.inner.weight().track_op();
-        if tracked {
+        // input or weight) takes the differentiable form, other dtypes candle's convolution.
+        if x.track_op() || self.inner.weight().track_op() {
             return self.forward_differentiable(x);
         }
-        let Some(taps) = self.taps.as_ref().filter(|_| x.dtype() == candle_core::DType::F32 && !tracked) else {
+        let Some(taps) = self.taps.as_ref().filter(|_| x.dtype() == candle_core::DType::F32) else {
             return self.inner.forward(x);
         };
         let (n, c, h, w) = x.dims4()?;

@@ -9,7 +9,6 @@ use candle_core::{DType, Device, Tensor};
 use nalgebra::{Isometry3, Point3};
 
 use crate::calib::{CameraModel, InputMapping};
-use crate::geometry::FrameGeometry;
 use crate::model::preprocess::{Rgb8, open_rgb, resize_bicubic};
 use crate::repr::{FrameBuilder, Representation, WindowSchedule, Windows};
 use crate::sim::folder::{SimFolder, read_npy_f32};
@@ -175,8 +174,7 @@ impl SequenceBatch {
         let frames = &rec.frames[start..start + len];
         let cam = &rec.camera;
         let (w, h) = (cam.width as usize, cam.height as usize);
-        let first = frames[0].cam_from_world;
-        let first_from_world = first;
+        let first_from_world = frames[0].cam_from_world;
         // Points of every frame in the first camera's frame, and their mean distance.
         let mut points = vec![0f32; len * h * w * 3];
         let mut mask = vec![0f32; len * h * w];
@@ -224,21 +222,4 @@ impl SequenceBatch {
             scale,
         })
     }
-}
-
-/// Ground truth of a recording's frames as [`FrameGeometry`] at network size, for metrics.
-pub fn ground_truth_geometry(rec: &TrainingRecording, start: usize, len: usize) -> Vec<FrameGeometry> {
-    rec.frames[start..start + len]
-        .iter()
-        .enumerate()
-        .map(|(i, f)| FrameGeometry {
-            index: start + i,
-            t_us: 0,
-            camera: rec.camera,
-            cam_from_world: f.cam_from_world,
-            depth: f.depth.clone(),
-            confidence: f.depth.iter().map(|d| if *d > 0.0 { 1.0 } else { 0.0 }).collect(),
-            colors: None,
-        })
-        .collect()
 }

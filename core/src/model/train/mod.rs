@@ -415,11 +415,9 @@ impl<'a> Trainer<'a> {
         peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
     }
 
-    /// The loss on sequence `index` (`None`: the step's own draw) at step `step`, without
-    /// an update (evaluation, gradient checks).
-    pub fn loss(&self, step: usize, index: Option<usize>) -> std::result::Result<LossTerms, super::ModelError> {
-        let mut rng = rng_for(self.options.seed, step as u64, 1);
-        let i = index.unwrap_or_else(|| rng.random_range(0..self.sequences.len()));
+    /// The loss of (0-based) step `step` on the sequence that step draws, without an update.
+    pub fn loss(&self, step: usize) -> std::result::Result<LossTerms, super::ModelError> {
+        let i = rng_for(self.options.seed, step as u64, 1).random_range(0..self.sequences.len());
         let (r, start) = self.sequences[i];
         let dtype = self.model.aggregator.patch_embed.blocks.first().map(|b| b.attn.qkv.weight.dtype()).unwrap_or(DType::F32);
         let batch = SequenceBatch::new(&self.data[r], start, self.options.frames, dtype, self.model.device())?;
@@ -437,7 +435,7 @@ impl<'a> Trainer<'a> {
         let step = self.opt.step;
         let lr = self.lr_at(step);
         self.opt.config.lr = lr;
-        let loss = self.loss(step, None)?;
+        let loss = self.loss(step)?;
         let total = loss.total.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         if !total.is_finite() {
             return Err(super::ModelError::Input(format!("step {}: the loss is {total}; lower the learning rate", step + 1)));
