@@ -201,7 +201,7 @@ impl Stopwatch {
     }
 }
 
-const NO_MODEL: &str = "no model given and the shipped one (samples/models/eventvggt-small) is not found. Pass --model DIR (config.json + weights.safetensors \
+const NO_MODEL: &str = "no model given, and neither $EVRECON_MODEL nor the shipped samples/models/eventvggt-small is a model directory (config.json + weights). Pass --model DIR (config.json + weights.safetensors \
 [+ LoRA adapter]) or --weights FILE (e.g. facebook/VGGT-1B's model.pt, which you download yourself; \
 --model-config vggt-1b is the default) [--lora adapter_model.safetensors]. For a simulator folder, \
 --geometry gt fuses its ground truth instead";
