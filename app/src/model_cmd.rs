@@ -34,14 +34,17 @@ pub fn load_model(src: &ModelSourceArgs, device: &Device) -> anyhow::Result<Vggt
     load_from_parts(&src.config, weights, src.lora.as_deref(), device)
 }
 
+/// A network config: a preset name (`vggt-1b`, `evrecon-small`, `evrecon-tiny`) or a config.json.
+pub fn read_config(spec: &str) -> anyhow::Result<VggtConfig> {
+    if let Some(c) = VggtConfig::preset(spec) {
+        return Ok(c);
+    }
+    let text = std::fs::read_to_string(spec).map_err(|e| user_error(format!("{spec}: {e} (give a config.json or a preset: vggt-1b, evrecon-small)")))?;
+    serde_json::from_str(&text).map_err(|e| user_error(format!("{spec}: not a VGGT config: {e}")))
+}
+
 fn load_from_parts(config: &str, weights: &Path, lora: Option<&Path>, device: &Device) -> anyhow::Result<Vggt> {
-    let cfg = match VggtConfig::preset(config) {
-        Some(c) => c,
-        None => {
-            let text = std::fs::read_to_string(config).map_err(|e| user_error(format!("{config}: {e} (give a config.json or the preset vggt-1b)")))?;
-            serde_json::from_str(&text).map_err(|e| user_error(format!("{config}: not a VGGT config: {e}")))?
-        }
-    };
+    let cfg = read_config(config)?;
     let mut ckpt = Checkpoint::open(weights)?;
     if let Some(l) = lora {
         ckpt = ckpt.with_lora(LoraAdapter::load(l, device)?, LoraMode::Merge);

@@ -98,7 +98,9 @@ impl Default for Settings {
     }
 }
 
-fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
+/// The run's settings, and the model directory they were looked up for (`--model`, or the
+/// default model when no model flag is given and the geometry comes from the network).
+fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>)> {
     // Layers, later wins: defaults, the model directory's `reconstruct.toml` (settings the
     // model was trained for, e.g. its sequence length as the chunk), --config, flags.
     let read_table = |p: &Path| -> anyhow::Result<toml::Table> {
@@ -113,7 +115,7 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
     let model_dir = if geometry == "model" { args.model.clone().or_else(|| if args.weights.is_none() { default_model_dir() } else { None }) } else { None };
     let mut table = toml::Table::new();
     let mut sources = Vec::new();
-    if let Some(p) = model_dir.map(|d| d.join(MODEL_SETTINGS)).filter(|p| p.is_file()) {
+    if let Some(p) = model_dir.as_ref().map(|d| d.join(MODEL_SETTINGS)).filter(|p| p.is_file()) {
         table.extend(read_table(&p)?);
         sources.push(p.display().to_string());
     }
@@ -163,7 +165,7 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<Settings> {
             return Err(user_error(format!("--voxel {v} must be >= 0 (0 = no downsampling)")));
         }
     }
-    Ok(s)
+    Ok((s, model_dir))
 }
 
 #[derive(Serialize)]
@@ -232,7 +234,7 @@ pub fn default_model_dir() -> Option<PathBuf> {
 
 /// Entry point of `evrecon reconstruct`.
 pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
-    let s = settings(&args)?;
+    let (s, model_dir) = settings(&args)?;
     if args.device != "cpu" {
         return Err(user_error(format!("--device {}: this build has only cpu (cuda / metal are cargo features not enabled here)", args.device)));
     }
@@ -248,7 +250,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         )));
     }
     let model_src = match (&args.model, &args.weights) {
-        (None, None) if s.geometry == "model" => default_model_dir().map(|dir| {
+        (None, None) if s.geometry == "model" => model_dir.map(|dir| {
             info!(model = %dir.display(), "no --model given: using the shipped model");
             ModelSourceArgs { model: Some(dir), weights: None, config: args.model_config.clone(), lora: None }
         }),
@@ -497,11 +499,7 @@ fn run_network(
         return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", representation.name())));
     }
     let file = match sim {
-        Some(sim) => ["events.raw", "events.txt", "events.h5"]
-            .iter()
-            .map(|n| sim.dir.join(n))
-            .find(|p| p.is_file())
-            .ok_or_else(|| user_error(format!("{}: no events.raw, events.txt or events.h5", sim.dir.display())))?,
+        Some(sim) => sim.events_file()?,
         None => args.input.clone(),
     };
     let input = InputArgs { file: file.clone(), format: args.format.clone(), geometry: args.sensor.clone(), columns: "auto".into(), time_unit: "auto".into() };
@@ -520,11 +518,7 @@ fn run_network(
             let g = Geometry::parse(r).ok_or_else(|| user_error(format!("--resolution {r:?} is not WIDTHxHEIGHT")))?;
             (g.width as u32, g.height as u32)
         }
-        None => {
-            let w = model.config.img_size as u32;
-            let h = ((w as f64 * sensor.1 as f64 / sensor.0 as f64 / patch as f64).round() as u32).max(1) * patch;
-            (w, h.min(w))
-        }
+        None => model.config.input_size(sensor.0, sensor.1),
     };
     if width % patch != 0 || height % patch != 0 {
         return Err(user_error(format!("--resolution {width}x{height}: both sides must be multiples of the patch size {patch}")));

@@ -38,14 +38,6 @@ fn sim_folders(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// The network input size for a sensor, as `reconstruct` picks it.
-fn net_size(config: &VggtConfig, sensor_w: u32, sensor_h: u32) -> (u32, u32) {
-    let p = config.patch_size as u32;
-    let w = config.img_size as u32;
-    let h = ((w as f64 * sensor_h as f64 / sensor_w as f64 / p as f64).round() as u32).max(1) * p;
-    (w, h.min(w))
-}
-
 fn load_recordings(paths: &[PathBuf], config: &VggtConfig, run: &TrainRunArgs) -> anyhow::Result<Vec<TrainingRecording>> {
     let repr = Representation::from_name(&run.repr)
         .filter(|r| r.channels() == 3)
@@ -54,7 +46,7 @@ fn load_recordings(paths: &[PathBuf], config: &VggtConfig, run: &TrainRunArgs) -
     let mut out = Vec::new();
     for dir in sim_folders(paths)? {
         let sim = SimFolder::open(&dir)?;
-        let (w, h) = net_size(config, sim.camera.width, sim.camera.height);
+        let (w, h) = config.input_size(sim.camera.width, sim.camera.height);
         let rec = TrainingRecording::from_sim_folder(&dir, w, h, window_us, repr)?;
         tracing::info!("{}: {} frames at {w}x{h}", dir.display(), rec.frames.len());
         out.push(rec);
@@ -253,14 +245,6 @@ fn print_eval(name: &str, e: &EvalSummary) {
     );
 }
 
-fn read_config(spec: &str) -> anyhow::Result<VggtConfig> {
-    if let Some(c) = VggtConfig::preset(spec) {
-        return Ok(c);
-    }
-    let text = std::fs::read_to_string(spec).map_err(|e| user_error(format!("{spec}: {e} (give a config.json or the preset evrecon-small)")))?;
-    serde_json::from_str(&text).map_err(|e| user_error(format!("{spec}: not a VGGT config: {e}")))
-}
-
 fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     evrecon_core::tensor_file::write_atomic(path, serde_json::to_string_pretty(value)?.as_bytes()).map_err(anyhow::Error::msg)
 }
@@ -268,7 +252,7 @@ fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
 /// `evrecon train-teacher`.
 pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> {
     let run = &args.run;
-    let config = read_config(&args.model_config)?;
+    let config = crate::model_cmd::read_config(&args.model_config)?;
     config.validate().map_err(|e| user_error(format!("{}: {e}", args.model_config)))?;
     prepare_out(run)?;
     let data = load_recordings(&run.data, &config, run)?;

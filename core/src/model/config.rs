@@ -295,6 +295,16 @@ impl VggtConfig {
         }
     }
 
+    /// The network input size for a `sensor_w x sensor_h` sensor: `img_size` wide, the height
+    /// by aspect rounded to the patch size, at most square (what `reconstruct` and training
+    /// both use, so a model sees at inference the size it trained on).
+    pub fn input_size(&self, sensor_w: u32, sensor_h: u32) -> (u32, u32) {
+        let p = self.patch_size as u32;
+        let w = self.img_size as u32;
+        let h = ((w as f64 * sensor_h as f64 / sensor_w as f64 / p as f64).round() as u32).max(1) * p;
+        (w, h.min(w))
+    }
+
     /// Index of the first patch token in each frame (camera + registers).
     pub fn patch_start_idx(&self) -> usize {
         1 + self.aggregator.num_register_tokens

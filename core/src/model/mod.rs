@@ -177,6 +177,11 @@ impl Vggt {
         attach("aggregator.patch_embed.blocks".into(), &mut self.aggregator.patch_embed.blocks);
     }
 
+    /// The dtype the network computes in (its VarBuilder's).
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
     /// The device the weights live on.
     pub fn device(&self) -> &Device {
         &self.device

@@ -91,6 +91,15 @@ impl SimFolder {
         Ok(SimFolder { dir: dir.to_path_buf(), camera, frames })
     }
 
+    /// The folder's event file (`events.raw`, `events.txt` or `events.h5`, the first present).
+    pub fn events_file(&self) -> Result<PathBuf, FolderError> {
+        ["events.raw", "events.txt", "events.h5"]
+            .iter()
+            .map(|n| self.dir.join(n))
+            .find(|p| p.is_file())
+            .ok_or_else(|| err(&self.dir, "no events.raw, events.txt or events.h5"))
+    }
+
     /// The ground-truth geometry of frame `i`: metric depth, confidence 1 where depth is valid,
     /// RGB colours.
     pub fn load_frame(&self, i: usize) -> Result<FrameGeometry, FolderError> {

@@ -93,11 +93,7 @@ impl TrainingRecording {
         let (sw, sh) = (sim.camera.width, sim.camera.height);
         let mapping = InputMapping::cover(sw, sh, width, height);
         let camera = mapping.output_camera(&sim.camera, true);
-        let events_path = ["events.raw", "events.txt", "events.h5"]
-            .iter()
-            .map(|n| dir.join(n))
-            .find(|p| p.is_file())
-            .ok_or_else(|| data_err(dir, "no events.raw, events.txt or events.h5"))?;
+        let events_path = sim.events_file().map_err(|e| data_err(&e.path, e.why))?;
         let stream = crate::events::open(&events_path).map_err(|e| data_err(&events_path, e))?;
         let map = mapping.pixel_map(sw, sh, Some(&sim.camera));
         let mut builder = FrameBuilder::new(representation, map);

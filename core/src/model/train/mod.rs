@@ -67,24 +67,28 @@ fn initial_value(name: &str, dims: &[usize], rng: &mut ChaCha8Rng) -> Vec<f64> {
 }
 
 impl TrainableModel {
-    /// A freshly initialised network of `config` (deterministic in `seed`).
-    pub fn init(config: &VggtConfig, seed: u64, dtype: DType, device: &Device) -> Result<Self> {
+    /// The network over a fresh VarMap (every variable zero until set).
+    fn zeroed(config: &VggtConfig, dtype: DType, device: &Device) -> Result<Self> {
         config.validate().map_err(candle_core::Error::Msg)?;
         let varmap = VarMap::new();
         let model = Vggt::from_var_builder(config, VarBuilder::from_varmap(&varmap, dtype, device), device)?;
-        let mut names: Vec<(String, Var)> = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        names.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(TrainableModel { varmap, model })
+    }
+
+    /// A freshly initialised network of `config` (deterministic in `seed`).
+    pub fn init(config: &VggtConfig, seed: u64, dtype: DType, device: &Device) -> Result<Self> {
+        let t = Self::zeroed(config, dtype, device)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        for (name, var) in names {
+        for (name, var) in t.named_vars() {
             let values = initial_value(&name, var.dims(), &mut rng);
             var.set(&Tensor::from_vec(values, var.dims(), device)?.to_dtype(dtype)?)?;
         }
-        Ok(TrainableModel { varmap, model })
+        Ok(t)
     }
 
     /// A network of `config` whose variables start from `weights` (full fine-tuning).
     pub fn from_weights(config: &VggtConfig, weights: &HashMap<String, Tensor>, dtype: DType, device: &Device) -> Result<Self> {
-        let t = Self::init(config, 0, dtype, device)?;
+        let t = Self::zeroed(config, dtype, device)?;
         for (name, var) in t.varmap.data().lock().unwrap().iter() {
             let w = weights.get(name).ok_or_else(|| candle_core::Error::Msg(format!("the starting weights have no {name}")))?;
             if w.dims() != var.dims() {
@@ -419,8 +423,7 @@ impl<'a> Trainer<'a> {
     pub fn loss(&self, step: usize) -> std::result::Result<LossTerms, super::ModelError> {
         let i = rng_for(self.options.seed, step as u64, 1).random_range(0..self.sequences.len());
         let (r, start) = self.sequences[i];
-        let dtype = self.model.aggregator.patch_embed.blocks.first().map(|b| b.attn.qkv.weight.dtype()).unwrap_or(DType::F32);
-        let batch = SequenceBatch::new(&self.data[r], start, self.options.frames, dtype, self.model.device())?;
+        let batch = SequenceBatch::new(&self.data[r], start, self.options.frames, self.model.dtype(), self.model.device())?;
         match &self.task {
             Task::Teacher(cfg) => teacher_loss(self.model, &batch, cfg),
             Task::Distill { teacher, loss } => {
