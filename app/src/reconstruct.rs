@@ -333,9 +333,9 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         let voxel = s.tsdf.voxel.unwrap_or(extent / 512.0);
         let mut vol = TsdfVolume::new(voxel, s.tsdf.clone());
         let bar = progress::stage(quiet, "mesh", frames.len() as u64);
-        for f in &frames {
-            vol.integrate(f);
-            bar.inc(1);
+        for batch in frames.chunks(16) {
+            vol.integrate_batch(batch);
+            bar.inc(batch.len() as u64);
         }
         let m = vol.extract_mesh();
         bar.finish_and_clear();

@@ -59,40 +59,50 @@ fn corridor_frames(n: usize, w: u32, h: u32) -> Vec<FrameGeometry> {
 }
 
 fn main() {
+    // `-- voxel tsdf check outliers` runs only the named stages (for profiling one).
+    let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let run = |stage: &str| only.is_empty() || only.iter().any(|o| o == stage);
     println!("rayon threads: {}", rayon::current_num_threads());
     let frames = corridor_frames(240, 504, 252);
     let pixels: usize = frames.iter().map(|f| f.depth.len()).sum();
     println!("| stage | seconds | input points/s | output | Open3D anchor s |");
     println!("|---|---|---|---|---|");
     let plain = FusionOptions { conf_percentile: 0.0, consistency: None, outliers: None, voxel: Some(0.02), ..Default::default() };
-    let t = Instant::now();
-    let (cloud, _) = fuse(&frames, &plain, |_| {});
-    let s = t.elapsed().as_secs_f64();
-    println!("| back-projection + 2 cm voxel averaging | {s:.2} | {:.1} M | {} points | 3.9 |", pixels as f64 / s / 1e6, cloud.len());
-    let t = Instant::now();
-    let mut vol = TsdfVolume::new(0.02, TsdfOptions { trunc_voxels: 4.0, confidence_weighted: false, ..Default::default() });
-    for f in &frames {
-        vol.integrate(f);
+    if run("voxel") {
+        let t = Instant::now();
+        let (cloud, _) = fuse(&frames, &plain, |_| {});
+        let s = t.elapsed().as_secs_f64();
+        println!("| back-projection + 2 cm voxel averaging | {s:.2} | {:.1} M | {} points | 3.9 |", pixels as f64 / s / 1e6, cloud.len());
     }
-    let ti = t.elapsed().as_secs_f64();
-    let mesh = vol.extract_mesh();
-    let s = t.elapsed().as_secs_f64();
-    println!(
-        "| TSDF integration ({ti:.2} s) + marching cubes | {s:.2} | {:.1} M | {} triangles, {} blocks | 4.1 |",
-        pixels as f64 / s / 1e6,
-        mesh.triangles.len(),
-        vol.block_count()
-    );
+    if run("tsdf") {
+        let t = Instant::now();
+        let mut vol = TsdfVolume::new(0.02, TsdfOptions { trunc_voxels: 4.0, confidence_weighted: false, ..Default::default() });
+        vol.integrate_batch(&frames);
+        let ti = t.elapsed().as_secs_f64();
+        let mesh = vol.extract_mesh();
+        let s = t.elapsed().as_secs_f64();
+        println!(
+            "| TSDF integration ({ti:.2} s) + marching cubes | {s:.2} | {:.1} M | {} triangles, {} blocks | 4.1 |",
+            pixels as f64 / s / 1e6,
+            mesh.triangles.len(),
+            vol.block_count()
+        );
+    }
     let checked = FusionOptions { consistency: Some(ConsistencyOptions::default()), ..plain.clone() };
-    let t = Instant::now();
-    let (cloud, report) = fuse(&frames, &checked, |_| {});
-    let s = t.elapsed().as_secs_f64();
-    println!(
-        "| + consistency check (8 neighbours, 1 px, 1 %) | {s:.2} | {:.1} M | {} points, {} rejected | goal < 5 |",
-        pixels as f64 / s / 1e6,
-        cloud.len(),
-        report.inconsistent
-    );
+    if run("check") {
+        let t = Instant::now();
+        let (cloud, report) = fuse(&frames, &checked, |_| {});
+        let s = t.elapsed().as_secs_f64();
+        println!(
+            "| + consistency check (8 neighbours, 1 px, 1 %) | {s:.2} | {:.1} M | {} points, {} rejected | goal < 5 |",
+            pixels as f64 / s / 1e6,
+            cloud.len(),
+            report.inconsistent
+        );
+    }
+    if !run("outliers") {
+        return;
+    }
     let with_outliers = FusionOptions { outliers: Some(Default::default()), ..checked };
     let t = Instant::now();
     let (cloud, report) = fuse(&frames, &with_outliers, |_| {});
