@@ -173,13 +173,40 @@ fn bilinear_depth(f: &FrameGeometry, x: f64, y: f64) -> Option<f64> {
     Some((d00 * (1.0 - ax) + d10 * ax) * (1.0 - ay) + (d01 * (1.0 - ax) + d11 * ax) * ay)
 }
 
-type VoxelMap = HashMap<[i64; 3], VoxelSum, FixedState>;
+/// A voxel's integer coordinates. i32 (saturating far outside +-2^31 voxels, 43,000 km at
+/// 2 cm) hashes as one short write, where [i64; 3] took foldhash's long path.
+type VoxelKey = [i32; 3];
+
+type VoxelMap = HashMap<VoxelKey, VoxelSum, FixedState>;
+
+/// The global grid is split into this many maps by key hash so frames merge into it in
+/// parallel (each shard takes its keys from every frame, in frame order: same sums, same bits).
+const SHARDS: usize = 64;
+
+fn shard_of(key: &VoxelKey) -> usize {
+    // A multiplicative mix of the three coordinates; any spread works, it is not the map's hash.
+    let h = (key[0] as u32 as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (key[1] as u32 as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+        ^ (key[2] as u32 as u64).wrapping_mul(0x1656_67B1_9E37_79F9);
+    (h >> 58) as usize % SHARDS
+}
+
+/// floor(x) as i32 without libm's floor (a call on baseline x86-64); saturating.
+fn floor_i32(x: f64) -> i32 {
+    let t = x as i32;
+    t.saturating_sub((x < t as f64) as i32)
+}
+
+fn voxel_key(p: &Point3<f64>, inv_voxel: f64) -> VoxelKey {
+    [floor_i32(p.x * inv_voxel), floor_i32(p.y * inv_voxel), floor_i32(p.z * inv_voxel)]
+}
 
 /// Per-frame result: points with attributes (or, with a voxel size, already averaged into
 /// the frame's own voxel map, which keeps the serial merge short), and the counters.
 struct FramePoints {
     points: Vec<(Point3<f64>, [u8; 3], [f32; 3], f32, u8)>,
-    voxels: Vec<([i64; 3], VoxelSum)>,
+    /// The frame's voxels, by shard of the global grid.
+    voxels: Vec<Vec<(VoxelKey, VoxelSum)>>,
     kept: u64,
     no_depth: u64,
     low_confidence: u64,
@@ -189,9 +216,8 @@ struct FramePoints {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn add_to_voxel(map: &mut VoxelMap, voxel: f64, p: Point3<f64>, color: [u8; 3], normal: [f32; 3], conf: f32, views: u8, frame: u32) {
-    let key = [(p.x / voxel).floor() as i64, (p.y / voxel).floor() as i64, (p.z / voxel).floor() as i64];
-    let e = map.entry(key).or_insert(VoxelSum { frame, ..Default::default() });
+fn add_to_voxel(map: &mut VoxelMap, inv_voxel: f64, p: Point3<f64>, color: [u8; 3], normal: [f32; 3], conf: f32, views: u8, frame: u32) {
+    let e = map.entry(voxel_key(&p, inv_voxel)).or_insert(VoxelSum { frame, ..Default::default() });
     for a in 0..3 {
         e.pos[a] += p[a];
         e.color[a] += color[a] as u32;
@@ -204,8 +230,11 @@ fn add_to_voxel(map: &mut VoxelMap, voxel: f64, p: Point3<f64>, color: [u8; 3], 
 
 fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel: f64) -> FramePoints {
     let f = &frames[r];
-    let mut voxel_map: Option<VoxelMap> = (voxel > 0.0).then(|| HashMap::with_hasher(FixedState::default()));
     let (w, h) = (f.width(), f.height());
+    // Sized for a voxel per two pixels, so the map does not rehash as it fills.
+    let mut voxel_map: Option<VoxelMap> = (voxel > 0.0).then(|| HashMap::with_capacity_and_hasher(w * h / 2, FixedState::default()));
+    let inv_voxel = 1.0 / voxel;
+    let camera_points = camera_points(f);
     let gate = percentile(&f.confidence, opts.conf_percentile).max(opts.min_confidence);
     let sources: Vec<usize> = match &opts.consistency {
         Some(c) => {
@@ -220,21 +249,22 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
     let rot_r = wfc_r.rotation;
     let rot_r_m = rot_r.to_rotation_matrix().into_inner();
     let t_r = wfc_r.translation.vector;
-    // Reference camera -> source camera and back, as matrices (quaternion products per pixel
-    // and source would dominate the check).
-    let rel: Vec<(&FrameGeometry, nalgebra::Matrix3<f64>, Vector3<f64>, nalgebra::Matrix3<f64>, Vector3<f64>)> = sources
+    // Reference pixel (u d, v d, d) -> source pixel (x z, y z, z) and back, as 3x3 maps plus
+    // offsets (K_s R K_r^-1, K_s t): quaternion products and unprojections per pixel and
+    // source would dominate the check.
+    let pixel_map = |from: &FrameGeometry, to: &FrameGeometry| {
+        let motion = to.cam_from_world * from.world_from_cam();
+        let (k_from, k_to) = (intrinsic_matrix(from), intrinsic_matrix(to));
+        let k_from_inv = k_from.try_inverse().expect("focal lengths are positive");
+        (k_to * motion.rotation.to_rotation_matrix().into_inner() * k_from_inv, k_to * motion.translation.vector)
+    };
+    let rel: Vec<_> = sources
         .iter()
         .map(|&s| {
             let fs = &frames[s];
-            let to_s = fs.cam_from_world * wfc_r;
-            let to_r = to_s.inverse();
-            (
-                fs,
-                to_s.rotation.to_rotation_matrix().into_inner(),
-                to_s.translation.vector,
-                to_r.rotation.to_rotation_matrix().into_inner(),
-                to_r.translation.vector,
-            )
+            let (to_s, to_s_offset) = pixel_map(f, fs);
+            let (to_r, to_r_offset) = pixel_map(fs, f);
+            (fs, to_s, to_s_offset, to_r, to_r_offset)
         })
         .collect();
     let mut out = FramePoints {
@@ -267,27 +297,30 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
                     continue;
                 }
             }
-            let xc = f.unproject_cam(u as f64, v as f64, d as f64).coords;
             let mut depth_sum = d as f64;
             let mut agreeing = 0usize;
             if let Some(c) = &opts.consistency {
-                for (fs, r_sr, t_sr, r_rs, t_rs) in &rel {
-                    let xs = r_sr * xc + t_sr;
-                    if xs.z <= 0.0 {
+                let reference = Vector3::new(u as f64 * d as f64, v as f64 * d as f64, d as f64);
+                let max_err2 = c.max_reprojection_px * c.max_reprojection_px;
+                for (k, (fs, to_s, to_s_offset, to_r, to_r_offset)) in rel.iter().enumerate() {
+                    // Too few sources left to reach min_views: the pixel fails whatever they say.
+                    if agreeing + (rel.len() - k) < c.min_views {
+                        break;
+                    }
+                    let hs = to_s * reference + to_s_offset;
+                    if hs.z <= 0.0 {
                         continue;
                     }
-                    let k = &fs.camera;
-                    let (qx, qy) = (k.fx * xs.x / xs.z + k.cx, k.fy * xs.y / xs.z + k.cy);
+                    let (qx, qy) = (hs.x / hs.z, hs.y / hs.z);
                     let Some(ds) = bilinear_depth(fs, qx, qy) else { continue };
-                    let back = r_rs * fs.unproject_cam(qx, qy, ds).coords + t_rs;
+                    let back = to_r * Vector3::new(qx * ds, qy * ds, ds) + to_r_offset;
                     if back.z <= 0.0 {
                         continue;
                     }
-                    let kr = &f.camera;
-                    let (px, py) = (kr.fx * back.x / back.z + kr.cx, kr.fy * back.y / back.z + kr.cy);
-                    let err_px = ((px - u as f64).powi(2) + (py - v as f64).powi(2)).sqrt();
+                    let (px, py) = (back.x / back.z, back.y / back.z);
+                    let err2 = (px - u as f64).powi(2) + (py - v as f64).powi(2);
                     let rel_depth = (back.z - d as f64).abs() / d as f64;
-                    if err_px < c.max_reprojection_px && rel_depth < c.max_relative_depth {
+                    if err2 < max_err2 && rel_depth < c.max_relative_depth {
                         agreeing += 1;
                         depth_sum += back.z;
                     }
@@ -299,21 +332,24 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
             }
             let fused = depth_sum / (agreeing + 1) as f64;
             let p = Point3::from(rot_r_m * f.unproject_cam(u as f64, v as f64, fused).coords + t_r);
-            let normal = normal_at(f, u, v).map(|n| {
-                let n = rot_r_m * n;
+            let normal = normal_at(&camera_points, w, h, u, v).map(|n| {
+                let n = rot_r_m * n.cast::<f64>();
                 [n.x as f32, n.y as f32, n.z as f32]
             });
             let color = f.colors.as_ref().map_or([128, 128, 128], |c| c[i]);
             let views = (agreeing + 1).min(255) as u8;
             out.kept += 1;
             match voxel_map.as_mut() {
-                Some(map) => add_to_voxel(map, voxel, p, color, normal.unwrap_or([0.0; 3]), conf, views, f.index as u32),
+                Some(map) => add_to_voxel(map, inv_voxel, p, color, normal.unwrap_or([0.0; 3]), conf, views, f.index as u32),
                 None => out.points.push((p, color, normal.unwrap_or([0.0; 3]), conf, views)),
             }
         }
     }
     if let Some(map) = voxel_map {
-        out.voxels = map.into_iter().collect();
+        out.voxels = vec![Vec::new(); SHARDS];
+        for (key, sum) in map {
+            out.voxels[shard_of(&key)].push((key, sum));
+        }
     }
     if opts.consistency.is_some() && with_depth > 0 {
         out.consistent_ratio = (with_depth - out.inconsistent) as f32 / with_depth as f32;
@@ -321,39 +357,65 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
     out
 }
 
+/// The pinhole matrix K of a frame's camera.
+fn intrinsic_matrix(f: &FrameGeometry) -> nalgebra::Matrix3<f64> {
+    let c = &f.camera;
+    nalgebra::Matrix3::new(c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0)
+}
+
+/// Every pixel's camera-frame point (NaN where there is no depth), computed once per frame
+/// for the normals, which read each pixel's four neighbours.
+fn camera_points(f: &FrameGeometry) -> Vec<Vector3<f32>> {
+    let (w, h) = (f.width(), f.height());
+    let mut out = Vec::with_capacity(w * h);
+    for v in 0..h {
+        for u in 0..w {
+            out.push(match f.depth_at(u, v) {
+                Some(d) => f.unproject_cam(u as f64, v as f64, d as f64).coords.cast::<f32>(),
+                None => Vector3::repeat(f32::NAN),
+            });
+        }
+    }
+    out
+}
+
 /// Camera-frame normal from the depth map (cross product of central differences), facing the camera.
-fn normal_at(f: &FrameGeometry, u: usize, v: usize) -> Option<Vector3<f64>> {
-    if u == 0 || v == 0 || u + 1 >= f.width() || v + 1 >= f.height() {
+fn normal_at(points: &[Vector3<f32>], w: usize, h: usize, u: usize, v: usize) -> Option<Vector3<f32>> {
+    if u == 0 || v == 0 || u + 1 >= w || v + 1 >= h {
         return None;
     }
-    let p = |u: usize, v: usize| f.depth_at(u, v).map(|d| f.unproject_cam(u as f64, v as f64, d as f64));
-    let dx = p(u + 1, v)? - p(u - 1, v)?;
-    let dy = p(u, v + 1)? - p(u, v - 1)?;
+    let p = |u: usize, v: usize| points[v * w + u];
+    let dx = p(u + 1, v) - p(u - 1, v);
+    let dy = p(u, v + 1) - p(u, v - 1);
     let mut n = dx.cross(&dy);
     let len = n.norm();
+    // NaN (a neighbour without depth) fails this too.
     if !(len > 0.0) {
         return None;
     }
     n /= len;
-    let c = p(u, v)?;
-    if n.dot(&c.coords) > 0.0 {
+    if n.dot(&p(u, v)) > 0.0 {
         n = -n;
     }
     Some(n)
 }
 
-/// Fuses frames (already in one global frame) into a point cloud: [`Fusion`] over all of
-/// them, with the automatic voxel size from all frames' extent.
+/// Fuses frames (already in one global frame) into a point cloud, with the automatic voxel
+/// size from all frames' extent. The same bytes as streaming them through [`Fusion`].
 pub fn fuse(frames: &[FrameGeometry], opts: &FusionOptions, mut progress: impl FnMut(usize)) -> (PointCloud, FusionReport) {
-    let extent = sample_extent(frames);
-    let mut fusion = Fusion::new(opts.clone(), extent);
-    for f in frames {
-        fusion.push(f.clone());
-        progress(fusion.report.frames);
+    let mut acc = Accumulator::new(opts.clone(), sample_extent(frames));
+    let reach = acc.reach();
+    let batch = batch_size();
+    for start in (0..frames.len()).step_by(batch) {
+        acc.fuse_positions(frames, 0, start..(start + batch).min(frames.len()), reach);
+        progress(acc.report.frames);
     }
-    let out = fusion.finish();
-    progress(frames.len());
-    out
+    acc.finish()
+}
+
+/// Frames fused per parallel step.
+fn batch_size() -> usize {
+    (rayon::current_num_threads() * 2).max(2)
 }
 
 /// Streaming fusion: frames arrive in sequence order; each is checked against its
@@ -361,70 +423,103 @@ pub fn fuse(frames: &[FrameGeometry], opts: &FusionOptions, mut progress: impl F
 /// dropped when no later frame needs it. Memory: the voxel grid plus `2 x neighbours + batch`
 /// frames, whatever the sequence length. Gives the same bytes as [`fuse`] with the same voxel.
 pub struct Fusion {
-    opts: FusionOptions,
-    voxel: f64,
     /// Frames not yet dropped; `window[0]` is the frame at sequence position `front`.
     window: std::collections::VecDeque<FrameGeometry>,
     front: usize,
-    /// Sequence position of the next frame to fuse.
-    next: usize,
     received: usize,
-    grid: VoxelMap,
-    raw: PointCloud,
-    /// Counters so far (`frames` counts frames fused).
-    pub report: FusionReport,
+    acc: Accumulator,
 }
 
-impl Fusion {
-    /// A fusion with these settings; `scene_extent` sizes the automatic voxel (extent / 1024)
-    /// when `opts.voxel` is `None` (estimate it from the first frames when streaming).
-    pub fn new(opts: FusionOptions, scene_extent: f64) -> Self {
+/// The voxel grid (or the raw points without one) and the counters, fed frame positions in
+/// order.
+struct Accumulator {
+    opts: FusionOptions,
+    voxel: f64,
+    /// Sequence position of the next frame to fuse.
+    next: usize,
+    shards: Vec<VoxelMap>,
+    raw: PointCloud,
+    report: FusionReport,
+}
+
+impl Accumulator {
+    fn new(opts: FusionOptions, scene_extent: f64) -> Self {
         let voxel = match opts.voxel {
             Some(v) => v.max(0.0),
             None => scene_extent / 1024.0,
         };
         let report = FusionReport { scene_extent, voxel, ..Default::default() };
-        Fusion {
-            opts,
-            voxel,
-            window: std::collections::VecDeque::new(),
-            front: 0,
-            next: 0,
-            received: 0,
-            grid: HashMap::with_hasher(FixedState::default()),
-            raw: PointCloud::default(),
-            report,
-        }
-    }
-
-    /// Frames currently held (bounded by `2 x neighbours + 2 x threads`, not by the sequence).
-    pub fn frames_held(&self) -> usize {
-        self.window.len()
+        let shards = (0..SHARDS).map(|_| HashMap::with_hasher(FixedState::default())).collect();
+        Accumulator { opts, voxel, next: 0, shards, raw: PointCloud::default(), report }
     }
 
     fn reach(&self) -> usize {
         self.opts.consistency.as_ref().map_or(0, |c| c.neighbours)
     }
 
-    /// Adds the next frame of the sequence.
-    pub fn push(&mut self, frame: FrameGeometry) {
-        self.window.push_back(frame);
-        self.received += 1;
-        let batch = (rayon::current_num_threads() * 2).max(2);
-        // Frame p is ready once frame p + reach has arrived: its nearest neighbours are then known.
-        let ready = self.received.saturating_sub(self.reach()).saturating_sub(self.next);
-        if ready >= batch {
-            self.process(self.next + ready);
+    /// Fuses the frames at sequence positions `range` (which must start at `next`);
+    /// `window[k]` is the frame at position `front + k` and holds every frame within `reach`.
+    fn fuse_positions(&mut self, window: &[FrameGeometry], front: usize, range: std::ops::Range<usize>, reach: usize) {
+        debug_assert_eq!(range.start, self.next);
+        let (opts, voxel) = (&self.opts, self.voxel);
+        let results: Vec<FramePoints> = range
+            .clone()
+            .into_par_iter()
+            .map(|p| {
+                // The frames within `reach` of p: its nearest neighbours are among them.
+                let lo = p.saturating_sub(reach).max(front);
+                let hi = (p + reach + 1).min(front + window.len());
+                frame_points(&window[lo - front..hi - front], p - lo, opts, voxel)
+            })
+            .collect();
+        // Each shard takes its voxels from the frames in order.
+        self.shards.par_iter_mut().enumerate().for_each(|(s, shard)| {
+            for fp in &results {
+                if let Some(cells) = fp.voxels.get(s) {
+                    for (key, v) in cells {
+                        let e = shard.entry(*key).or_insert(VoxelSum { frame: v.frame, ..Default::default() });
+                        for a in 0..3 {
+                            e.pos[a] += v.pos[a];
+                            e.color[a] += v.color[a];
+                            e.normal[a] += v.normal[a];
+                        }
+                        e.conf += v.conf;
+                        e.views = e.views.max(v.views);
+                        e.count += v.count;
+                    }
+                }
+            }
+        });
+        for (k, fp) in results.into_iter().enumerate() {
+            let f = &window[range.start + k - front];
+            let report = &mut self.report;
+            report.frames += 1;
+            report.pixels += f.depth.len() as u64;
+            report.no_depth += fp.no_depth;
+            report.low_confidence += fp.low_confidence;
+            report.out_of_range += fp.out_of_range;
+            report.inconsistent += fp.inconsistent;
+            report.consistent_ratio.push(fp.consistent_ratio);
+            report.points_before_voxel += fp.kept;
+            for (p, color, normal, conf, views) in fp.points {
+                let raw = &mut self.raw;
+                raw.positions.push([p.x as f32, p.y as f32, p.z as f32]);
+                raw.colors.push(color);
+                raw.normals.push(normal);
+                raw.confidence.push(conf);
+                raw.views.push(views);
+                raw.frame.push(f.index as u32);
+            }
         }
+        self.next = range.end;
     }
 
-    /// Fuses what is left and returns the cloud (voxel-averaged, outliers removed).
-    pub fn finish(mut self) -> (PointCloud, FusionReport) {
-        self.process(self.received);
+    /// The cloud (voxel-averaged, outliers removed) and the counters.
+    fn finish(self) -> (PointCloud, FusionReport) {
         let mut report = self.report;
         let mut cloud = if self.voxel > 0.0 {
-            let mut cells: Vec<([i64; 3], VoxelSum)> = self.grid.into_iter().collect();
-            cells.sort_unstable_by_key(|c| c.0);
+            let mut cells: Vec<(VoxelKey, VoxelSum)> = self.shards.into_iter().flatten().collect();
+            cells.par_sort_unstable_by_key(|c| c.0);
             let mut pc = PointCloud::default();
             for (_, c) in cells {
                 let n = c.count as f64;
@@ -450,66 +545,57 @@ impl Fusion {
         report.points = cloud.len() as u64;
         (cloud, report)
     }
+}
+
+impl Fusion {
+    /// A fusion with these settings; `scene_extent` sizes the automatic voxel (extent / 1024)
+    /// when `opts.voxel` is `None` (estimate it from the first frames when streaming).
+    pub fn new(opts: FusionOptions, scene_extent: f64) -> Self {
+        Fusion { window: std::collections::VecDeque::new(), front: 0, received: 0, acc: Accumulator::new(opts, scene_extent) }
+    }
+
+    /// Counters so far (`frames` counts frames fused).
+    pub fn report(&self) -> &FusionReport {
+        &self.acc.report
+    }
+
+    /// Frames currently held (bounded by `2 x neighbours + 2 x threads`, not by the sequence).
+    pub fn frames_held(&self) -> usize {
+        self.window.len()
+    }
+
+    /// Adds the next frame of the sequence.
+    pub fn push(&mut self, frame: FrameGeometry) {
+        self.window.push_back(frame);
+        self.received += 1;
+        // Frame p is ready once frame p + reach has arrived: its nearest neighbours are then known.
+        let ready = self.received.saturating_sub(self.acc.reach()).saturating_sub(self.acc.next);
+        if ready >= batch_size() {
+            self.process(self.acc.next + ready);
+        }
+    }
+
+    /// Fuses what is left and returns the cloud (voxel-averaged, outliers removed).
+    pub fn finish(mut self) -> (PointCloud, FusionReport) {
+        self.process(self.received);
+        self.acc.finish()
+    }
 
     /// Fuses the frames at positions `next..until` (in parallel batches), then drops the
     /// frames no later frame can have as a neighbour.
     fn process(&mut self, until: usize) {
-        let reach = self.reach();
-        let batch = (rayon::current_num_threads() * 2).max(2);
+        let reach = self.acc.reach();
+        let batch = batch_size();
         let window: &[FrameGeometry] = self.window.make_contiguous();
-        let front = self.front;
-        while self.next < until {
-            let end = (self.next + batch).min(until);
-            let results: Vec<FramePoints> = (self.next..end)
-                .into_par_iter()
-                .map(|p| {
-                    // The frames within `reach` of p: its nearest neighbours are among them.
-                    let lo = p.saturating_sub(reach).max(front);
-                    let hi = (p + reach + 1).min(front + window.len());
-                    frame_points(&window[lo - front..hi - front], p - lo, &self.opts, self.voxel)
-                })
-                .collect();
-            for (k, fp) in results.into_iter().enumerate() {
-                let f = &window[self.next + k - front];
-                merge(&mut self.grid, &mut self.raw, &mut self.report, f, fp);
-            }
-            self.next = end;
+        while self.acc.next < until {
+            let start = self.acc.next;
+            self.acc.fuse_positions(window, self.front, start..(start + batch).min(until), reach);
         }
-        let keep_from = self.next.saturating_sub(reach);
+        let keep_from = self.acc.next.saturating_sub(reach);
         while self.front < keep_from && !self.window.is_empty() {
             self.window.pop_front();
             self.front += 1;
         }
-    }
-}
-
-fn merge(grid: &mut VoxelMap, raw: &mut PointCloud, report: &mut FusionReport, f: &FrameGeometry, fp: FramePoints) {
-    report.frames += 1;
-    report.pixels += f.depth.len() as u64;
-    report.no_depth += fp.no_depth;
-    report.low_confidence += fp.low_confidence;
-    report.out_of_range += fp.out_of_range;
-    report.inconsistent += fp.inconsistent;
-    report.consistent_ratio.push(fp.consistent_ratio);
-    report.points_before_voxel += fp.kept;
-    for (key, v) in fp.voxels {
-        let e = grid.entry(key).or_insert(VoxelSum { frame: v.frame, ..Default::default() });
-        for a in 0..3 {
-            e.pos[a] += v.pos[a];
-            e.color[a] += v.color[a];
-            e.normal[a] += v.normal[a];
-        }
-        e.conf += v.conf;
-        e.views = e.views.max(v.views);
-        e.count += v.count;
-    }
-    for (p, color, normal, conf, views) in fp.points {
-        raw.positions.push([p.x as f32, p.y as f32, p.z as f32]);
-        raw.colors.push(color);
-        raw.normals.push(normal);
-        raw.confidence.push(conf);
-        raw.views.push(views);
-        raw.frame.push(f.index as u32);
     }
 }
 
