@@ -10,7 +10,8 @@ use anyhow::Context;
 use candle_core::{Device, Tensor};
 use evrecon_core::calib::{CameraModel, InputMapping};
 use evrecon_core::events::Geometry;
-use evrecon_core::geometry::{FrameGeometry, Trajectory};
+use evrecon_core::frame_store::{FrameHeader, FrameSequence, FrameStore};
+use evrecon_core::geometry::{FrameGeometry, Trajectory, robust_extent};
 use evrecon_core::model::Vggt;
 use evrecon_core::model::geometry::PredictedCamera;
 use evrecon_core::repr::{EventFrame, FrameBuilder, PixelMap, Representation, WindowSchedule, Windows};
@@ -20,7 +21,7 @@ use evrecon_export::glb::{GlbContent, write_glb};
 use evrecon_export::ply::{PlyEncoding, write_mesh, write_point_cloud};
 use evrecon_export::predictions::write_predictions;
 use evrecon_recon::align::{AlignOptions, ChunkChainer, LinkReport};
-use evrecon_recon::fusion::{FusionOptions, FusionReport, fuse};
+use evrecon_recon::fusion::{Fusion, FusionOptions, FusionReport, extent_sample};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
@@ -264,18 +265,27 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let mut clock = Stopwatch(serde_json::Map::new(), Instant::now());
     let mut warnings = Vec::new();
     let mut report_model = None;
-    let (frames, links, events, cropped, chunks, sensor, net_size, images) = if s.geometry == "gt" {
+    // Frames go to a spill file in the staged folder as they are made, and every later pass
+    // reads them back one at a time: memory does not grow with the recording.
+    let mut store = FrameStore::create(&staged.path().join(".frames.spill")).map_err(user_error)?;
+    let scale = s.scale.map(nalgebra::Similarity3::from_scaling);
+    let keep = |store: &mut FrameStore, mut f: FrameGeometry, image: Option<&[u8]>| -> anyhow::Result<()> {
+        if let Some(g) = &scale {
+            evrecon_recon::align::transform_frame(&mut f, g);
+        }
+        store.push(&f, image).map_err(anyhow::Error::msg)
+    };
+    let (links, events, cropped, chunks, sensor, net_size, images) = if s.geometry == "gt" {
         let sim = sim.as_ref().expect("checked");
         let bar = progress::stage(quiet, "load gt", sim.frames.len() as u64);
-        let mut frames = Vec::with_capacity(sim.frames.len());
         for i in 0..sim.frames.len() {
-            frames.push(sim.load_frame(i)?);
+            keep(&mut store, sim.load_frame(i)?, None)?;
             bar.inc(1);
         }
         bar.finish_and_clear();
         clock.lap("load_ground_truth");
         let images: Vec<PathBuf> = sim.frames.iter().map(|f| f.rgb.clone()).collect();
-        (frames, Vec::new(), 0u64, 0u64, 0usize, Some([sim.camera.width, sim.camera.height]), None, ImageSource::Files(images))
+        (Vec::new(), 0u64, 0u64, 0usize, Some([sim.camera.width, sim.camera.height]), None, ImageSource::Files(images))
     } else {
         let src = model_src.as_ref().expect("checked");
         let t = Instant::now();
@@ -289,19 +299,15 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
             "embed_dim": model.config.embed_dim,
         }));
         clock.lap("load_model");
-        let run = run_network(&args, &s, sim.as_ref(), &model, quiet, &mut clock, &mut warnings)?;
-        (run.frames, run.links, run.events, run.cropped, run.chunks, Some(run.sensor), Some(run.net_size), ImageSource::Frames(run.images))
+        let run = run_network(&args, &s, sim.as_ref(), &model, quiet, &mut clock, &mut warnings, &mut |f, image| keep(&mut store, f, Some(image)))?;
+        (run.links, run.events, run.cropped, run.chunks, Some(run.sensor), Some(run.net_size), ImageSource::Stored)
     };
-    if frames.is_empty() {
+    store.finish_writing().map_err(anyhow::Error::msg)?;
+    store.sort_by_index();
+    if store.is_empty() {
         return Err(user_error(format!("{}: no frames in the selected time range", args.input.display())));
     }
-    let mut frames = frames;
-    if let Some(k) = s.scale {
-        let g = nalgebra::Similarity3::from_scaling(k);
-        for f in &mut frames {
-            evrecon_recon::align::transform_frame(f, &g);
-        }
-    }
+    let frames = &store;
     for l in &links {
         for f in &l.flags {
             warnings.push(format!("chunk link {}->{}: {f}", l.from_chunk, l.to_chunk));
@@ -317,7 +323,16 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         fusion_opts.voxel = s.voxel;
     }
     let bar = progress::stage(quiet, "fuse", frames.len() as u64);
-    let (cloud, fusion_report) = fuse(&frames, &fusion_opts, |n| bar.set_position(n as u64));
+    let mut sample = Vec::new();
+    for i in 0..frames.len() {
+        extent_sample(&*frames.frame(i).map_err(anyhow::Error::msg)?, &mut sample);
+    }
+    let mut fusion = Fusion::new(fusion_opts.clone(), robust_extent(sample.into_iter()));
+    for i in 0..frames.len() {
+        fusion.push(frames.frame(i).map_err(anyhow::Error::msg)?.into_owned());
+        bar.set_position(fusion.report().frames as u64);
+    }
+    let (cloud, fusion_report) = fusion.finish();
     bar.finish_and_clear();
     clock.lap("fusion");
     info!(points = cloud.len(), "fused");
@@ -333,8 +348,12 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         let voxel = s.tsdf.voxel.unwrap_or(extent / 512.0);
         let mut vol = TsdfVolume::new(voxel, s.tsdf.clone());
         let bar = progress::stage(quiet, "mesh", frames.len() as u64);
-        for batch in frames.chunks(16) {
-            vol.integrate_batch(batch);
+        for start in (0..frames.len()).step_by(16) {
+            let batch = (start..(start + 16).min(frames.len()))
+                .map(|i| frames.frame(i).map(|f| f.into_owned()))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(anyhow::Error::msg)?;
+            vol.integrate_batch(&batch);
             bar.inc(batch.len() as u64);
         }
         let m = vol.extract_mesh();
@@ -359,25 +378,26 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         outputs.push("mesh.ply".into());
         outputs.push("mesh.glb".into());
     }
-    let content = GlbContent { cloud: Some(&cloud), mesh: mesh.as_ref(), cameras: &frames, frustum_size: 0.03 * extent, max_points: s.max_points };
+    let headers: Vec<FrameHeader> = (0..frames.len()).map(|i| frames.header(i)).collect();
+    let content = GlbContent { cloud: Some(&cloud), mesh: mesh.as_ref(), cameras: &headers, frustum_size: 0.03 * extent, max_points: s.max_points };
     write_glb(&dir.join("scene.glb"), &content)?;
     outputs.push("scene.glb".into());
-    evrecon_export::preview::write_preview(&dir.join("preview.png"), &cloud, frames.first(), 960, 540)?;
+    evrecon_export::preview::write_preview(&dir.join("preview.png"), &cloud, Some(&*frames.frame(0).map_err(anyhow::Error::msg)?), 960, 540)?;
     outputs.push("preview.png".into());
     let colmap = dir.join("colmap");
     std::fs::create_dir_all(colmap.join("images")).with_context(|| format!("creating {}", colmap.display()))?;
-    let names = images.write(&colmap.join("images"), &frames)?;
+    let names = images.write(&colmap.join("images"), frames)?;
     let colmap_cloud = subsample(&cloud, 200_000);
-    write_model(&colmap, &build_model(&frames, &names, &colmap_cloud), ColmapFormat::Text)?;
+    write_model(&colmap, &build_model(frames, &names, &colmap_cloud).map_err(anyhow::Error::msg)?, ColmapFormat::Text)?;
     outputs.push("colmap/".into());
-    write_predictions(&dir.join("predictions.safetensors"), &frames, if s.geometry == "gt" { "ground-truth" } else { "model" })?;
+    write_predictions(&dir.join("predictions.safetensors"), frames, if s.geometry == "gt" { "ground-truth" } else { "model" })?;
     outputs.push("predictions.safetensors".into());
-    let trajectory = Trajectory { poses: frames.iter().map(|f| (f.t_us, f.cam_from_world)).collect() };
+    let trajectory = Trajectory { poses: headers.iter().map(|f| (f.t_us, f.cam_from_world)).collect() };
     evrecon_export::write_atomic(&dir.join("poses.txt"), |w| std::io::Write::write_all(w, trajectory.to_tum().as_bytes()))?;
     outputs.push("poses.txt".into());
     if !args.no_rrd {
         let bar = progress::counter(quiet, "frames to scene.rrd");
-        evrecon_export::rrd::write_rrd(&dir.join("scene.rrd"), &frames, Some(&cloud), mesh.as_ref(), (fusion_report.voxel.max(extent / 2048.0) * 0.5) as f32)?;
+        evrecon_export::rrd::write_rrd(&dir.join("scene.rrd"), frames, Some(&cloud), mesh.as_ref(), (fusion_report.voxel.max(extent / 2048.0) * 0.5) as f32)?;
         bar.finish_and_clear();
         outputs.push("scene.rrd".into());
     }
@@ -409,6 +429,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     };
     let json = serde_json::to_string_pretty(&report)?;
     evrecon_export::write_atomic(&dir.join("report.json"), |w| std::io::Write::write_all(w, json.as_bytes()))?;
+    drop(store); // removes the spill file before the folder goes into place
     let out = staged.commit()?;
     for w in &warnings {
         warn!("{w}");
@@ -446,21 +467,25 @@ fn subsample(cloud: &evrecon_core::geometry::PointCloud, max: usize) -> evrecon_
     c
 }
 
-/// The images COLMAP gets: the event frames the network saw, or a simulator folder's RGB frames.
+/// The images COLMAP gets: the event frames the network saw (kept in the frame store beside
+/// their frames), or a simulator folder's RGB frames.
 enum ImageSource {
-    Frames(Vec<Vec<u8>>),
+    Stored,
     Files(Vec<PathBuf>),
 }
 
 impl ImageSource {
-    fn write(&self, dir: &Path, frames: &[FrameGeometry]) -> anyhow::Result<Vec<String>> {
+    fn write(&self, dir: &Path, frames: &FrameStore) -> anyhow::Result<Vec<String>> {
         let mut names = Vec::with_capacity(frames.len());
-        for (k, f) in frames.iter().enumerate() {
+        for k in 0..frames.len() {
+            let f = frames.header(k);
             let name = format!("{:06}.png", f.index);
             let path = dir.join(&name);
             match self {
-                ImageSource::Frames(rgb) => image::save_buffer(&path, &rgb[k], f.camera.width, f.camera.height, image::ColorType::Rgb8)
-                    .with_context(|| format!("writing {}", path.display()))?,
+                ImageSource::Stored => {
+                    image::save_buffer(&path, &frames.image(k).map_err(anyhow::Error::msg)?, f.camera.width, f.camera.height, image::ColorType::Rgb8)
+                        .with_context(|| format!("writing {}", path.display()))?
+                }
                 ImageSource::Files(files) => {
                     std::fs::copy(&files[k], &path).with_context(|| format!("copying {} to {}", files[k].display(), path.display()))?;
                 }
@@ -472,18 +497,18 @@ impl ImageSource {
 }
 
 struct NetworkRun {
-    frames: Vec<FrameGeometry>,
     links: Vec<LinkReport>,
     events: u64,
     cropped: u64,
     chunks: usize,
     sensor: [u32; 2],
     net_size: [u32; 2],
-    images: Vec<Vec<u8>>,
 }
 
 /// Streams the recording through windows, event frames and network chunks, chaining the
-/// chunks as they come.
+/// chunks as they come; each frame, once aligned, goes to `keep` with the event frame image
+/// it was predicted from.
+#[allow(clippy::too_many_arguments)]
 fn run_network(
     args: &ReconstructArgs,
     s: &Settings,
@@ -492,6 +517,7 @@ fn run_network(
     quiet: bool,
     clock: &mut Stopwatch,
     warnings: &mut Vec<String>,
+    keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
 ) -> anyhow::Result<NetworkRun> {
     let representation =
         Representation::from_name(&s.repr).ok_or_else(|| user_error(format!("--repr {:?}: use tencode, tencode-raw, voxel, histogram or stacked", s.repr)))?;
@@ -535,30 +561,44 @@ fn run_network(
     let mut chainer = ChunkChainer::new(s.align.clone());
     let mut buffer: Vec<EventFrame> = Vec::new();
     let mut first_index = 0usize;
-    let mut out = Vec::new();
-    let mut images = Vec::new();
+    // Event frame images by frame index, until their frame leaves the chainer.
+    let mut images: std::collections::BTreeMap<usize, Vec<u8>> = std::collections::BTreeMap::new();
+    let mut windows_seen = 0usize;
     let mut chunks = 0usize;
     let mut pending_new = 0usize;
     let mut events = 0u64;
     let bar = progress::counter(quiet, "frames");
-    let mut run_chunk = |buffer: &[EventFrame], first: usize, next_overlap: usize, out: &mut Vec<FrameGeometry>, clock: &mut Stopwatch| -> anyhow::Result<()> {
+    let mut emit = |frames: Vec<FrameGeometry>, images: &mut std::collections::BTreeMap<usize, Vec<u8>>| -> anyhow::Result<()> {
+        for f in frames {
+            let image = images.remove(&f.index).expect("every frame has its event image");
+            keep(f, &image)?;
+        }
+        Ok(())
+    };
+    let mut run_chunk = |buffer: &[EventFrame],
+                         first: usize,
+                         next_overlap: usize,
+                         images: &mut std::collections::BTreeMap<usize, Vec<u8>>,
+                         clock: &mut Stopwatch|
+     -> anyhow::Result<()> {
         clock.lap("event_frames");
         let geoms = predict_chunk(model, buffer, first, width, height, s.points == "point-head")?;
         clock.lap("network");
-        out.extend(chainer.push(geoms, next_overlap)?);
+        let aligned = chainer.push(geoms, next_overlap)?;
         clock.lap("alignment");
-        Ok(())
+        emit(aligned, images)
     };
     while let Some(window) = windows.next_window()? {
         let frame = builder.build(&window.events, window.t_start_us, window.t_end_us);
         events += frame.events as u64;
-        images.push(frame.to_rgb8());
+        images.insert(windows_seen, frame.to_rgb8());
+        windows_seen += 1;
         buffer.push(frame);
         pending_new += 1;
-        bar.set_position(images.len() as u64);
+        bar.set_position(windows_seen as u64);
         if buffer.len() == s.chunk {
             bar.set_message(format!("network chunk {}", chunks + 1));
-            run_chunk(&buffer, first_index, s.overlap, &mut out, clock)?;
+            run_chunk(&buffer, first_index, s.overlap, &mut images, clock)?;
             chunks += 1;
             let drop = s.chunk - s.overlap;
             buffer.drain(..drop);
@@ -571,16 +611,14 @@ fn run_network(
             warnings.push(format!("the last chunk has only {} frames", buffer.len()));
         }
         bar.set_message(format!("network chunk {}", chunks + 1));
-        run_chunk(&buffer, first_index, 0, &mut out, clock)?;
+        run_chunk(&buffer, first_index, 0, &mut images, clock)?;
         chunks += 1;
     }
     bar.finish_and_clear();
     let links = std::mem::take(&mut chainer.links);
-    out.extend(chainer.finish());
-    out.sort_by_key(|f| f.index);
-    let images = out.iter().map(|f| std::mem::take(&mut images[f.index])).collect();
+    emit(chainer.finish(), &mut images)?;
     let cropped = builder.dropped_outside as u64;
-    Ok(NetworkRun { frames: out, links, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height], images })
+    Ok(NetworkRun { links, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height] })
 }
 
 /// One network pass over a chunk of event frames: per frame, depth, confidence and camera

@@ -150,6 +150,12 @@ pub struct CalibError {
 }
 
 impl CameraModel {
+    /// Camera-frame point of pixel (u, v) at depth d, ignoring distortion (depth maps are of
+    /// undistorted or network-space images; integer pixel centres, as VGGT unprojects).
+    pub fn unproject_pinhole(&self, u: f64, v: f64, d: f64) -> nalgebra::Point3<f64> {
+        nalgebra::Point3::new((u - self.cx) * d / self.fx, (v - self.cy) * d / self.fy, d)
+    }
+
     /// The 3x3 intrinsic matrix K.
     pub fn k(&self) -> Matrix3<f64> {
         Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)

@@ -57,8 +57,7 @@ impl FrameGeometry {
 
     /// Camera-frame point of pixel (u, v) at depth d (integer pixel centres, as VGGT unprojects).
     pub fn unproject_cam(&self, u: f64, v: f64, d: f64) -> Point3<f64> {
-        let c = &self.camera;
-        Point3::new((u - c.cx) * d / c.fx, (v - c.cy) * d / c.fy, d)
+        self.camera.unproject_pinhole(u, v, d)
     }
 
     /// Checks sizes and values; says what is wrong.

@@ -3,6 +3,7 @@
 
 pub mod calib;
 pub mod events;
+pub mod frame_store;
 pub mod geometry;
 pub mod mesh;
 pub mod model;

@@ -135,16 +135,22 @@ struct VoxelSum {
 pub fn sample_extent(frames: &[FrameGeometry]) -> f64 {
     let mut pts = Vec::new();
     for f in frames {
-        let wfc = f.world_from_cam();
-        for v in (0..f.height()).step_by(8) {
-            for u in (0..f.width()).step_by(8) {
-                if let Some(d) = f.depth_at(u, v) {
-                    pts.push(wfc * f.unproject_cam(u as f64, v as f64, d as f64));
-                }
+        extent_sample(f, &mut pts);
+    }
+    robust_extent(pts.into_iter())
+}
+
+/// Adds a frame's share of the [`sample_extent`] sample (every 8th pixel of every 8th row,
+/// in world coordinates), for callers that read frames one at a time.
+pub fn extent_sample(f: &FrameGeometry, out: &mut Vec<Point3<f64>>) {
+    let wfc = f.world_from_cam();
+    for v in (0..f.height()).step_by(8) {
+        for u in (0..f.width()).step_by(8) {
+            if let Some(d) = f.depth_at(u, v) {
+                out.push(wfc * f.unproject_cam(u as f64, v as f64, d as f64));
             }
         }
     }
-    robust_extent(pts.into_iter())
 }
 
 /// The `q`-th percentile (0..100) of the finite values; -inf when there are none or `q <= 0`
@@ -254,7 +260,7 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
     // source would dominate the check.
     let pixel_map = |from: &FrameGeometry, to: &FrameGeometry| {
         let motion = to.cam_from_world * from.world_from_cam();
-        let (k_from, k_to) = (intrinsic_matrix(from), intrinsic_matrix(to));
+        let (k_from, k_to) = (from.camera.k(), to.camera.k());
         let k_from_inv = k_from.try_inverse().expect("focal lengths are positive");
         (k_to * motion.rotation.to_rotation_matrix().into_inner() * k_from_inv, k_to * motion.translation.vector)
     };
@@ -355,12 +361,6 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
         out.consistent_ratio = (with_depth - out.inconsistent) as f32 / with_depth as f32;
     }
     out
-}
-
-/// The pinhole matrix K of a frame's camera.
-fn intrinsic_matrix(f: &FrameGeometry) -> nalgebra::Matrix3<f64> {
-    let c = &f.camera;
-    nalgebra::Matrix3::new(c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0)
 }
 
 /// Every pixel's camera-frame point (NaN where there is no depth), computed once per frame

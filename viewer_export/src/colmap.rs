@@ -7,7 +7,8 @@
 use std::io::Write;
 use std::path::Path;
 
-use evrecon_core::geometry::{FrameGeometry, PointCloud};
+use evrecon_core::frame_store::FrameSequence;
+use evrecon_core::geometry::PointCloud;
 
 use crate::{ExportError, write_atomic};
 
@@ -50,11 +51,11 @@ pub struct ColmapImage {
 
 /// Builds the model: cameras deduplicated, tracks by reprojection with a depth check.
 /// `names[i]` is frame i's image file name.
-pub fn build_model(frames: &[FrameGeometry], names: &[String], cloud: &PointCloud) -> ColmapModel {
+pub fn build_model<S: FrameSequence + ?Sized>(frames: &S, names: &[String], cloud: &PointCloud) -> Result<ColmapModel, String> {
     let mut model = ColmapModel::default();
     let mut camera_of = Vec::with_capacity(frames.len());
-    for f in frames {
-        let c = &f.camera;
+    for i in 0..frames.len() {
+        let c = frames.header(i).camera;
         let params = [c.fx, c.fy, c.cx + 0.5, c.cy + 0.5];
         let same = |p: &[f64; 4]| p.iter().zip(&params).all(|(a, b)| (a - b).abs() <= 1e-9 * b.abs().max(1.0));
         let id = match model.cameras.iter().find(|cam| cam.1 == c.width && cam.2 == c.height && same(&cam.3)) {
@@ -67,9 +68,10 @@ pub fn build_model(frames: &[FrameGeometry], names: &[String], cloud: &PointClou
         };
         camera_of.push(id);
     }
-    for (i, f) in frames.iter().enumerate() {
-        let q = f.cam_from_world.rotation.into_inner();
-        let t = f.cam_from_world.translation.vector;
+    for i in 0..frames.len() {
+        let h = frames.header(i);
+        let q = h.cam_from_world.rotation.into_inner();
+        let t = h.cam_from_world.translation.vector;
         model.images.push(ColmapImage {
             id: i as u32 + 1,
             camera_id: camera_of[i],
@@ -79,11 +81,14 @@ pub fn build_model(frames: &[FrameGeometry], names: &[String], cloud: &PointClou
             points2d: Vec::new(),
         });
     }
-    for (pi, p) in cloud.positions.iter().enumerate() {
-        let pid = pi as u64 + 1;
-        let pw = nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-        let mut track = Vec::new();
-        for (i, f) in frames.iter().enumerate() {
+    // Frame by frame (each read once), every point checked against the frame's depth: the
+    // tracks and each image's points come out in the same order as point by point.
+    let world: Vec<nalgebra::Point3<f64>> = cloud.positions.iter().map(|p| nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)).collect();
+    let mut tracks: Vec<Vec<(u32, u32)>> = vec![Vec::new(); world.len()];
+    for i in 0..frames.len() {
+        let f = frames.frame(i)?;
+        let img = &mut model.images[i];
+        for (pi, pw) in world.iter().enumerate() {
             let pc = f.cam_from_world * pw;
             if pc.z <= 0.0 {
                 continue;
@@ -98,14 +103,15 @@ pub fn build_model(frames: &[FrameGeometry], names: &[String], cloud: &PointClou
             if ((d as f64 - pc.z) / pc.z).abs() > 0.01 {
                 continue;
             }
-            let img = &mut model.images[i];
-            track.push((img.id, img.points2d.len() as u32));
-            img.points2d.push((u + 0.5, v + 0.5, pid));
+            tracks[pi].push((img.id, img.points2d.len() as u32));
+            img.points2d.push((u + 0.5, v + 0.5, pi as u64 + 1));
         }
-        let rgb = cloud.colors.get(pi).copied().unwrap_or([128; 3]);
-        model.points.push((pid, [pw.x, pw.y, pw.z], rgb, track));
     }
-    model
+    for (pi, (pw, track)) in world.iter().zip(tracks).enumerate() {
+        let rgb = cloud.colors.get(pi).copied().unwrap_or([128; 3]);
+        model.points.push((pi as u64 + 1, [pw.x, pw.y, pw.z], rgb, track));
+    }
+    Ok(model)
 }
 
 /// Writes the model's three files into `dir` (which must exist).

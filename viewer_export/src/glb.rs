@@ -8,7 +8,8 @@ use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use evrecon_core::geometry::{FrameGeometry, PointCloud};
+use evrecon_core::frame_store::FrameHeader;
+use evrecon_core::geometry::PointCloud;
 use evrecon_core::mesh::TriangleMesh;
 use gltf_json as json;
 use json::validation::Checked::Valid;
@@ -24,7 +25,7 @@ pub struct GlbContent<'a> {
     /// The mesh.
     pub mesh: Option<&'a TriangleMesh>,
     /// Cameras (frustums and trajectory), in frame order.
-    pub cameras: &'a [FrameGeometry],
+    pub cameras: &'a [FrameHeader],
     /// Frustum depth in scene units (e.g. 5 % of the scene extent).
     pub frustum_size: f64,
     /// Write at most this many points (uniform stride, deterministic); `None` = all.
@@ -138,17 +139,18 @@ fn primitive(
 }
 
 /// Frustum line segments (apex to the four image corners, and the image rectangle) per camera.
-fn frustum_lines(cameras: &[FrameGeometry], size: f64) -> (Vec<[f32; 3]>, Vec<u32>) {
+fn frustum_lines(cameras: &[FrameHeader], size: f64) -> (Vec<[f32; 3]>, Vec<u32>) {
     let mut pos = Vec::new();
     let mut idx = Vec::new();
     for f in cameras {
         let wfc = f.world_from_cam();
-        let (w, h) = (f.width() as f64 - 1.0, f.height() as f64 - 1.0);
+        let c = &f.camera;
+        let (w, h) = (c.width as f64 - 1.0, c.height as f64 - 1.0);
         let base = pos.len() as u32;
         let apex = wfc * nalgebra::Point3::origin();
         pos.push(to_gltf([apex.x as f32, apex.y as f32, apex.z as f32]));
         for (u, v) in [(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)] {
-            let p = wfc * f.unproject_cam(u, v, size);
+            let p = wfc * c.unproject_pinhole(u, v, size);
             pos.push(to_gltf([p.x as f32, p.y as f32, p.z as f32]));
         }
         for k in 1..=4u32 {
@@ -213,7 +215,7 @@ fn build(content: &GlbContent) -> Result<(Vec<u8>, Vec<u8>), String> {
                 .cameras
                 .iter()
                 .map(|f| {
-                    let c = f.center();
+                    let c = f.world_from_cam().translation.vector;
                     to_gltf([c.x as f32, c.y as f32, c.z as f32])
                 })
                 .collect();

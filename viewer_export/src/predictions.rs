@@ -8,10 +8,10 @@
 //! (one key because safetensors writes its metadata map in hash order, and one entry keeps
 //! the bytes deterministic).
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use evrecon_core::calib::{CameraModel, Distortion};
+use evrecon_core::frame_store::FrameSequence;
 use evrecon_core::geometry::FrameGeometry;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
@@ -20,53 +20,82 @@ use crate::{ExportError, write_atomic};
 
 const FORMAT: &str = "evrecon-predictions-1";
 
-/// Writes the frames' geometry (all frames must share one size).
-pub fn write_predictions(path: &Path, frames: &[FrameGeometry], source: &str) -> Result<(), ExportError> {
-    let first = frames.first().ok_or_else(|| ExportError::new(path, "no frames to write"))?;
-    let (w, h) = (first.width(), first.height());
-    if let Some(f) = frames.iter().find(|f| f.width() != w || f.height() != h) {
-        return Err(ExportError::new(path, format!("frame {} is {}x{}, the others {w}x{h}", f.index, f.width(), f.height())));
+/// Writes the frames' geometry (all frames must share one size), streaming: each frame is
+/// read twice (depth, then confidence) and never all at once. The layout is the documented
+/// safetensors one (u64 header length, JSON header padded to 8 bytes, little-endian data), read
+/// back with the `safetensors` crate; the crate itself serialises only from memory.
+pub fn write_predictions<S: FrameSequence + ?Sized>(path: &Path, frames: &S, source: &str) -> Result<(), ExportError> {
+    if frames.is_empty() {
+        return Err(ExportError::new(path, "no frames to write"));
+    }
+    let first = frames.header(0).camera;
+    let (w, h) = (first.width as usize, first.height as usize);
+    if let Some(f) = (0..frames.len()).map(|i| frames.header(i)).find(|f| f.camera.width as usize != w || f.camera.height as usize != h) {
+        return Err(ExportError::new(path, format!("frame {} is {}x{}, the others {w}x{h}", f.index, f.camera.width, f.camera.height)));
     }
     let n = frames.len();
-    let mut depth = Vec::with_capacity(n * w * h * 4);
-    let mut conf = Vec::with_capacity(n * w * h * 4);
-    let mut ext = Vec::with_capacity(n * 12 * 8);
-    let mut intr = Vec::with_capacity(n * 9 * 8);
-    let mut t = Vec::with_capacity(n * 8);
-    let mut idx = Vec::with_capacity(n * 8);
-    for f in frames {
-        depth.extend_from_slice(bytemuck::cast_slice(&f.depth));
-        conf.extend_from_slice(bytemuck::cast_slice(&f.confidence));
-        let m = f.cam_from_world.to_homogeneous();
-        for r in 0..3 {
-            for c in 0..4 {
-                ext.extend_from_slice(&m[(r, c)].to_le_bytes());
-            }
-        }
-        let k = f.camera.k();
-        for r in 0..3 {
-            for c in 0..3 {
-                intr.extend_from_slice(&k[(r, c)].to_le_bytes());
-            }
-        }
-        t.extend_from_slice(&f.t_us.to_le_bytes());
-        idx.extend_from_slice(&(f.index as i64).to_le_bytes());
-    }
-    fn view<'a>(path: &Path, dtype: Dtype, shape: Vec<usize>, data: &'a [u8]) -> Result<TensorView<'a>, ExportError> {
-        TensorView::new(dtype, shape, data).map_err(|e| ExportError::new(path, e))
-    }
-    let tensors = vec![
-        ("confidence", view(path, Dtype::F32, vec![n, h, w], &conf)?),
-        ("depth", view(path, Dtype::F32, vec![n, h, w], &depth)?),
-        ("extrinsic", view(path, Dtype::F64, vec![n, 3, 4], &ext)?),
-        ("frame_index", view(path, Dtype::I64, vec![n], &idx)?),
-        ("intrinsic", view(path, Dtype::F64, vec![n, 3, 3], &intr)?),
-        ("t_us", view(path, Dtype::I64, vec![n], &t)?),
+    let plane = n * w * h * 4;
+    // Data order: the two pixel tensors, then the per-frame ones.
+    let layout: [(&str, &str, Vec<usize>, usize); 6] = [
+        ("confidence", "F32", vec![n, h, w], plane),
+        ("depth", "F32", vec![n, h, w], plane),
+        ("extrinsic", "F64", vec![n, 3, 4], n * 12 * 8),
+        ("intrinsic", "F64", vec![n, 3, 3], n * 9 * 8),
+        ("frame_index", "I64", vec![n], n * 8),
+        ("t_us", "I64", vec![n], n * 8),
     ];
+    let mut header = serde_json::Map::new();
     let info = serde_json::json!({ "format": FORMAT, "source": source }).to_string();
-    let meta = HashMap::from([("evrecon".to_string(), info)]);
-    let bytes = safetensors::serialize(tensors, Some(meta)).map_err(|e| ExportError::new(path, e))?;
-    write_atomic(path, |w| std::io::Write::write_all(w, &bytes))
+    header.insert("__metadata__".into(), serde_json::json!({ "evrecon": info }));
+    let mut offset = 0usize;
+    for (name, dtype, shape, bytes) in &layout {
+        header.insert(name.to_string(), serde_json::json!({ "dtype": dtype, "shape": shape, "data_offsets": [offset, offset + bytes] }));
+        offset += bytes;
+    }
+    let mut json = serde_json::to_vec(&serde_json::Value::Object(header)).map_err(|e| ExportError::new(path, e))?;
+    while json.len() % 8 != 0 {
+        json.push(b' ');
+    }
+    write_atomic(path, |out| {
+        use std::io::Write;
+        let read = |i: usize| frames.frame(i).map_err(std::io::Error::other);
+        out.write_all(&(json.len() as u64).to_le_bytes())?;
+        out.write_all(&json)?;
+        for i in 0..n {
+            for v in &read(i)?.confidence {
+                out.write_all(&v.to_le_bytes())?;
+            }
+        }
+        for i in 0..n {
+            for v in &read(i)?.depth {
+                out.write_all(&v.to_le_bytes())?;
+            }
+        }
+        let headers: Vec<_> = (0..n).map(|i| frames.header(i)).collect();
+        for f in &headers {
+            let m = f.cam_from_world.to_homogeneous();
+            for r in 0..3 {
+                for c in 0..4 {
+                    out.write_all(&m[(r, c)].to_le_bytes())?;
+                }
+            }
+        }
+        for f in &headers {
+            let k = f.camera.k();
+            for r in 0..3 {
+                for c in 0..3 {
+                    out.write_all(&k[(r, c)].to_le_bytes())?;
+                }
+            }
+        }
+        for f in &headers {
+            out.write_all(&(f.index as i64).to_le_bytes())?;
+        }
+        for f in &headers {
+            out.write_all(&f.t_us.to_le_bytes())?;
+        }
+        Ok(())
+    })
 }
 
 /// Reads a predictions file back (colours are not stored).

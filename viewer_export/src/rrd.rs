@@ -10,7 +10,8 @@
 
 use std::path::Path;
 
-use evrecon_core::geometry::{FrameGeometry, PointCloud};
+use evrecon_core::frame_store::FrameSequence;
+use evrecon_core::geometry::PointCloud;
 use evrecon_core::mesh::TriangleMesh;
 use re_sdk::RecordingStreamBuilder;
 use re_sdk_types::archetypes::{DepthImage, Image, LineStrips3D, Mesh3D, Pinhole, Points3D, Transform3D, ViewCoordinates};
@@ -20,7 +21,13 @@ use re_sdk_types::datatypes::{ChannelDatatype, Quaternion};
 use crate::ExportError;
 
 /// Writes a recording of the run to `path` (through a temporary name).
-pub fn write_rrd(path: &Path, frames: &[FrameGeometry], cloud: Option<&PointCloud>, mesh: Option<&TriangleMesh>, point_radius: f32) -> Result<(), ExportError> {
+pub fn write_rrd<S: FrameSequence + ?Sized>(
+    path: &Path,
+    frames: &S,
+    cloud: Option<&PointCloud>,
+    mesh: Option<&TriangleMesh>,
+    point_radius: f32,
+) -> Result<(), ExportError> {
     let name = path.file_name().ok_or_else(|| ExportError::new(path, "no file name"))?;
     let tmp = path.with_file_name(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
     let result = log_all(&tmp, frames, cloud, mesh, point_radius).and_then(|_| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
@@ -30,7 +37,13 @@ pub fn write_rrd(path: &Path, frames: &[FrameGeometry], cloud: Option<&PointClou
     })
 }
 
-fn log_all(path: &Path, frames: &[FrameGeometry], cloud: Option<&PointCloud>, mesh: Option<&TriangleMesh>, point_radius: f32) -> Result<(), String> {
+fn log_all<S: FrameSequence + ?Sized>(
+    path: &Path,
+    frames: &S,
+    cloud: Option<&PointCloud>,
+    mesh: Option<&TriangleMesh>,
+    point_radius: f32,
+) -> Result<(), String> {
     let err = |e: re_sdk::RecordingStreamError| e.to_string();
     let rec = RecordingStreamBuilder::new("evrecon").recording_id("evrecon-scene").save(path).map_err(err)?;
     rec.set_log_time_enabled(false);
@@ -47,16 +60,16 @@ fn log_all(path: &Path, frames: &[FrameGeometry], cloud: Option<&PointCloud>, me
         rec.log_static("world/mesh", &arch).map_err(err)?;
     }
     if frames.len() >= 2 {
-        let strip: Vec<[f32; 3]> = frames
-            .iter()
-            .map(|f| {
-                let c = f.center();
+        let strip: Vec<[f32; 3]> = (0..frames.len())
+            .map(|i| {
+                let c = frames.header(i).world_from_cam().translation.vector;
                 [c.x as f32, c.y as f32, c.z as f32]
             })
             .collect();
         rec.log_static("world/trajectory", &LineStrips3D::new([strip])).map_err(err)?;
     }
-    for f in frames {
+    for i in 0..frames.len() {
+        let f = frames.frame(i)?;
         rec.set_time_sequence("frame", f.index as i64);
         rec.set_duration_secs("event_time", f.t_us as f64 * 1e-6);
         let wfc = f.world_from_cam();

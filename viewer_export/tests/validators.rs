@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use evrecon_core::frame_store::FrameHeader;
 use evrecon_core::geometry::{FrameGeometry, PointCloud};
 use evrecon_core::mesh::TriangleMesh;
 use evrecon_core::sim::folder::SimFolder;
@@ -107,7 +108,8 @@ fn glb_passes_the_khronos_validator_and_reads_back() {
     let (frames, cloud, mesh) = scene();
     let tmp = tempfile::tempdir().unwrap();
     let path = tmp.path().join("scene.glb");
-    let content = GlbContent { cloud: Some(&cloud), mesh: Some(&mesh), cameras: &frames, frustum_size: 0.3, max_points: None };
+    let cameras: Vec<FrameHeader> = frames.iter().map(FrameHeader::of).collect();
+    let content = GlbContent { cloud: Some(&cloud), mesh: Some(&mesh), cameras: &cameras, frustum_size: 0.3, max_points: None };
     write_glb(&path, &content).unwrap();
     let out = Command::new("node").arg(validators().join("node/validate.js")).arg(&path).output().expect("run node");
     let report = String::from_utf8_lossy(&out.stdout);
@@ -156,7 +158,7 @@ fn colmap_model_is_read_by_pycolmap() {
         colors: cloud.colors.iter().step_by(10).copied().collect(),
         ..Default::default()
     };
-    let model = build_model(&frames, &names, &sub);
+    let model = build_model(&frames, &names, &sub).unwrap();
     assert_eq!(model.cameras.len(), 1, "one shared intrinsics");
     let tracked = model.points.iter().filter(|p| p.3.len() >= 2).count();
     assert!(tracked * 2 > model.points.len(), "most points are seen by several frames ({tracked} of {})", model.points.len());
