@@ -4,5 +4,6 @@
 
 pub mod align;
 pub mod fusion;
+pub mod loops;
 pub mod metrics;
 pub mod tsdf;
