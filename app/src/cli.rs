@@ -268,6 +268,11 @@ pub struct ReconstructArgs {
     /// Skip the rerun recording (scene.rrd).
     #[arg(long)]
     pub no_rrd: bool,
+    /// Close loops: where the trajectory comes back to a place it saw chunks earlier, fit the
+    /// two frames' surfaces (point-to-plane Sim(3) ICP) and spread the error over the chunk
+    /// links (Sim(3) pose graph); settings in the `[loops]` table of --config.
+    #[arg(long)]
+    pub loop_closure: bool,
     /// Print a JSON summary on stdout.
     #[arg(long)]
     pub json: bool,

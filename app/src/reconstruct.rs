@@ -22,6 +22,7 @@ use evrecon_export::ply::{PlyEncoding, write_mesh, write_point_cloud};
 use evrecon_export::predictions::write_predictions;
 use evrecon_recon::align::{AlignOptions, ChunkChainer, LinkReport};
 use evrecon_recon::fusion::{Fusion, FusionOptions, FusionReport, extent_sample};
+use evrecon_recon::loops::{CorrectedFrames, LoopOptions, LoopReport, chunk_of_frames, close_loops};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
@@ -68,6 +69,10 @@ pub struct Settings {
     pub mesh: bool,
     /// Chunk alignment.
     pub align: AlignOptions,
+    /// Close loops over chunks (off by default: a wrong loop bends a good trajectory).
+    pub loop_closure: bool,
+    /// Loop-closure settings.
+    pub loops: LoopOptions,
     /// Fusion (the gate and voxel above override its fields).
     pub fusion: Option<FusionOptions>,
     /// TSDF meshing.
@@ -93,6 +98,8 @@ impl Default for Settings {
             points: "depth".into(),
             mesh: true,
             align: AlignOptions::default(),
+            loop_closure: false,
+            loops: LoopOptions::default(),
             fusion: None,
             tsdf: TsdfOptions::default(),
         }
@@ -138,6 +145,9 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
     opt_flag!(resolution, t_start, t_end, conf_percentile, voxel, threads, max_points, scale);
     if args.no_mesh {
         s.mesh = false;
+    }
+    if args.loop_closure {
+        s.loop_closure = true;
     }
     if !matches!(s.geometry.as_str(), "model" | "gt") {
         return Err(user_error(format!("--geometry {:?}: use model or gt", s.geometry)));
@@ -185,6 +195,9 @@ struct Report {
     events_outside_frame: u64,
     timings_s: serde_json::Map<String, serde_json::Value>,
     alignment: Vec<LinkReport>,
+    /// Loop closure (absent unless asked for).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    loop_closure: Option<LoopReport>,
     fusion: FusionReport,
     mesh: Option<serde_json::Value>,
     scale: String,
@@ -307,7 +320,26 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     if store.is_empty() {
         return Err(user_error(format!("{}: no frames in the selected time range", args.input.display())));
     }
-    let frames = &store;
+    let mut loop_report = None;
+    let corrected;
+    let frames: &dyn FrameSequence = if s.loop_closure && chunks >= 3 {
+        let chunk_of = chunk_of_frames(store.len(), s.chunk - s.overlap, chunks);
+        let (corrections, report) = close_loops(&store, &chunk_of, &s.loops).map_err(user_error)?;
+        let accepted = report.edges.iter().filter(|e| e.accepted).count();
+        info!(candidates = report.edges.len(), accepted, "loop closure");
+        if accepted == 0 {
+            warnings.push(format!("loop closure: {} candidate(s), none verified; the trajectory is as chained", report.edges.len()));
+        }
+        loop_report = Some(report);
+        clock.lap("loop_closure");
+        corrected = CorrectedFrames::new(&store, chunk_of, corrections);
+        &corrected
+    } else {
+        if s.loop_closure {
+            warnings.push(format!("loop closure needs at least 3 network chunks; this run has {chunks}"));
+        }
+        &store
+    };
     for l in &links {
         for f in &l.flags {
             warnings.push(format!("chunk link {}->{}: {f}", l.from_chunk, l.to_chunk));
@@ -386,7 +418,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     outputs.push("preview.png".into());
     let colmap = dir.join("colmap");
     std::fs::create_dir_all(colmap.join("images")).with_context(|| format!("creating {}", colmap.display()))?;
-    let names = images.write(&colmap.join("images"), frames)?;
+    let names = images.write(&colmap.join("images"), &store)?;
     let colmap_cloud = subsample(&cloud, 200_000);
     write_model(&colmap, &build_model(frames, &names, &colmap_cloud).map_err(anyhow::Error::msg)?, ColmapFormat::Text)?;
     outputs.push("colmap/".into());
@@ -416,6 +448,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         events_outside_frame: cropped,
         timings_s: clock.0.clone(),
         alignment: links,
+        loop_closure: loop_report,
         fusion: fusion_report,
         mesh: mesh_report,
         scale: match (s.geometry.as_str(), s.scale) {

@@ -313,4 +313,26 @@ fn the_shipped_model_reconstructs_the_street_sample() {
     assert!(d1 >= 0.85, "depth delta1 {d1}");
     assert!(abs30 < 1.2, "mean abs depth error at 30 m {abs30}");
     assert!(ate < 0.8, "ATE {ate}");
+    // Frames went through the spill file, which is gone from the output.
+    assert!(!out_dir.join(".frames.spill").exists(), "the frame spill file is left in the output");
+    assert_eq!(std::fs::read_dir(&out_dir).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with('.')).count(), 0);
+
+    // With loop closure: the straight drive has no true loop, but chunks two apart see the
+    // same road; every candidate is reported, each verified one is an edge, and the result
+    // stays as good (measured: ATE 0.565 -> 0.588 m, delta1 unchanged).
+    let lc_dir = tmp.path().join("street-loops");
+    run(&["reconstruct", "-q", "--loop-closure"], &[&samples().join("street"), Path::new("--out"), &lc_dir]);
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(lc_dir.join("report.json")).unwrap()).unwrap();
+    let lc = &report["loop_closure"];
+    let edges = lc["edges"].as_array().unwrap();
+    assert!(!edges.is_empty(), "no loop candidate on a sequence whose chunks overlap: {lc}");
+    for e in edges {
+        assert!(e["chunk_b"].as_u64().unwrap() >= e["chunk_a"].as_u64().unwrap() + 2, "{e}");
+        assert_eq!(e["accepted"].as_bool().unwrap(), e["residual_after"].is_number(), "{e}");
+    }
+    assert_eq!(lc["corrections"].as_array().unwrap().len(), report["chunks"].as_u64().unwrap() as usize);
+    assert_eq!(lc["corrections"][0], serde_json::json!([0.0, 0.0, 1.0]), "chunk 0 is fixed");
+    let eval = json_of(&run(&["eval", "--json", "--pred"], &[&lc_dir, Path::new("--gt"), &samples().join("street")]));
+    assert!(eval["depth"]["delta1"].as_f64().unwrap() >= 0.85, "{eval}");
+    assert!(eval["trajectory"]["ate"].as_f64().unwrap() < 0.8, "{eval}");
 }

@@ -152,6 +152,7 @@ pub struct CalibError {
 impl CameraModel {
     /// Camera-frame point of pixel (u, v) at depth d, ignoring distortion (depth maps are of
     /// undistorted or network-space images; integer pixel centres, as VGGT unprojects).
+    #[inline]
     pub fn unproject_pinhole(&self, u: f64, v: f64, d: f64) -> nalgebra::Point3<f64> {
         nalgebra::Point3::new((u - self.cx) * d / self.fx, (v - self.cy) * d / self.fy, d)
     }

@@ -30,16 +30,19 @@ pub struct FrameGeometry {
 
 impl FrameGeometry {
     /// Width of the depth map.
+    #[inline]
     pub fn width(&self) -> usize {
         self.camera.width as usize
     }
 
     /// Height of the depth map.
+    #[inline]
     pub fn height(&self) -> usize {
         self.camera.height as usize
     }
 
     /// Camera-to-world pose.
+    #[inline]
     pub fn world_from_cam(&self) -> Isometry3<f64> {
         self.cam_from_world.inverse()
     }
@@ -50,12 +53,14 @@ impl FrameGeometry {
     }
 
     /// The depth at pixel (u, v) when it is valid.
+    #[inline]
     pub fn depth_at(&self, u: usize, v: usize) -> Option<f32> {
         let d = self.depth[v * self.width() + u];
         (d.is_finite() && d > 0.0).then_some(d)
     }
 
     /// Camera-frame point of pixel (u, v) at depth d (integer pixel centres, as VGGT unprojects).
+    #[inline]
     pub fn unproject_cam(&self, u: f64, v: f64, d: f64) -> Point3<f64> {
         self.camera.unproject_pinhole(u, v, d)
     }

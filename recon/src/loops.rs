@@ -358,14 +358,15 @@ pub fn optimize_graph(chunks: usize, edges: &[GraphEdge], length: f64, opts: &Lo
                 continue;
             };
             let step = chol.solve(&(-&g));
-            let trial: Vec<Similarity3<f64>> = (0..chunks).map(|k| if k == 0 { c[0] } else { retract(&c[k], &step.as_slice()[7 * (k - 1)..7 * k], length) }).collect();
+            let trial: Vec<Similarity3<f64>> =
+                (0..chunks).map(|k| if k == 0 { c[0] } else { retract(&c[k], &step.as_slice()[7 * (k - 1)..7 * k], length) }).collect();
             let trial_cost = cost_of(&trial);
             if trial_cost < cost {
                 let rel = (cost - trial_cost) / cost.max(1e-300);
                 c = trial;
                 cost = trial_cost;
                 lambda = (lambda * 0.3).max(1e-9);
-                improved = rel > 1e-10;
+                improved = rel > 1e-8;
                 break;
             }
             lambda *= 10.0;
@@ -384,7 +385,10 @@ pub fn close_loops<S: FrameSequence + ?Sized>(frames: &S, chunk_of: &[usize], op
     let headers: Vec<FrameHeader> = (0..frames.len()).map(|i| frames.header(i)).collect();
     let mut report = LoopReport::default();
     if chunks > opts.max_chunks {
-        return Err(format!("loop closure solves graphs of at most {} chunks (dense normal equations); this sequence has {chunks}: use longer chunks", opts.max_chunks));
+        return Err(format!(
+            "loop closure solves graphs of at most {} chunks (dense normal equations); this sequence has {chunks}: use longer chunks",
+            opts.max_chunks
+        ));
     }
     let centres: Vec<Point3<f64>> = headers.iter().map(|h| Point3::from(h.world_from_cam().translation.vector)).collect();
     let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
@@ -397,7 +401,8 @@ pub fn close_loops<S: FrameSequence + ?Sized>(frames: &S, chunk_of: &[usize], op
     let mut loop_edges = Vec::new();
     for (a, b, distance) in find_candidates(&headers, chunk_of, opts) {
         let fit = icp_similarity(&*frames.frame(a)?, &*frames.frame(b)?, opts.icp_iterations);
-        let (inlier_ratio, median_residual, scale) = fit.as_ref().map_or((0.0, f64::INFINITY, 1.0), |f| (f.inlier_ratio, f.median_residual, f.transform.scaling()));
+        let (inlier_ratio, median_residual, scale) =
+            fit.as_ref().map_or((0.0, f64::INFINITY, 1.0), |f| (f.inlier_ratio, f.median_residual, f.transform.scaling()));
         let accepted = fit.is_some() && inlier_ratio >= opts.min_inlier_ratio && median_residual <= opts.max_median_residual;
         if accepted {
             // S maps b's world onto a's: C_b should equal C_a * S.
@@ -405,7 +410,18 @@ pub fn close_loops<S: FrameSequence + ?Sized>(frames: &S, chunk_of: &[usize], op
             loop_edges.push(report.edges.len());
             edges.push(GraphEdge { from: chunk_of[a], to: chunk_of[b], relative: s, weight: opts.loop_weight });
         }
-        report.edges.push(LoopEdge { frame_a: a, frame_b: b, chunk_a: chunk_of[a], chunk_b: chunk_of[b], distance, inlier_ratio, median_residual, scale, accepted, residual_after: None });
+        report.edges.push(LoopEdge {
+            frame_a: a,
+            frame_b: b,
+            chunk_a: chunk_of[a],
+            chunk_b: chunk_of[b],
+            distance,
+            inlier_ratio,
+            median_residual,
+            scale,
+            accepted,
+            residual_after: None,
+        });
     }
     if loop_edges.is_empty() {
         report.corrections = vec![[0.0, 0.0, 1.0]; chunks];
@@ -452,7 +468,15 @@ impl<S: FrameSequence + ?Sized> FrameSequence for CorrectedFrames<'_, S> {
         let h = self.inner.header(i);
         let g = &self.corrections[self.chunk_of[i]];
         // The pose part of transform_frame (depth scaling does not touch the header).
-        let mut probe = FrameGeometry { index: h.index, t_us: h.t_us, camera: h.camera, cam_from_world: h.cam_from_world, depth: Vec::new(), confidence: Vec::new(), colors: None };
+        let mut probe = FrameGeometry {
+            index: h.index,
+            t_us: h.t_us,
+            camera: h.camera,
+            cam_from_world: h.cam_from_world,
+            depth: Vec::new(),
+            confidence: Vec::new(),
+            colors: None,
+        };
         transform_frame(&mut probe, g);
         FrameHeader { cam_from_world: probe.cam_from_world, ..h }
     }

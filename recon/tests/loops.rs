@@ -64,7 +64,15 @@ fn room_frame(i: usize, n: usize) -> FrameGeometry {
             colors.push(if checker == 0 { [200, 180, 160] } else { [60, 70, 90] });
         }
     }
-    FrameGeometry { index: i, t_us: i as i64 * 50_000, camera, cam_from_world: world_from_cam.inverse(), confidence: vec![2.0; depth.len()], depth, colors: Some(colors) }
+    FrameGeometry {
+        index: i,
+        t_us: i as i64 * 50_000,
+        camera,
+        cam_from_world: world_from_cam.inverse(),
+        confidence: vec![2.0; depth.len()],
+        depth,
+        colors: Some(colors),
+    }
 }
 
 #[test]
@@ -117,4 +125,3 @@ fn without_a_loop_nothing_changes() {
     assert!(report.edges.iter().all(|e| !e.accepted), "{:#?}", report.edges);
     assert!(corrections.iter().all(|c| *c == Similarity3::identity()));
 }
-
