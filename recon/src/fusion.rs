@@ -207,11 +207,12 @@ fn voxel_key(p: &Point3<f64>, inv_voxel: f64) -> VoxelKey {
     [floor_i32(p.x * inv_voxel), floor_i32(p.y * inv_voxel), floor_i32(p.z * inv_voxel)]
 }
 
-/// Per-frame result: points with attributes (or, with a voxel size, already averaged into
-/// the frame's own voxel map, which keeps the serial merge short), and the counters.
+/// Per-frame result: points with attributes (or, with a voxel size, each with its voxel key,
+/// sorted by shard of the global grid, where the shards average them in parallel), and the
+/// counters.
 struct FramePoints {
     points: Vec<(Point3<f64>, [u8; 3], [f32; 3], f32, u8)>,
-    /// The frame's voxels, by shard of the global grid.
+    /// The frame's points by shard of the global grid, as one-point voxel sums.
     voxels: Vec<Vec<(VoxelKey, VoxelSum)>>,
     kept: u64,
     no_depth: u64,
@@ -221,24 +222,9 @@ struct FramePoints {
     consistent_ratio: f32,
 }
 
-#[allow(clippy::too_many_arguments)]
-fn add_to_voxel(map: &mut VoxelMap, inv_voxel: f64, p: Point3<f64>, color: [u8; 3], normal: [f32; 3], conf: f32, views: u8, frame: u32) {
-    let e = map.entry(voxel_key(&p, inv_voxel)).or_insert(VoxelSum { frame, ..Default::default() });
-    for a in 0..3 {
-        e.pos[a] += p[a];
-        e.color[a] += color[a] as u32;
-        e.normal[a] += normal[a];
-    }
-    e.conf += conf as f64;
-    e.views = e.views.max(views);
-    e.count += 1;
-}
-
 fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel: f64) -> FramePoints {
     let f = &frames[r];
     let (w, h) = (f.width(), f.height());
-    // Sized for a voxel per two pixels, so the map does not rehash as it fills.
-    let mut voxel_map: Option<VoxelMap> = (voxel > 0.0).then(|| HashMap::with_capacity_and_hasher(w * h / 2, FixedState::default()));
     let inv_voxel = 1.0 / voxel;
     let camera_points = camera_points(f);
     let gate = percentile(&f.confidence, opts.conf_percentile).max(opts.min_confidence);
@@ -275,7 +261,7 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
         .collect();
     let mut out = FramePoints {
         points: Vec::new(),
-        voxels: Vec::new(),
+        voxels: if voxel > 0.0 { (0..SHARDS).map(|_| Vec::with_capacity(2 * w * h / SHARDS)).collect() } else { Vec::new() },
         kept: 0,
         no_depth: 0,
         low_confidence: 0,
@@ -345,16 +331,24 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
             let color = f.colors.as_ref().map_or([128, 128, 128], |c| c[i]);
             let views = (agreeing + 1).min(255) as u8;
             out.kept += 1;
-            match voxel_map.as_mut() {
-                Some(map) => add_to_voxel(map, inv_voxel, p, color, normal.unwrap_or([0.0; 3]), conf, views, f.index as u32),
-                None => out.points.push((p, color, normal.unwrap_or([0.0; 3]), conf, views)),
+            let normal = normal.unwrap_or([0.0; 3]);
+            if voxel > 0.0 {
+                // One hash-map insert per point, in the shard's own map during the merge (a
+                // per-frame map first was a second insert per point).
+                let key = voxel_key(&p, inv_voxel);
+                let sum = VoxelSum {
+                    pos: [p.x, p.y, p.z],
+                    color: [color[0] as u32, color[1] as u32, color[2] as u32],
+                    normal,
+                    conf: conf as f64,
+                    views,
+                    frame: f.index as u32,
+                    count: 1,
+                };
+                out.voxels[shard_of(&key)].push((key, sum));
+            } else {
+                out.points.push((p, color, normal, conf, views));
             }
-        }
-    }
-    if let Some(map) = voxel_map {
-        out.voxels = vec![Vec::new(); SHARDS];
-        for (key, sum) in map {
-            out.voxels[shard_of(&key)].push((key, sum));
         }
     }
     if opts.consistency.is_some() && with_depth > 0 {

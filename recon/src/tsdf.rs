@@ -40,6 +40,12 @@ impl Default for TsdfOptions {
     }
 }
 
+/// floor(x) as i64 without libm's floor (a call on baseline x86-64); saturating.
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    t.saturating_sub((x < t as f64) as i64)
+}
+
 /// One block's voxels, one array per quantity, so a row of 8 voxels is one SIMD register
 /// wide in each (the update vectorises where the CPU has gathers).
 #[derive(Clone)]
@@ -136,6 +142,7 @@ impl TsdfVolume {
         let stride = self.options.allocation_stride.max(1);
         let focal = frame.camera.fx.min(frame.camera.fy);
         let trunc = self.trunc;
+        let inv_block = 1.0 / block_len;
         let mut last = [i64::MIN; 3];
         // Blocks along the viewing ray within the truncation band, stepping half a block at a time.
         let mut allocate = |u: usize, v: usize| -> bool {
@@ -148,10 +155,12 @@ impl TsdfVolume {
             let ray_len = ray.norm();
             let (t0, t1) = ((d as f64 - trunc / ray_len).max(1e-6), d as f64 + trunc / ray_len);
             let steps = ((t1 - t0) / (0.5 * block_len / ray_len)).ceil().max(1.0) as usize;
+            // In block units, stepping linearly along the world ray.
+            let start = (wfc * nalgebra::Point3::from(ray * t0)).coords * inv_block;
+            let step = (wfc.rotation * (ray * ((t1 - t0) / steps as f64))) * inv_block;
             for k in 0..=steps {
-                let t = t0 + (t1 - t0) * k as f64 / steps as f64;
-                let p = wfc * nalgebra::Point3::from(ray * t);
-                let key = [(p.x / block_len).floor() as i64, (p.y / block_len).floor() as i64, (p.z / block_len).floor() as i64];
+                let p = start + step * k as f64;
+                let key = [floor_i64(p.x), floor_i64(p.y), floor_i64(p.z)];
                 if key != last {
                     touched.insert(key);
                     last = key;
