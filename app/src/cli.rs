@@ -128,6 +128,14 @@ pub struct TrainTeacherArgs {
     /// Camera loss weight.
     #[arg(long, default_value_t = 5.0)]
     pub camera_weight: f64,
+    /// Huber threshold of the camera loss, which is divided by it: 1 is VGGT's loss; small
+    /// (e.g. 0.02) is smooth L1, which keeps small translations from being learnt too short.
+    #[arg(long, default_value_t = 1.0)]
+    pub camera_delta: f64,
+    /// Start from this model directory's weights (config.json + weights) instead of a random
+    /// initialisation (fine-tuning); its config replaces --model-config.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     /// Depth loss weight.
     #[arg(long, default_value_t = 1.0)]
     pub depth_weight: f64,
@@ -175,6 +183,9 @@ pub struct DistillArgs {
     /// Camera distillation weight (not in the paper; 0 = the paper's losses).
     #[arg(long, default_value_t = 0.0)]
     pub camera: f64,
+    /// Huber threshold of the camera term (divided by it; 1 = VGGT's loss, small = smooth L1).
+    #[arg(long, default_value_t = 1.0)]
+    pub camera_delta: f64,
     /// CMFM confidence regulariser alpha.
     #[arg(long, default_value_t = 0.2)]
     pub conf_alpha: f64,

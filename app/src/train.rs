@@ -252,15 +252,34 @@ fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
 /// `evrecon train-teacher`.
 pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> {
     let run = &args.run;
-    let config = crate::model_cmd::read_config(&args.model_config)?;
+    let config = match &args.init {
+        Some(dir) => crate::model_cmd::read_config(&dir.join("config.json").display().to_string())?,
+        None => crate::model_cmd::read_config(&args.model_config)?,
+    };
     config.validate().map_err(|e| user_error(format!("{}: {e}", args.model_config)))?;
+    if !(args.camera_delta > 0.0 && args.camera_delta.is_finite()) {
+        return Err(user_error(format!("--camera-delta {}: must be a positive number", args.camera_delta)));
+    }
     prepare_out(run)?;
     let data = load_recordings(&run.data, &config, run)?;
-    let model = TrainableModel::init(&config, run.seed, DType::F32, &Device::Cpu)?;
+    let model = match &args.init {
+        Some(dir) => {
+            let path = dir.join(WEIGHTS_FILE);
+            let weights = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| user_error(format!("{}: {e}", path.display())))?;
+            TrainableModel::from_weights(&config, &weights, DType::F32, &Device::Cpu).map_err(|e| user_error(format!("{}: {e}", path.display())))?
+        }
+        None => TrainableModel::init(&config, run.seed, DType::F32, &Device::Cpu)?,
+    };
     let vars = model.named_vars();
     let params: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
-    let loss =
-        TeacherLossConfig { camera: args.camera_weight, depth: args.depth_weight, points: args.point_weight, alpha: args.conf_alpha, ..Default::default() };
+    let loss = TeacherLossConfig {
+        camera: args.camera_weight,
+        depth: args.depth_weight,
+        points: args.point_weight,
+        alpha: args.conf_alpha,
+        camera_delta: args.camera_delta,
+        ..Default::default()
+    };
     let mut trainer = Trainer::new(&model.model, vars.clone(), Task::Teacher(loss), &data, options(run)).map_err(user_error)?;
     if !quiet {
         eprintln!("train-teacher: {} recordings, {} sequences of {} frames, {params} parameters", data.len(), trainer.sequences(), run.frames);
@@ -301,7 +320,15 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     let config = teacher.config.clone();
     let data = load_recordings(&run.data, &config, run)?;
     let weights_path = args.teacher.join(WEIGHTS_FILE);
-    let loss = DistillLossConfig { mix_rate: args.mix_rate, cmfm: args.cmfm, stfd: args.stfd, tcd: args.tcd, alpha: args.conf_alpha, camera: args.camera };
+    let loss = DistillLossConfig {
+        mix_rate: args.mix_rate,
+        cmfm: args.cmfm,
+        stfd: args.stfd,
+        tcd: args.tcd,
+        alpha: args.conf_alpha,
+        camera: args.camera,
+        camera_delta: args.camera_delta,
+    };
     if !(0.0..=1.0).contains(&args.mix_rate) {
         return Err(user_error(format!("--mix-rate {}: must be in [0, 1]", args.mix_rate)));
     }

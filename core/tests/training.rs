@@ -113,6 +113,11 @@ fn teacher_losses_match_finite_differences() {
         println!("{term}: {n} gradient entries match");
         assert!(n >= 4, "{term}: only {n} entries had a gradient to compare");
     }
+    // The smooth-L1 camera loss (a small Huber threshold, divided by it).
+    let smooth = TeacherLossConfig { camera_delta: 0.02, ..TeacherLossConfig::default() };
+    let eval = || train::teacher_loss(&model.model, &batch, &smooth).unwrap();
+    let n = check_term("camera", &vars, &eval);
+    assert!(n >= 4, "smooth-L1 camera: only {n} entries had a gradient to compare");
 }
 
 /// A frozen teacher (constant tensors) and a student starting from it, both f64.

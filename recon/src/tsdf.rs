@@ -299,7 +299,12 @@ impl TsdfVolume {
         let mut order: Vec<usize> = (0..self.blocks.len()).collect();
         order.sort_unstable_by_key(|&i| self.keys[i]);
         // Per block, in parallel: triangles as edge keys with their vertex data.
-        type EdgeKey = ([i64; 3], u8);
+        // A cube edge: its lower corner's voxel coordinates (32 bits each, two's complement)
+        // and its axis, packed so the vertex map hashes one 16-byte word.
+        type EdgeKey = u128;
+        let edge_key = |corner: [i64; 3], axis: usize| -> EdgeKey {
+            (corner[0] as u32 as u128) | (corner[1] as u32 as u128) << 32 | (corner[2] as u32 as u128) << 64 | (axis as u128) << 96
+        };
         let per_block: Vec<Vec<[(EdgeKey, [f32; 3], [f32; 3]); 3]>> = order
             .par_iter()
             .map(|&bi| {
@@ -366,7 +371,7 @@ impl TsdfVolume {
                                 let (oa, ob) = (CORNERS[a], CORNERS[b]);
                                 let axis = (0..3).find(|&k| oa[k] != ob[k]).expect("edge along one axis");
                                 let low = if oa[axis] < ob[axis] { oa } else { ob };
-                                let ek = ([g0[0] + low[0], g0[1] + low[1], g0[2] + low[2]], axis as u8);
+                                let ek = edge_key([g0[0] + low[0], g0[1] + low[1], g0[2] + low[2]], axis);
                                 let f = vals[a] / (vals[a] - vals[b]);
                                 let mut p = [0f32; 3];
                                 let mut col = [0f32; 3];

@@ -42,12 +42,15 @@ pub fn huber(pred: &Tensor, target: &Tensor, delta: f64) -> Result<Tensor> {
     (quad + lin)?.mean_all()
 }
 
-/// VGGT's camera loss over the refinement iterations: `sum_k gamma^(K-1-k) huber(enc_k, gt)`.
-pub fn camera_loss(pose_encodings: &[Tensor], target: &Tensor, gamma: f64) -> Result<Tensor> {
+/// VGGT's camera loss over the refinement iterations: `sum_k gamma^(K-1-k) huber(enc_k, gt) / delta`
+/// (VGGT: delta 1). Divided by delta, a small delta is smooth L1: errors beyond it pull with
+/// unit force however small the motion (with delta 1, translations of a few hundredths of the
+/// normalised scene pull with a few hundredths, and the network learns to under-move).
+pub fn camera_loss(pose_encodings: &[Tensor], target: &Tensor, gamma: f64, delta: f64) -> Result<Tensor> {
     let k = pose_encodings.len();
     let mut total: Option<Tensor> = None;
     for (i, p) in pose_encodings.iter().enumerate() {
-        let term = (huber(p, target, 1.0)? * gamma.powi((k - 1 - i) as i32))?;
+        let term = (huber(p, target, delta)? * (gamma.powi((k - 1 - i) as i32) / delta))?;
         total = Some(match total {
             None => term,
             Some(t) => (t + term)?,

@@ -201,11 +201,18 @@ pub struct TeacherLossConfig {
     pub alpha: f64,
     /// Camera iteration discount.
     pub gamma: f64,
+    /// Huber threshold of the camera loss, which is divided by it (VGGT: 1; small = smooth L1).
+    #[serde(default = "one")]
+    pub camera_delta: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for TeacherLossConfig {
     fn default() -> Self {
-        TeacherLossConfig { camera: 5.0, depth: 1.0, points: 1.0, alpha: 0.2, gamma: 0.6 }
+        TeacherLossConfig { camera: 5.0, depth: 1.0, points: 1.0, alpha: 0.2, gamma: 0.6, camera_delta: 1.0 }
     }
 }
 
@@ -217,7 +224,7 @@ fn per_frame(t: &Tensor) -> Result<Tensor> {
 /// VGGT's supervised loss of `model` on the RGB frames of `batch`.
 pub fn teacher_loss(model: &Vggt, batch: &SequenceBatch, cfg: &TeacherLossConfig) -> std::result::Result<LossTerms, super::ModelError> {
     let p = model.forward(&batch.rgb, false)?;
-    let camera = losses::camera_loss(&p.pose_enc_list, &batch.pose_enc, cfg.gamma)?;
+    let camera = losses::camera_loss(&p.pose_enc_list, &batch.pose_enc, cfg.gamma, cfg.camera_delta)?;
     let depth = losses::conf_regression(&per_frame(&p.depth)?, &batch.depth, &per_frame(&p.depth_conf)?, &batch.mask, cfg.alpha)?;
     let points = losses::conf_regression(&per_frame(&p.world_points)?, &batch.points, &per_frame(&p.world_points_conf)?, &batch.mask, cfg.alpha)?;
     let total = (((&camera * cfg.camera)? + (&depth * cfg.depth)?)? + (&points * cfg.points)?)?;
@@ -241,11 +248,14 @@ pub struct DistillLossConfig {
     /// teacher's on RGB). Not in the paper (weight 0 there): the paper's losses never reach
     /// the camera head, which a small student trained from scratch needs.
     pub camera: f64,
+    /// Huber threshold of the camera term, which is divided by it (1: VGGT's loss).
+    #[serde(default = "one")]
+    pub camera_delta: f64,
 }
 
 impl Default for DistillLossConfig {
     fn default() -> Self {
-        DistillLossConfig { mix_rate: 0.25, cmfm: 1.0, stfd: 0.1, tcd: 0.2, alpha: 0.2, camera: 0.0 }
+        DistillLossConfig { mix_rate: 0.25, cmfm: 1.0, stfd: 0.1, tcd: 0.2, alpha: 0.2, camera: 0.0, camera_delta: 1.0 }
     }
 }
 
@@ -319,7 +329,7 @@ pub fn distill_loss(
         terms.push(("stfd", stfd));
         if cfg.camera != 0.0 {
             let poses = student.camera_head.forward(agg_evt.layers[last].as_ref().expect("last layer kept"))?;
-            let camera = losses::camera_loss(&poses, t.pose_enc(), 0.6)?;
+            let camera = losses::camera_loss(&poses, t.pose_enc(), 0.6, cfg.camera_delta)?;
             total = (total + (&camera * cfg.camera)?)?;
             terms.push(("camera", camera));
         }
