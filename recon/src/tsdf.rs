@@ -403,9 +403,15 @@ impl TsdfVolume {
                 tris
             })
             .collect();
-        let mut mesh = TriangleMesh { colors: Some(Vec::new()), ..Default::default() };
         let triangles: usize = per_block.iter().map(Vec::len).sum();
-        let mut vertex_of: HashMap<EdgeKey, u32, FixedState> = HashMap::with_capacity_and_hasher(triangles, FixedState::default());
+        // A closed surface has about half as many vertices as triangles.
+        let mut mesh = TriangleMesh {
+            vertices: Vec::with_capacity(triangles / 2 + 16),
+            triangles: Vec::with_capacity(triangles),
+            colors: Some(Vec::with_capacity(triangles / 2 + 16)),
+            ..Default::default()
+        };
+        let mut vertex_of: HashMap<EdgeKey, u32, FixedState> = HashMap::with_capacity_and_hasher(triangles / 2 + 16, FixedState::default());
         for tris in per_block {
             for tri in tris {
                 let mut idx = [0u32; 3];
