@@ -282,7 +282,11 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     // reads them back one at a time: memory does not grow with the recording.
     let mut store = FrameStore::create(&staged.path().join(".frames.spill")).map_err(user_error)?;
     let scale = s.scale.map(nalgebra::Similarity3::from_scaling);
+    let source = if s.geometry == "gt" { "the ground truth" } else { "the network's output" };
     let keep = |store: &mut FrameStore, mut f: FrameGeometry, image: Option<&[u8]>| -> anyhow::Result<()> {
+        // NaN confidences or a non-finite pose mean broken weights or ground truth: say so
+        // here, naming the input, rather than fuse garbage.
+        f.validate().map_err(|e| user_error(format!("{}: {e} in {source}", args.input.display())))?;
         if let Some(g) = &scale {
             evrecon_recon::align::transform_frame(&mut f, g);
         }
