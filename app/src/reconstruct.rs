@@ -359,8 +359,13 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         fusion_opts.voxel = s.voxel;
     }
     let bar = progress::stage(quiet, "fuse", frames.len() as u64);
+    // The extent sample (every 8th pixel of every 8th row) from every frame up to ~1 M
+    // points, from every k-th frame beyond, so it does not grow with the recording.
+    let first = frames.header(0).camera;
+    let per_frame = (first.width as usize).div_ceil(8) * (first.height as usize).div_ceil(8);
+    let frame_step = (frames.len() * per_frame).div_ceil(1_000_000).max(1);
     let mut sample = Vec::new();
-    for i in 0..frames.len() {
+    for i in (0..frames.len()).step_by(frame_step) {
         extent_sample(&*frames.frame(i).map_err(anyhow::Error::msg)?, &mut sample);
     }
     let mut fusion = Fusion::new(fusion_opts.clone(), robust_extent(sample.into_iter()));

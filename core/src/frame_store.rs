@@ -127,7 +127,17 @@ impl FrameStore {
 
     /// Appends a frame and, optionally, an image that goes with it.
     pub fn push(&mut self, frame: &FrameGeometry, image: Option<&[u8]>) -> Result<(), String> {
-        frame.validate().map_err(|e| format!("{}: {e}", self.path.display()))?;
+        // Only what reading it back needs; the values are the producer's to check.
+        let pixels = frame.depth.len();
+        if frame.confidence.len() != pixels || frame.colors.as_ref().is_some_and(|c| c.len() != pixels) {
+            let colours = frame.colors.as_ref().map_or(0, Vec::len);
+            return Err(format!(
+                "{}: frame {} has {pixels} depths, {} confidences, {colours} colours",
+                self.path.display(),
+                frame.index,
+                frame.confidence.len()
+            ));
+        }
         let w = self.writer.as_mut().expect("writer lives as long as the store");
         let io = |e: std::io::Error| format!("{}: writing the frame spill file: {e}", self.path.display());
         let offset = self.written;
@@ -139,7 +149,6 @@ impl FrameStore {
         if let Some(img) = image {
             w.write_all(img).map_err(io)?;
         }
-        let pixels = frame.depth.len();
         let image_len = image.map_or(0, <[u8]>::len);
         let colors = if frame.colors.is_some() { 3 * pixels } else { 0 };
         self.written += (8 * pixels + colors + image_len) as u64;
@@ -253,7 +262,7 @@ mod tests {
             assert_eq!(store.header(i).cam_from_world, want.cam_from_world);
             assert_eq!(store.image(i).unwrap(), vec![i as u8; 5]);
         }
-        let bad = FrameGeometry { depth: vec![1.0; 3], ..frame(3, false) };
+        let bad = FrameGeometry { confidence: vec![1.0; 3], ..frame(3, false) };
         assert!(store.push(&bad, None).unwrap_err().contains("frames.spill"), "a malformed frame is refused with the file named");
         drop(store);
         assert!(!path.exists(), "the spill file is removed with the store");

@@ -78,34 +78,15 @@ impl FrameTensorWriter {
         spool.flush()?;
         let frame_bytes = self.frame_shape.iter().product::<usize>() * 4;
         let main_bytes = frame_bytes * self.frames;
-        let mut header = serde_json::Map::new();
-        if !self.metadata.is_empty() {
-            header.insert("__metadata__".into(), serde_json::to_value(&self.metadata).unwrap());
-        }
         let mut shape = vec![self.frames];
         shape.extend(&self.frame_shape);
-        let mut offset = 0usize;
-        let mut entry = |dtype: &str, shape: Vec<usize>, bytes: usize| {
-            let e = serde_json::json!({ "dtype": dtype, "shape": shape, "data_offsets": [offset, offset + bytes] });
-            offset += bytes;
-            e
-        };
-        // safetensors requires entries sorted by offset only in data, not in JSON; keep the main
-        // tensor first so it is page-aligned-ish and mmap-friendly.
-        let main = entry("F32", shape, main_bytes);
-        header.insert(self.name.clone(), main);
-        for (k, v) in &self.per_frame_i64 {
-            header.insert(k.clone(), entry("I64", vec![v.len()], v.len() * 8));
-        }
-        let mut json = serde_json::to_vec(&serde_json::Value::Object(header))?;
-        // Pad the header so the data starts 8-byte aligned, as the reference writer does.
-        while (8 + json.len()) % 8 != 0 {
-            json.push(b' ');
-        }
+        // The main tensor first so it is page-aligned-ish and mmap-friendly.
+        let mut layout: Vec<(&str, &str, Vec<usize>)> = vec![(&self.name, "F32", shape)];
+        layout.extend(self.per_frame_i64.iter().map(|(k, v)| (k.as_str(), "I64", vec![v.len()])));
+        let prefix = safetensors_prefix(&self.metadata, &layout)?;
         let tmp = self.path.with_extension("safetensors.partial");
         let mut out = BufWriter::with_capacity(1 << 20, File::create(&tmp)?);
-        out.write_all(&(json.len() as u64).to_le_bytes())?;
-        out.write_all(&json)?;
+        out.write_all(&prefix)?;
         spool.seek(SeekFrom::Start(0))?;
         let copied = std::io::copy(&mut (&mut spool).take(main_bytes as u64), &mut out)?;
         if copied != main_bytes as u64 {
@@ -162,6 +143,36 @@ mod tests {
         let entries: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(entries.len(), 1, "no spool or partial file left: {entries:?}");
     }
+}
+
+/// The start of a safetensors file (u64 header length, then the JSON header padded with
+/// spaces so the data starts 8-byte aligned, as the reference writer does) for tensors laid
+/// out back to back in `tensors` order: `(name, dtype, shape)`, dtype `F32`, `F64` or `I64`.
+/// For writers that stream the data after it; the `safetensors` crate serialises only from
+/// memory.
+pub fn safetensors_prefix(metadata: &BTreeMap<String, String>, tensors: &[(&str, &str, Vec<usize>)]) -> std::io::Result<Vec<u8>> {
+    let mut header = serde_json::Map::new();
+    if !metadata.is_empty() {
+        header.insert("__metadata__".into(), serde_json::to_value(metadata)?);
+    }
+    let mut offset = 0usize;
+    for (name, dtype, shape) in tensors {
+        let size = match *dtype {
+            "F32" => 4,
+            "F64" | "I64" => 8,
+            other => return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("safetensors_prefix: dtype {other} not supported"))),
+        };
+        let bytes = size * shape.iter().product::<usize>();
+        header.insert(name.to_string(), serde_json::json!({ "dtype": dtype, "shape": shape, "data_offsets": [offset, offset + bytes] }));
+        offset += bytes;
+    }
+    let mut json = serde_json::to_vec(&serde_json::Value::Object(header))?;
+    while json.len() % 8 != 0 {
+        json.push(b' ');
+    }
+    let mut out = (json.len() as u64).to_le_bytes().to_vec();
+    out.extend(json);
+    Ok(out)
 }
 
 /// Writes `bytes` to `path` through a temporary name beside it, so a crash never leaves a

@@ -201,14 +201,20 @@ pub fn plan_chunks(n: usize, chunk: usize, overlap: usize) -> Result<Vec<Range<u
     Ok((0..count).map(|i| i * step..(i * step + chunk).min(n)).collect())
 }
 
+/// A camera's `cam_from_world` after the world is moved by `g` (the camera moves with it;
+/// its rotation is unchanged by the scale).
+pub fn transform_pose(cam_from_world: &Isometry3<f64>, g: &Similarity3<f64>) -> Isometry3<f64> {
+    let wfc = cam_from_world.inverse();
+    let rot = g.isometry.rotation * wfc.rotation;
+    let trans = g.isometry.translation.vector + (g.isometry.rotation * wfc.translation.vector) * g.scaling();
+    Isometry3::from_parts(Translation3::from(trans), rot).inverse()
+}
+
 /// Applies a Sim(3) `g` (chunk -> global) to one frame's geometry: depths scale by `s`, the
 /// camera moves rigidly with `g` and keeps its intrinsics.
 pub fn transform_frame(frame: &mut FrameGeometry, g: &Similarity3<f64>) {
     let s = g.scaling();
-    let wfc = frame.cam_from_world.inverse();
-    let rot = g.isometry.rotation * wfc.rotation;
-    let trans = g.isometry.translation.vector + (g.isometry.rotation * wfc.translation.vector) * s;
-    frame.cam_from_world = Isometry3::from_parts(Translation3::from(trans), rot).inverse();
+    frame.cam_from_world = transform_pose(&frame.cam_from_world, g);
     if s != 1.0 {
         let sf = s as f32;
         for d in &mut frame.depth {

@@ -15,7 +15,7 @@ use evrecon_core::frame_store::{FrameHeader, FrameSequence};
 use evrecon_core::geometry::FrameGeometry;
 use nalgebra::{DMatrix, DVector, Point3, Similarity3, Translation3, UnitQuaternion, Vector3};
 
-use crate::align::transform_frame;
+use crate::align::{transform_frame, transform_pose};
 
 /// Loop-closure settings.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -112,17 +112,27 @@ pub fn chunk_of_frames(frames: usize, step: usize, chunks: usize) -> Vec<usize> 
     (0..frames).map(|i| (i / step.max(1)).min(chunks.saturating_sub(1))).collect()
 }
 
+/// The diagonal of the camera centres' bounding box: the scene length loop closure measures
+/// its radius and translations in.
+fn trajectory_extent(headers: &[FrameHeader]) -> f64 {
+    if headers.is_empty() {
+        return 0.0;
+    }
+    let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
+    for h in headers {
+        let c = h.world_from_cam().translation.vector;
+        lo = lo.inf(&c);
+        hi = hi.sup(&c);
+    }
+    (hi - lo).norm()
+}
+
 /// Loop candidates: per pair of chunks at least `min_chunk_gap` apart, the closest pair of
 /// frames looking the same way, if within the radius; the closest `max_edges` overall.
 pub fn find_candidates(headers: &[FrameHeader], chunk_of: &[usize], opts: &LoopOptions) -> Vec<(usize, usize, f64)> {
     let centres: Vec<Vector3<f64>> = headers.iter().map(|h| h.world_from_cam().translation.vector).collect();
     let axes: Vec<Vector3<f64>> = headers.iter().map(|h| h.world_from_cam().rotation * Vector3::z()).collect();
-    let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
-    for c in &centres {
-        lo = lo.inf(c);
-        hi = hi.sup(c);
-    }
-    let radius = opts.radius_relative * (hi - lo).norm();
+    let radius = opts.radius_relative * trajectory_extent(headers);
     let min_cos = opts.max_view_angle_deg.to_radians().cos();
     let mut best: std::collections::BTreeMap<(usize, usize), (usize, usize, f64)> = std::collections::BTreeMap::new();
     for a in 0..headers.len() {
@@ -390,13 +400,7 @@ pub fn close_loops<S: FrameSequence + ?Sized>(frames: &S, chunk_of: &[usize], op
             opts.max_chunks
         ));
     }
-    let centres: Vec<Point3<f64>> = headers.iter().map(|h| Point3::from(h.world_from_cam().translation.vector)).collect();
-    let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
-    for c in &centres {
-        lo = lo.inf(&c.coords);
-        hi = hi.sup(&c.coords);
-    }
-    let length = (hi - lo).norm().max(1e-9);
+    let length = trajectory_extent(&headers).max(1e-9);
     let mut edges: Vec<GraphEdge> = (1..chunks).map(|k| GraphEdge { from: k - 1, to: k, relative: Similarity3::identity(), weight: 1.0 }).collect();
     let mut loop_edges = Vec::new();
     for (a, b, distance) in find_candidates(&headers, chunk_of, opts) {
@@ -466,19 +470,7 @@ impl<S: FrameSequence + ?Sized> FrameSequence for CorrectedFrames<'_, S> {
 
     fn header(&self, i: usize) -> FrameHeader {
         let h = self.inner.header(i);
-        let g = &self.corrections[self.chunk_of[i]];
-        // The pose part of transform_frame (depth scaling does not touch the header).
-        let mut probe = FrameGeometry {
-            index: h.index,
-            t_us: h.t_us,
-            camera: h.camera,
-            cam_from_world: h.cam_from_world,
-            depth: Vec::new(),
-            confidence: Vec::new(),
-            colors: None,
-        };
-        transform_frame(&mut probe, g);
-        FrameHeader { cam_from_world: probe.cam_from_world, ..h }
+        FrameHeader { cam_from_world: transform_pose(&h.cam_from_world, &self.corrections[self.chunk_of[i]]), ..h }
     }
 }
 

@@ -126,8 +126,7 @@ impl TsdfVolume {
     /// one by one (each voxel sees its updates in frame order), but a block is brought from
     /// memory once per 16 frames instead of once per frame.
     pub fn integrate_batch<F: std::borrow::Borrow<FrameGeometry> + Sync>(&mut self, frames: &[F]) {
-        let nb = std::env::var("TSDF_BATCH").ok().and_then(|s| s.parse().ok()).unwrap_or(INTEGRATION_BATCH);
-        for batch in frames.chunks(nb) {
+        for batch in frames.chunks(INTEGRATION_BATCH) {
             self.integrate_some(batch);
         }
     }

@@ -13,6 +13,7 @@ use std::path::Path;
 use evrecon_core::calib::{CameraModel, Distortion};
 use evrecon_core::frame_store::FrameSequence;
 use evrecon_core::geometry::FrameGeometry;
+use evrecon_core::tensor_file::safetensors_prefix;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
@@ -21,9 +22,8 @@ use crate::{ExportError, write_atomic};
 const FORMAT: &str = "evrecon-predictions-1";
 
 /// Writes the frames' geometry (all frames must share one size), streaming: each frame is
-/// read twice (depth, then confidence) and never all at once. The layout is the documented
-/// safetensors one (u64 header length, JSON header padded to 8 bytes, little-endian data), read
-/// back with the `safetensors` crate; the crate itself serialises only from memory.
+/// read twice (confidence, then depth) and never all at once, behind a header from
+/// `safetensors_prefix`; the tests read it back with the `safetensors` crate.
 pub fn write_predictions<S: FrameSequence + ?Sized>(path: &Path, frames: &S, source: &str) -> Result<(), ExportError> {
     if frames.is_empty() {
         return Err(ExportError::new(path, "no frames to write"));
@@ -34,33 +34,22 @@ pub fn write_predictions<S: FrameSequence + ?Sized>(path: &Path, frames: &S, sou
         return Err(ExportError::new(path, format!("frame {} is {}x{}, the others {w}x{h}", f.index, f.camera.width, f.camera.height)));
     }
     let n = frames.len();
-    let plane = n * w * h * 4;
     // Data order: the two pixel tensors, then the per-frame ones.
-    let layout: [(&str, &str, Vec<usize>, usize); 6] = [
-        ("confidence", "F32", vec![n, h, w], plane),
-        ("depth", "F32", vec![n, h, w], plane),
-        ("extrinsic", "F64", vec![n, 3, 4], n * 12 * 8),
-        ("intrinsic", "F64", vec![n, 3, 3], n * 9 * 8),
-        ("frame_index", "I64", vec![n], n * 8),
-        ("t_us", "I64", vec![n], n * 8),
+    let layout: [(&str, &str, Vec<usize>); 6] = [
+        ("confidence", "F32", vec![n, h, w]),
+        ("depth", "F32", vec![n, h, w]),
+        ("extrinsic", "F64", vec![n, 3, 4]),
+        ("intrinsic", "F64", vec![n, 3, 3]),
+        ("frame_index", "I64", vec![n]),
+        ("t_us", "I64", vec![n]),
     ];
-    let mut header = serde_json::Map::new();
     let info = serde_json::json!({ "format": FORMAT, "source": source }).to_string();
-    header.insert("__metadata__".into(), serde_json::json!({ "evrecon": info }));
-    let mut offset = 0usize;
-    for (name, dtype, shape, bytes) in &layout {
-        header.insert(name.to_string(), serde_json::json!({ "dtype": dtype, "shape": shape, "data_offsets": [offset, offset + bytes] }));
-        offset += bytes;
-    }
-    let mut json = serde_json::to_vec(&serde_json::Value::Object(header)).map_err(|e| ExportError::new(path, e))?;
-    while json.len() % 8 != 0 {
-        json.push(b' ');
-    }
+    let metadata = std::collections::BTreeMap::from([("evrecon".to_string(), info)]);
+    let prefix = safetensors_prefix(&metadata, &layout).map_err(|e| ExportError::new(path, e))?;
     write_atomic(path, |out| {
         use std::io::Write;
         let read = |i: usize| frames.frame(i).map_err(std::io::Error::other);
-        out.write_all(&(json.len() as u64).to_le_bytes())?;
-        out.write_all(&json)?;
+        out.write_all(&prefix)?;
         for i in 0..n {
             for v in &read(i)?.confidence {
                 out.write_all(&v.to_le_bytes())?;
