@@ -284,6 +284,11 @@ pub struct ReconstructArgs {
     /// links (Sim(3) pose graph); settings in the `[loops]` table of --config.
     #[arg(long)]
     pub loop_closure: bool,
+    /// Feed the network a baseline input instead of the events: zero (all-zero event frames)
+    /// or shuffle (each frame's pixels permuted: the same values, no layout). What `eval
+    /// --baselines` runs to show whether a model reads its input [none].
+    #[arg(long, value_enum)]
+    pub input_ablation: Option<crate::reconstruct::InputAblation>,
     /// Print a JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
@@ -326,6 +331,12 @@ pub struct EvalArgs {
     /// Distance threshold for precision / recall / F-score (GT units).
     #[arg(long, default_value_t = 0.05)]
     pub tau: f64,
+    /// Report the baselines beside the model, on the same frames: the model on all-zero and on
+    /// pixel-shuffled event frames (two more `reconstruct` runs with the output's own settings),
+    /// the per-pixel depth prior (the model directory's depth_prior.npy, else the mean of the
+    /// recording's other frames), static cameras and constant velocity.
+    #[arg(long)]
+    pub baselines: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -495,10 +506,17 @@ impl InputArgs {
 /// `evrecon simulate`.
 #[derive(Debug, Args)]
 pub struct SimulateArgs {
-    /// Scene: street (canyon, forward drive), orbit (objects seen from an orbit), or a mesh
-    /// file (PLY / OBJ / glTF / GLB with vertex colours or a noise texture).
+    /// Scene: a procedural family (street, orbit, room, clutter; random draws one and every
+    /// parameter from the seed), street-v1 / orbit-v1 (the first layouts, which the shipped
+    /// samples were made from), or a mesh file (PLY / OBJ / glTF / GLB with vertex colours or
+    /// a noise texture).
     #[arg(long, default_value = "street")]
     pub scene: String,
+    /// Camera motion in a procedural scene: forward, sideways, turning, handheld, orbit or
+    /// random (drawn from the seed); default: the family's own (street forward, orbit orbit,
+    /// room handheld, clutter sideways; random: drawn).
+    #[arg(long)]
+    pub motion: Option<String>,
     /// Seed of layout, textures, trajectory noise and sensor noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -508,9 +526,15 @@ pub struct SimulateArgs {
     /// Output folder (must not exist unless --force).
     #[arg(long, short)]
     pub out: PathBuf,
-    /// Sensor size WIDTHxHEIGHT (intrinsics scale with it).
-    #[arg(long, default_value = "346x260")]
-    pub resolution: String,
+    /// Sensor size WIDTHxHEIGHT (intrinsics scale with it); default 346x260, or drawn with
+    /// --randomize-sensor.
+    #[arg(long)]
+    pub resolution: Option<String>,
+    /// Draw the sensor from the seed: resolution (240x180, 346x260, 640x480), field of view
+    /// (55-100 deg), contrast thresholds (0.1-0.5), threshold spread, refractory period and
+    /// noise rates. --resolution and --contrast, when given, still win.
+    #[arg(long)]
+    pub randomize_sensor: bool,
     /// RGB / depth frame rate.
     #[arg(long, default_value_t = 20.0)]
     pub fps: f64,
@@ -521,9 +545,9 @@ pub struct SimulateArgs {
     /// scene's default path.
     #[arg(long)]
     pub trajectory: Option<PathBuf>,
-    /// Mean contrast threshold (log intensity) for ON and OFF events.
-    #[arg(long, default_value_t = 0.2)]
-    pub contrast: f64,
+    /// Mean contrast threshold (log intensity) for ON and OFF events (default 0.2).
+    #[arg(long)]
+    pub contrast: Option<f64>,
     /// Hand-held shake amplitude in degrees (0 = steady).
     #[arg(long, default_value_t = 0.23)]
     pub shake_deg: f64,

@@ -31,6 +31,20 @@ use crate::cli::{InputArgs, ModelSourceArgs, ReconstructArgs};
 use crate::output::StagedDir;
 use crate::{progress, user_error};
 
+/// A baseline input for the network (`--input-ablation`): a model that scores as well on
+/// these as on the events has learnt a prior, not to read events.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum InputAblation {
+    /// The event frames as they are.
+    #[default]
+    None,
+    /// All-zero frames.
+    Zero,
+    /// Each frame's pixels permuted (all channels alike, a different permutation per frame).
+    Shuffle,
+}
+
 /// Every setting of a run: defaults, then the `--config` TOML file, then the flags.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -77,6 +91,8 @@ pub struct Settings {
     pub fusion: Option<FusionOptions>,
     /// TSDF meshing.
     pub tsdf: TsdfOptions,
+    /// Baseline input instead of the events.
+    pub input_ablation: InputAblation,
 }
 
 impl Default for Settings {
@@ -102,6 +118,7 @@ impl Default for Settings {
             loops: LoopOptions::default(),
             fusion: None,
             tsdf: TsdfOptions::default(),
+            input_ablation: InputAblation::None,
         }
     }
 }
@@ -148,6 +165,9 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
     }
     if args.loop_closure {
         s.loop_closure = true;
+    }
+    if let Some(a) = args.input_ablation {
+        s.input_ablation = a;
     }
     if !matches!(s.geometry.as_str(), "model" | "gt") {
         return Err(user_error(format!("--geometry {:?}: use model or gt", s.geometry)));
@@ -310,6 +330,8 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         info!(seconds = t.elapsed().as_secs_f64(), "model loaded");
         report_model = Some(serde_json::json!({
             "source": src.model.as_ref().or(src.weights.as_ref()).map(|p| p.display().to_string()),
+            "kind": if src.model.is_some() { "directory" } else { "weights" },
+            "config": src.weights.as_ref().map(|_| src.config.clone()),
             "lora": src.lora.as_ref().map(|p| p.display().to_string()),
             "img_size": model.config.img_size,
             "patch_size": model.config.patch_size,
@@ -624,7 +646,7 @@ fn run_network(
                          clock: &mut Stopwatch|
      -> anyhow::Result<()> {
         clock.lap("event_frames");
-        let geoms = predict_chunk(model, buffer, first, width, height, s.points == "point-head")?;
+        let geoms = predict_chunk(model, buffer, first, width, height, s.points == "point-head", s.input_ablation)?;
         clock.lap("network");
         let aligned = chainer.push(geoms, next_overlap)?;
         clock.lap("alignment");
@@ -666,11 +688,26 @@ fn run_network(
 /// One network pass over a chunk of event frames: per frame, depth, confidence and camera
 /// (with `point_head`, depth = z of the point map in the frame's predicted camera and the
 /// point map's confidence).
-fn predict_chunk(model: &Vggt, frames: &[EventFrame], first: usize, width: u32, height: u32, point_head: bool) -> anyhow::Result<Vec<FrameGeometry>> {
+fn predict_chunk(
+    model: &Vggt,
+    frames: &[EventFrame],
+    first: usize,
+    width: u32,
+    height: u32,
+    point_head: bool,
+    ablation: InputAblation,
+) -> anyhow::Result<Vec<FrameGeometry>> {
     let (w, h) = (width as usize, height as usize);
     let mut data = Vec::with_capacity(frames.len() * 3 * w * h);
-    for f in frames {
+    for (k, f) in frames.iter().enumerate() {
+        let start = data.len();
         data.extend_from_slice(&f.data);
+        match ablation {
+            InputAblation::None => {}
+            InputAblation::Zero => data[start..].fill(0.0),
+            // Seeded by the frame's index: a frame gets the same permutation in every chunk.
+            InputAblation::Shuffle => evrecon_recon::baselines::shuffle_pixels(&mut data[start..], w * h, (first + k) as u64),
+        }
     }
     let images = Tensor::from_vec(data, (frames.len(), 3, h, w), &Device::Cpu)?;
     let p = model.forward(&images, false)?;

@@ -1,6 +1,7 @@
 //! `evrecon simulate`: a synthetic recording with ground truth.
 
 use evrecon_core::events::Geometry;
+use evrecon_core::sim::motion::Motion;
 use evrecon_core::sim::{self, EventsFormat, SceneKind, SimConfig};
 
 use crate::cli::SimulateArgs;
@@ -12,21 +13,45 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
     let scene = match args.scene.as_str() {
         "street" => SceneKind::Street,
         "orbit" => SceneKind::Orbit,
+        "room" => SceneKind::Room,
+        "clutter" => SceneKind::Clutter,
+        "random" => SceneKind::Random,
+        "street-v1" => SceneKind::StreetV1,
+        "orbit-v1" => SceneKind::OrbitV1,
         "edge" => SceneKind::Edge,
         file => {
             let p = std::path::PathBuf::from(file);
             if !p.is_file() {
-                return Err(user_error(format!("--scene {file:?}: not street, orbit or a mesh file")));
+                return Err(user_error(format!("--scene {file:?}: not street, orbit, room, clutter, random, street-v1, orbit-v1 or a mesh file")));
             }
             SceneKind::Mesh(p)
         }
     };
-    let g = Geometry::parse(&args.resolution).ok_or_else(|| user_error(format!("--resolution {:?} is not WIDTHxHEIGHT", args.resolution)))?;
-    let mut config = SimConfig::new(scene, args.seed, args.duration).with_resolution(g.width as u32, g.height as u32);
+    let motion = match &args.motion {
+        None => None,
+        Some(m) => Some(Motion::parse(m).ok_or_else(|| user_error(format!("--motion {m:?}: use forward, sideways, turning, handheld, orbit or random")))?),
+    };
+    let mut config = SimConfig::new(scene, args.seed, args.duration);
+    if args.randomize_sensor {
+        config = config.randomize_sensor();
+    }
+    if let Some(r) = &args.resolution {
+        let g = Geometry::parse(r).ok_or_else(|| user_error(format!("--resolution {r:?} is not WIDTHxHEIGHT")))?;
+        config = config.with_resolution(g.width as u32, g.height as u32);
+    }
+    if let Some(c) = args.contrast {
+        if !(c > 0.0 && c < 5.0) {
+            return Err(user_error(format!("--contrast {c} must be in (0, 5)")));
+        }
+        config.events.c_pos = c;
+        config.events.c_neg = c;
+    }
+    if !(args.shake_deg >= 0.0 && args.shake_deg <= 10.0) {
+        return Err(user_error(format!("--shake-deg {} must be in [0, 10]", args.shake_deg)));
+    }
+    config.motion = motion;
     config.frame_rate_hz = args.fps;
     config.trajectory_file = args.trajectory.clone();
-    config.events.c_pos = args.contrast;
-    config.events.c_neg = args.contrast;
     config.shake_rad = args.shake_deg.to_radians();
     config.events_format = match args.events_format.as_str() {
         "raw" => EventsFormat::Raw,
@@ -39,9 +64,6 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
         }
         f => return Err(user_error(format!("--events-format {f:?}: use raw, txt or h5"))),
     };
-    if !(args.contrast > 0.0 && args.contrast < 5.0) {
-        return Err(user_error(format!("--contrast {} must be in (0, 5)", args.contrast)));
-    }
     let staged = StagedDir::create(&args.out, args.force)?;
     let bar = progress::counter(quiet, "ms simulated");
     let summary = sim::simulate(&config, staged.path(), |t| bar.set_position((t * 1000.0) as u64)).map_err(|e| match e {

@@ -3,6 +3,7 @@
 //! meshing, and the evaluation metrics.
 
 pub mod align;
+pub mod baselines;
 pub mod fusion;
 pub mod loops;
 pub mod metrics;

@@ -21,7 +21,7 @@ fn regenerate(scene: SceneKind, seed: u64, out: &Path) {
 
 #[test]
 fn samples_regenerate_byte_for_byte() {
-    for (name, scene, seed) in [("street", SceneKind::Street, 7), ("orbit", SceneKind::Orbit, 3)] {
+    for (name, scene, seed) in [("street", SceneKind::StreetV1, 7), ("orbit", SceneKind::OrbitV1, 3)] {
         let shipped = samples().join(name);
         assert!(shipped.join("events.raw").is_file(), "missing sample {}", shipped.display());
         let dir = tempfile::tempdir().unwrap();

@@ -3,11 +3,14 @@
 //! with events, RGB frames, metric depth, poses, intrinsics, the ground-truth mesh and the
 //! settings that regenerate it.
 
+pub mod bvh;
 pub mod esim;
 pub mod folder;
+pub mod motion;
 pub mod render;
 pub mod scene;
 pub mod trajectory;
+pub mod world;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -19,17 +22,30 @@ use crate::calib::{CameraModel, Distortion};
 use crate::events::{EventBatch, Evt3Writer};
 use crate::mesh::TriangleMesh;
 use esim::{EventModel, EventSimulator};
+use motion::Motion;
 use scene::{Material, Pattern, SceneBuilder};
 use trajectory::{Shake, Trajectory};
+use world::Family;
 
 /// Which scene to simulate.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SceneKind {
-    /// Street canyon, forward drive.
+    /// Street canyon: random width, facades, gaps, side streets, parked objects, poles, trees.
     Street,
-    /// Objects on a ground plane, camera orbit.
+    /// Objects on a ground plane with a ring of far objects, camera orbit.
     Orbit,
+    /// Indoors: walls, floor, ceiling 3-12 m apart and furniture-like boxes and cylinders.
+    Room,
+    /// 30-200 random primitives at 0.5-30 m before a textured backdrop, on a ground plane.
+    Clutter,
+    /// A family and every parameter drawn from the seed.
+    Random,
+    /// The first street layout (fixed width, one facade row per side, 6 m/s drive): what the
+    /// shipped samples and the first shipped model were made from.
+    StreetV1,
+    /// The first orbit layout (4-6 objects, a 3.2 m orbit): the shipped orbit sample's.
+    OrbitV1,
     /// A mesh file (PLY/OBJ) seen from an orbit around its bounding box.
     Mesh(PathBuf),
     /// A textured plane with a vertical step edge, camera translating sideways (tests).
@@ -67,6 +83,9 @@ pub struct SimConfig {
     pub shake_rad: f64,
     /// A TUM pose file to follow instead of the scene's default path.
     pub trajectory_file: Option<PathBuf>,
+    /// How the camera moves in a procedural scene; `None` = the family's default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<Motion>,
     /// Largest log-intensity change between renders (at the 99th percentile of pixels) as a
     /// fraction of the threshold.
     pub max_step_fraction: f64,
@@ -82,6 +101,9 @@ pub struct SimConfig {
 impl SimConfig {
     /// Defaults for a scene: DAVIS346-like 346 x 260 sensor, ~80 deg horizontal FoV, 20 Hz frames.
     pub fn new(scene: SceneKind, seed: u64, duration_s: f64) -> Self {
+        // The v1 layouts keep the finer render steps they were made with (their textures are
+        // point-sampled, so a step changes more pixels by more).
+        let max_step_fraction = if matches!(scene, SceneKind::StreetV1 | SceneKind::OrbitV1) { 0.5 } else { 1.0 };
         SimConfig {
             scene,
             seed,
@@ -91,11 +113,36 @@ impl SimConfig {
             frame_rate_hz: 20.0,
             shake_rad: 0.004,
             trajectory_file: None,
-            max_step_fraction: 0.5,
+            motion: None,
+            max_step_fraction,
             min_render_interval_us: 250,
             max_render_interval_us: None,
             events_format: EventsFormat::Raw,
         }
+    }
+
+    /// The sensor presets `randomize_sensor` draws from (common event-camera sizes).
+    pub const RESOLUTION_PRESETS: [(u32, u32); 3] = [(240, 180), (346, 260), (640, 480)];
+
+    /// Draws the sensor from the seed for varied training data: a resolution preset, a
+    /// horizontal field of view of 55-100 deg, ON / OFF thresholds of 0.1-0.5 (10 % apart at
+    /// most), their per-pixel spread, the refractory period and the noise rates. The scene and
+    /// path do not change (they have their own streams of the seed).
+    pub fn randomize_sensor(mut self) -> Self {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed ^ 0x7365_6e73_6f72);
+        let (w, h) = Self::RESOLUTION_PRESETS[rng.random_range(0..Self::RESOLUTION_PRESETS.len())];
+        let hfov = rng.random_range(55f64..100.0).to_radians();
+        let f = w as f64 / 2.0 / (hfov / 2.0).tan();
+        self.camera = CameraModel { width: w, height: h, fx: f, fy: f, cx: (w as f64 - 1.0) / 2.0, cy: (h as f64 - 1.0) / 2.0, distortion: Distortion::None };
+        let c = rng.random_range(0.1..0.5);
+        self.events.c_pos = c;
+        self.events.c_neg = (c * rng.random_range(0.9..1.1)).clamp(0.1, 0.5);
+        self.events.c_sigma = rng.random_range(0.0..0.05);
+        self.events.refractory_us = rng.random_range(0..1000);
+        self.events.shot_noise_hz = rng.random_range(0.0..2.0);
+        self.events.leak_hz = rng.random_range(0.0..0.5);
+        self
     }
 
     /// Changes the sensor size, scaling the intrinsics.
@@ -147,13 +194,43 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> SimError + '_ {
     move |source| SimError::Io { path: path.to_path_buf(), source }
 }
 
+impl SceneKind {
+    /// The procedural family this scene is, for a seed (`Random` draws one).
+    pub fn family(&self, seed: u64) -> Option<Family> {
+        match self {
+            SceneKind::Street => Some(Family::Street),
+            SceneKind::Orbit => Some(Family::Orbit),
+            SceneKind::Room => Some(Family::Room),
+            SceneKind::Clutter => Some(Family::Clutter),
+            SceneKind::Random => Some(world::random_family(seed)),
+            SceneKind::StreetV1 | SceneKind::OrbitV1 | SceneKind::Mesh(_) | SceneKind::Edge => None,
+        }
+    }
+}
+
 /// Builds the scene and the camera path of a config.
 pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError> {
+    let given = match &config.trajectory_file {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(io(p))?;
+            Some(Trajectory::from_tum(&text).map_err(|e| SimError::Config(format!("{}: {e}", p.display())))?)
+        }
+        None => None,
+    };
+    if let Some(family) = config.scene.family(config.seed) {
+        let motion = match (config.motion, config.scene == SceneKind::Random) {
+            (None, true) => Some(Motion::Random),
+            (m, _) => m,
+        };
+        let w = world::build(family, config.seed, config.duration_s, motion, given);
+        let scene = w.builder.build([0.85, 0.9, 1.0]).map_err(SimError::Config)?;
+        return Ok((scene, w.path));
+    }
     let (builder, default_path): (SceneBuilder, Trajectory) = match &config.scene {
-        SceneKind::Street => {
+        SceneKind::StreetV1 => {
             (scene::street(config.seed), Trajectory::Forward { speed: 6.0, height: 1.5, sway: 0.4, phase: (config.seed % 628) as f64 / 100.0 })
         }
-        SceneKind::Orbit => (
+        SceneKind::OrbitV1 => (
             scene::orbit(config.seed),
             Trajectory::Orbit { radius: 3.2, height: 1.6, target: [0.0, 0.0, 0.4], period: 8.0, phase: (config.seed % 628) as f64 / 100.0 },
         ),
@@ -170,7 +247,29 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError>
             let size = (0..3).map(|k| (hi[k] - lo[k]) as f64).fold(0.0, f64::max).max(1e-3);
             let mut b = SceneBuilder::default();
             b.mesh(&mesh, Material { color: [0.9, 0.85, 0.8], pattern: Pattern::Noise { scale: (size / 20.0) as f32 }, seed: config.seed as u32 });
-            (b, Trajectory::Orbit { radius: 1.6 * size, height: center[2] + 0.6 * size, target: center, period: 10.0, phase: 0.0 })
+            let path = match config.motion {
+                None => Trajectory::Orbit { radius: 1.6 * size, height: center[2] + 0.6 * size, target: center, period: 10.0, phase: 0.0 },
+                Some(Motion::Orbit) => {
+                    let target = nalgebra::Point3::from(center);
+                    let stage = motion::Stage {
+                        start: target + nalgebra::Vector3::new(1.6 * size, 0.0, 0.6 * size),
+                        heading: std::f64::consts::FRAC_PI_2,
+                        free_lo: target,
+                        free_hi: target,
+                        speed: std::f64::consts::TAU * 1.6 * size / 10.0,
+                        orbit_target: target,
+                        orbit_radius: 1.6 * size,
+                    };
+                    motion::generate(Motion::Orbit, &stage, config.duration_s, config.seed)
+                }
+                Some(m) => {
+                    return Err(SimError::Config(format!(
+                        "--motion {}: a mesh scene knows no free space to move in; use --motion orbit or a --trajectory file",
+                        m.name()
+                    )));
+                }
+            };
+            (b, path)
         }
         SceneKind::Edge => {
             let mut b = SceneBuilder::default();
@@ -183,16 +282,13 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError>
             let end = trajectory::look_at(nalgebra::Point3::new(1.0, 0.0, 0.0), nalgebra::Point3::new(1.0, 1.0, 0.0));
             (b, Trajectory::Samples(vec![(0.0, start), (config.duration_s.max(1e-3), end)]))
         }
+        SceneKind::Street | SceneKind::Orbit | SceneKind::Room | SceneKind::Clutter | SceneKind::Random => unreachable!("procedural families handled above"),
     };
+    if config.motion.is_some() && !matches!(config.scene, SceneKind::Mesh(_)) {
+        return Err(SimError::Config("--motion applies to the procedural families (street, orbit, room, clutter, random) and meshes".into()));
+    }
     let scene = builder.build([0.85, 0.9, 1.0]).map_err(SimError::Config)?;
-    let path = match &config.trajectory_file {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(io(p))?;
-            Trajectory::from_tum(&text).map_err(|e| SimError::Config(format!("{}: {e}", p.display())))?
-        }
-        None => default_path,
-    };
-    Ok((scene, path))
+    Ok((scene, given.unwrap_or(default_path)))
 }
 
 /// Writes a little-endian f32 `.npy` of shape (h, w).
@@ -318,6 +414,11 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
         if next_frame > t && next_frame <= end_us {
             step = step.min(next_frame - t);
         }
+        // `dt` is the step controller's interval; `step` may be cut shorter by the next frame
+        // or the end. The controller learns only from its own decisions: fed back a step that
+        // a frame boundary had cut to a few microseconds, it once shrank to 1 us and stayed
+        // there (integer 3/2 growth of 1 is 1), and the simulation crawled at 1 us a render.
+        let mut halved = false;
         let (view, pose, l) = loop {
             let pose = path.pose(t_of(t + step), shake.as_ref());
             let view = render::render(&scene, &cam, &rays, &pose);
@@ -326,13 +427,14 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
             let frac = esim.step_fraction(&l, 0.99);
             if frac > config.max_step_fraction && step > min_dt {
                 step = (step / 2).max(min_dt);
+                halved = true;
                 continue;
             }
-            // Grow the step again when the scene changes slowly.
-            if frac < 0.5 * config.max_step_fraction {
-                dt = (step * 3 / 2).min(max_dt);
-            } else {
-                dt = step;
+            if halved {
+                dt = step.max(min_dt);
+            } else if frac < 0.5 * config.max_step_fraction {
+                // Grow again when the scene changes slowly.
+                dt = (dt * 3 / 2).max(dt + 1).min(max_dt);
             }
             break (view, pose, l);
         };

@@ -44,6 +44,8 @@ pub fn render(scene: &Scene, camera: &CameraModel, rays: &[Vector3<f64>], world_
     let origin = world_from_cam.translation.vector;
     let o = [origin.x as f32, origin.y as f32, origin.z as f32];
     let rot = world_from_cam.rotation.to_rotation_matrix();
+    // The angle one pixel subtends (at the centre), for texture filtering.
+    let pixel_angle = (1.0 / camera.fx.min(camera.fy)) as f32;
     let mut rgb = vec![[0f32; 3]; w * h];
     let mut depth = vec![0f32; w * h];
     rgb.par_chunks_mut(w).zip(depth.par_chunks_mut(w)).enumerate().for_each(|(y, (rgb_row, depth_row))| {
@@ -52,7 +54,7 @@ pub fn render(scene: &Scene, camera: &CameraModel, rays: &[Vector3<f64>], world_
             let len = r.norm();
             let d = rot * (r / len);
             let dir = [d.x as f32, d.y as f32, d.z as f32];
-            match scene.cast(o, dir, 1.0e4) {
+            match scene.cast_pixel(o, dir, 1.0e4, pixel_angle) {
                 Some(hit) => {
                     rgb_row[x] = hit.color;
                     // Distance along the unit ray -> z in the camera frame.

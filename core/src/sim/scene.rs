@@ -1,10 +1,8 @@
 //! Scenes for the simulator: triangle meshes with procedural textures, the built-in `street`
 //! and `orbit` layouts (varied by seed), and meshes loaded from PLY/OBJ files. Ray casting goes
-//! through parry3d's BVH-accelerated `TriMesh`.
+//! through the closest-hit BVH of [`super::bvh`].
 
-use parry3d::math::{Pose, Vector};
-use parry3d::query::{Ray, RayCast};
-use parry3d::shape::TriMesh;
+use super::bvh::Bvh;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -62,7 +60,8 @@ pub struct Scene {
     pub triangle_material: Vec<u16>,
     /// Radiance of rays that hit nothing.
     pub sky: [f32; 3],
-    trimesh: TriMesh,
+    point_sampled: bool,
+    bvh: Bvh,
 }
 
 /// What a camera ray hit.
@@ -106,13 +105,22 @@ fn value_noise(u: f32, v: f32, seed: u32) -> f32 {
 }
 
 impl Material {
-    /// Radiance at surface coordinates (u, v) (metres in the surface plane).
+    /// Radiance at surface coordinates (u, v) (metres in the surface plane), point-sampled.
     pub fn shade(&self, u: f32, v: f32) -> [f32; 3] {
-        let k = match self.pattern {
-            Pattern::Flat => 1.0,
+        self.shade_filtered(u, v, 0.0)
+    }
+
+    /// Radiance at (u, v) as a pixel covering `footprint` metres of the surface sees it: the
+    /// pattern's contrast fades to its mean as the footprint grows past the pattern's finest
+    /// detail (a box-filter level of detail). A real pixel integrates over its footprint;
+    /// point-sampled detail finer than a pixel aliases instead, every pixel flickers at every
+    /// step, and the simulator's step control renders at its floor.
+    pub fn shade_filtered(&self, u: f32, v: f32, footprint: f32) -> [f32; 3] {
+        let (k, mean, finest) = match self.pattern {
+            Pattern::Flat => (1.0, 1.0, f32::INFINITY),
             Pattern::Noise { scale } => {
                 let n = 0.6 * value_noise(u / scale, v / scale, self.seed) + 0.4 * value_noise(u / (0.31 * scale), v / (0.31 * scale), self.seed ^ 77);
-                0.25 + 0.9 * n
+                (0.25 + 0.9 * n, 0.7, 0.31 * scale)
             }
             Pattern::Bricks { width, height } => {
                 let row = (v / height).floor();
@@ -121,27 +129,25 @@ impl Material {
                 let bv = (v / height).fract().abs();
                 let mortar = bu < 0.06 || bv < 0.1;
                 let tone = 0.75 + 0.35 * lattice(((u + off) / width).floor() as i32, row as i32, self.seed);
-                if mortar { 0.35 } else { tone }
+                (if mortar { 0.35 } else { tone }, 0.85, (0.1 * height).min(0.06 * width))
             }
             Pattern::Checker { cell } => {
                 let c = ((u / cell).floor() as i32 + (v / cell).floor() as i32) & 1;
-                if c == 0 { 0.3 } else { 1.0 }
+                (if c == 0 { 0.3 } else { 1.0 }, 0.65, cell)
             }
             Pattern::Windows { spacing } => {
                 let fu = (u / spacing).fract().abs();
                 let fv = (v / spacing).fract().abs();
                 let window = (0.25..0.75).contains(&fu) && (0.3..0.8).contains(&fv);
                 let n = value_noise(u / 0.7, v / 0.7, self.seed);
-                if window { 0.12 + 0.1 * n } else { 0.7 + 0.3 * n }
+                (if window { 0.12 + 0.1 * n } else { 0.7 + 0.3 * n }, 0.6, (0.25 * spacing).min(0.7))
             }
-            Pattern::Step => {
-                if u < 0.0 {
-                    0.2
-                } else {
-                    0.8
-                }
-            }
+            Pattern::Step => (if u < 0.0 { 0.2 } else { 0.8 }, 0.5, f32::INFINITY),
         };
+        // Full contrast while the detail spans >= 2 footprints, none below half a footprint.
+        let ratio = finest / footprint.max(1e-9);
+        let keep = ((ratio - 0.5) / 1.5).clamp(0.0, 1.0);
+        let k = mean + (k - mean) * keep;
         self.color.map(|c| (c * k).clamp(0.0, 1.0))
     }
 }
@@ -149,6 +155,9 @@ impl Material {
 /// Builds meshes and materials piece by piece.
 #[derive(Default)]
 pub struct SceneBuilder {
+    /// Textures point-sampled, not filtered to the pixel footprint (the v1 layouts, kept as
+    /// they were made).
+    pub point_sampled: bool,
     mesh: TriangleMesh,
     materials: Vec<Material>,
     triangle_material: Vec<u16>,
@@ -163,14 +172,38 @@ impl SceneBuilder {
         (self.materials.len() - 1) as u16
     }
 
-    /// A quad from four corners (counter-clockwise seen from the side it faces).
+    /// A quad from four corners (counter-clockwise seen from the side it faces). Quads with
+    /// sides over `MAX_QUAD_SIDE` are split into a grid of smaller ones: a road or a wall as two
+    /// huge triangles gives the ray-casting BVH boxes that every ray enters.
     pub fn quad(&mut self, corners: [[f32; 3]; 4], m: Material) {
+        const MAX_QUAD_SIDE: f32 = 6.0;
         let id = self.material(m);
+        let len = |a: [f32; 3], b: [f32; 3]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+        let side = |a: f32, b: f32| ((a.max(b) / MAX_QUAD_SIDE).ceil() as usize).clamp(1, 64);
+        let nu = side(len(corners[0], corners[1]), len(corners[3], corners[2]));
+        let nv = side(len(corners[0], corners[3]), len(corners[1], corners[2]));
         let base = self.mesh.vertices.len() as u32;
-        self.mesh.vertices.extend_from_slice(&corners);
-        self.mesh.triangles.push([base, base + 1, base + 2]);
-        self.mesh.triangles.push([base, base + 2, base + 3]);
-        self.triangle_material.extend([id, id]);
+        for j in 0..=nv {
+            let v = j as f32 / nv as f32;
+            for i in 0..=nu {
+                let u = i as f32 / nu as f32;
+                let p = [0, 1, 2].map(|k| {
+                    let bottom = corners[0][k] + (corners[1][k] - corners[0][k]) * u;
+                    let top = corners[3][k] + (corners[2][k] - corners[3][k]) * u;
+                    bottom + (top - bottom) * v
+                });
+                self.mesh.vertices.push(p);
+            }
+        }
+        let at = |i: usize, j: usize| base + (j * (nu + 1) + i) as u32;
+        for j in 0..nv {
+            for i in 0..nu {
+                let (a, b, c, d) = (at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1));
+                self.mesh.triangles.push([a, b, c]);
+                self.mesh.triangles.push([a, c, d]);
+                self.triangle_material.extend([id, id]);
+            }
+        }
     }
 
     /// An axis-aligned box from its min and max corners (z up), all six faces.
@@ -220,9 +253,8 @@ impl SceneBuilder {
     /// Finishes the scene (builds the BVH).
     pub fn build(self, sky: [f32; 3]) -> Result<Scene, String> {
         self.mesh.validate()?;
-        let verts: Vec<Vector> = self.mesh.vertices.iter().map(|v| Vector::new(v[0], v[1], v[2])).collect();
-        let trimesh = TriMesh::new(verts, self.mesh.triangles.clone()).map_err(|e| format!("invalid mesh: {e:?}"))?;
-        Ok(Scene { mesh: self.mesh, materials: self.materials, triangle_material: self.triangle_material, sky, trimesh })
+        let bvh = Bvh::new(&self.mesh.vertices, &self.mesh.triangles);
+        Ok(Scene { mesh: self.mesh, materials: self.materials, triangle_material: self.triangle_material, sky, point_sampled: self.point_sampled, bvh })
     }
 }
 
@@ -241,14 +273,15 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
 impl Scene {
     /// Casts a ray (unit direction) and shades the hit.
     pub fn cast(&self, origin: [f32; 3], dir: [f32; 3], max_dist: f32) -> Option<Hit> {
-        let ray = Ray::new(Vector::new(origin[0], origin[1], origin[2]), Vector::new(dir[0], dir[1], dir[2]));
-        let hit = self.trimesh.cast_ray_and_get_normal(&Pose::IDENTITY, &ray, max_dist, true)?;
-        // The composite shape reports the triangle hit as the sub-shape.
-        let tri = hit.subshape as usize;
-        if tri >= self.mesh.triangles.len() {
-            return None;
-        }
-        let d = hit.time_of_impact;
+        self.cast_pixel(origin, dir, max_dist, 0.0)
+    }
+
+    /// [`Scene::cast`] for a camera pixel subtending `pixel_angle` radians: textures are
+    /// filtered to the pixel's footprint on the surface.
+    pub fn cast_pixel(&self, origin: [f32; 3], dir: [f32; 3], max_dist: f32, pixel_angle: f32) -> Option<Hit> {
+        let hit = self.bvh.cast(origin, dir, max_dist)?;
+        let tri = hit.triangle as usize;
+        let d = hit.t;
         let point = [origin[0] + dir[0] * d, origin[1] + dir[1] * d, origin[2] + dir[2] * d];
         let t = self.mesh.triangles[tri];
         let [a, b, c] = t.map(|i| self.mesh.vertices[i as usize]);
@@ -275,7 +308,10 @@ impl Scene {
             } else {
                 (point[0], point[2])
             };
-            self.materials[m as usize].shade(u, v)
+            // The footprint grows with distance and with the incidence angle.
+            let cos = dot(normal, dir).abs().max(0.05);
+            let footprint = if self.point_sampled { 0.0 } else { d * pixel_angle / cos };
+            self.materials[m as usize].shade_filtered(u, v, footprint)
         };
         // Fixed sun plus sky light: static lighting, so brightness changes come from motion.
         let sun = [0.35f32, -0.45, 0.82];
@@ -286,11 +322,11 @@ impl Scene {
     }
 }
 
-/// The `street` scene: a canyon of textured facades along +y, a textured road, parked boxes
+/// The `street-v1` scene: a canyon of textured facades along +y, a textured road, parked boxes
 /// and poles between 5 and 40 m ahead.
 pub fn street(seed: u64) -> SceneBuilder {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut b = SceneBuilder::default();
+    let mut b = SceneBuilder { point_sampled: true, ..SceneBuilder::default() };
     let s = |rng: &mut ChaCha8Rng| rng.random::<u32>();
     let road = Material { color: [0.55, 0.55, 0.58], pattern: Pattern::Noise { scale: 0.35 }, seed: s(&mut rng) };
     b.quad([[-12.0, -10.0, 0.0], [12.0, -10.0, 0.0], [12.0, 80.0, 0.0], [-12.0, 80.0, 0.0]], road);
@@ -342,10 +378,10 @@ pub fn street(seed: u64) -> SceneBuilder {
     b
 }
 
-/// The `orbit` scene: boxes and cylinders on a textured ground around the origin.
+/// The `orbit-v1` scene: boxes and cylinders on a textured ground around the origin.
 pub fn orbit(seed: u64) -> SceneBuilder {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut b = SceneBuilder::default();
+    let mut b = SceneBuilder { point_sampled: true, ..SceneBuilder::default() };
     let ground = Material { color: [0.8, 0.75, 0.7], pattern: Pattern::Checker { cell: rng.random_range(0.25..0.5) }, seed: 1 };
     b.quad([[-20.0, -20.0, 0.0], [20.0, -20.0, 0.0], [20.0, 20.0, 0.0], [-20.0, 20.0, 0.0]], ground);
     let n = rng.random_range(4..7);
