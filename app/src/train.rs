@@ -14,6 +14,7 @@ use evrecon_core::model::train::{self, DistillLossConfig, LoraTrainer, Task, Tea
 use evrecon_core::model::{CONFIG_FILE, Vggt, VggtConfig, WEIGHTS_FILE};
 use evrecon_core::repr::Representation;
 use evrecon_core::sim::folder::SimFolder;
+use evrecon_recon::baselines::{DEPTH_PRIOR_FILE, DepthPrior, constant_velocity_ate, static_camera_ate};
 use evrecon_recon::metrics::{DepthMetrics, DepthProtocol, ScaleAlign, depth_metrics, mean_metrics, scale_factors, trajectory_metrics};
 
 use crate::cli::{DistillArgs, TrainRunArgs, TrainTeacherArgs};
@@ -182,7 +183,68 @@ struct EvalSummary {
     ate: Option<f64>,
 }
 
+/// The training set's per-pixel prior (mean median-normalised depth), on the first
+/// recording's grid.
+fn training_prior(data: &[TrainingRecording]) -> Option<DepthPrior> {
+    let first = data.first()?;
+    let mut prior = DepthPrior::new(first.camera.width as usize, first.camera.height as usize);
+    for rec in data {
+        let (w, h) = (rec.camera.width as usize, rec.camera.height as usize);
+        for f in &rec.frames {
+            prior.add(&f.depth, w, h);
+        }
+    }
+    (prior.frames() > 0).then_some(prior)
+}
+
+/// What the model is fed in an evaluation: its input as it is, or a baseline made from it.
+#[derive(Clone, Copy, PartialEq)]
+enum Ablation {
+    None,
+    Zero,
+    Shuffle,
+}
+
+/// The baselines on the held-out sequences the model is evaluated on: the training set's
+/// per-pixel prior (sequence-median scaled like the model), static cameras and constant
+/// velocity (mean ATE over sequences, as the model's).
+fn baseline_summary(prior: Option<&DepthPrior>, recordings: &[TrainingRecording], frames: usize) -> serde_json::Value {
+    let d_max = 80.0f32;
+    let mut per = Vec::new();
+    let (mut static_ate, mut cv_ate) = (Vec::new(), Vec::new());
+    for rec in recordings {
+        let (w, h) = (rec.camera.width as usize, rec.camera.height as usize);
+        let pred = prior.map(|p| p.predict(w, h));
+        for start in rec.sequence_starts(frames, frames) {
+            let seq = &rec.frames[start..start + frames];
+            if let Some(pred) = &pred {
+                let gts: Vec<&[f32]> = seq.iter().map(|f| f.depth.as_slice()).collect();
+                let preds: Vec<&[f32]> = vec![pred.as_slice(); gts.len()];
+                let scales = scale_factors(&gts, &preds, d_max, ScaleAlign::SequenceMedian);
+                for (gt, k) in gts.iter().zip(&scales) {
+                    let scaled: Vec<f32> = pred.iter().map(|v| (*v as f64 * k) as f32).collect();
+                    per.extend(depth_metrics(gt, &scaled, d_max, None, DepthProtocol::Metric));
+                }
+            }
+            let gt: Vec<_> = seq.iter().map(|f| f.cam_from_world.inverse()).collect();
+            static_ate.extend(static_camera_ate(&gt));
+            cv_ate.extend(constant_velocity_ate(&gt));
+        }
+    }
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let prior_json = mean_metrics(&per).map(|m| serde_json::json!({"delta1": m.delta[0], "absrel": m.abs_rel, "abs": m.mean_abs, "frames": prior.map(|p| p.frames())}));
+    serde_json::json!({
+        "depth_prior": prior_json,
+        "static_cameras_ate": mean(&static_ate),
+        "constant_velocity_ate": mean(&cv_ate),
+    })
+}
+
 fn evaluate(model: &Vggt, recordings: &[TrainingRecording], frames: usize, input: Input) -> anyhow::Result<EvalSummary> {
+    evaluate_on(model, recordings, frames, input, Ablation::None)
+}
+
+fn evaluate_on(model: &Vggt, recordings: &[TrainingRecording], frames: usize, input: Input, ablation: Ablation) -> anyhow::Result<EvalSummary> {
     let d_max = 80.0f32;
     let mut per_cut: [Vec<DepthMetrics>; 4] = Default::default();
     let mut ates = Vec::new();
@@ -191,8 +253,25 @@ fn evaluate(model: &Vggt, recordings: &[TrainingRecording], frames: usize, input
         for start in rec.sequence_starts(frames, frames) {
             let batch = evrecon_core::model::train::data::SequenceBatch::new(rec, start, frames, DType::F32, &Device::Cpu)?;
             let images = if input == Input::Rgb { &batch.rgb } else { &batch.events };
-            let p = model.forward(images, false)?;
             let (w, h) = (rec.camera.width as usize, rec.camera.height as usize);
+            let ablated;
+            let images = match ablation {
+                Ablation::None => images,
+                Ablation::Zero => {
+                    ablated = images.zeros_like()?;
+                    &ablated
+                }
+                Ablation::Shuffle => {
+                    let mut v: Vec<f32> = images.flatten_all()?.to_vec1()?;
+                    let per_frame = v.len() / frames;
+                    for (k, f) in v.chunks_mut(per_frame).enumerate() {
+                        evrecon_recon::baselines::shuffle_pixels(f, w * h, (start + k) as u64);
+                    }
+                    ablated = Tensor::from_vec(v, images.shape(), images.device())?;
+                    &ablated
+                }
+            };
+            let p = model.forward(images, false)?;
             let depth: Vec<f32> = p.depth.flatten_all()?.to_vec1()?;
             let preds: Vec<&[f32]> = depth.chunks(w * h).collect();
             let gts: Vec<&[f32]> = rec.frames[start..start + frames].iter().map(|f| f.depth.as_slice()).collect();
@@ -245,6 +324,18 @@ fn print_eval(name: &str, e: &EvalSummary) {
     );
 }
 
+fn print_baselines(b: &serde_json::Value) {
+    let f = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.3}"));
+    println!(
+        "{:<22} prior d1 {}  absrel {}   static-camera ATE {}   constant-velocity ATE {}",
+        "baselines",
+        f(&b["depth_prior"]["delta1"]),
+        f(&b["depth_prior"]["absrel"]),
+        f(&b["static_cameras_ate"]),
+        f(&b["constant_velocity_ate"])
+    );
+}
+
 fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     evrecon_core::tensor_file::write_atomic(path, serde_json::to_string_pretty(value)?.as_bytes()).map_err(anyhow::Error::msg)
 }
@@ -287,6 +378,10 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
     let Some(seconds) = run_loop(&mut trainer, &vars, run, "teacher", quiet)? else { return Ok(()) };
     let dtype = if run.half { DType::F16 } else { DType::F32 };
     write_model_dir(&run.out.join("model"), &config, &model.weights(dtype)?)?;
+    let prior = training_prior(&data);
+    if let Some(p) = &prior {
+        p.write(&run.out.join("model").join(DEPTH_PRIOR_FILE)).map_err(anyhow::Error::msg)?;
+    }
     let mut summary = serde_json::json!({
         "command": "train-teacher", "parameters": params, "steps": run.steps, "frames": run.frames, "seconds_this_session": seconds,
         "options": options(run), "loss": loss, "data": data.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>(),
@@ -295,8 +390,15 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
     if !run.eval.is_empty() {
         let held = load_recordings(&run.eval, &config, run)?;
         let e = evaluate(&model.model, &held, run.frames, Input::Rgb)?;
+        let zero = evaluate_on(&model.model, &held, run.frames, Input::Rgb, Ablation::Zero)?;
+        let shuffled = evaluate_on(&model.model, &held, run.frames, Input::Rgb, Ablation::Shuffle)?;
         print_eval("teacher (RGB)", &e);
-        summary["eval"] = serde_json::json!({"teacher_rgb": e, "folders": held.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>()});
+        print_eval("  on all-zero frames", &zero);
+        print_eval("  on shuffled pixels", &shuffled);
+        let base = baseline_summary(prior.as_ref(), &held, run.frames);
+        print_baselines(&base);
+        summary["eval"] = serde_json::json!({"teacher_rgb": e, "baselines": {"zero_input": zero, "shuffled_input": shuffled, "trivial": base},
+            "folders": held.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>()});
     }
     write_json(&run.out.join("train.json"), &summary)
 }
@@ -359,8 +461,18 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     }
     let Some(seconds) = run_loop(&mut trainer, &vars, run, "distill", quiet)? else { return Ok(()) };
     let dtype = if run.half { DType::F16 } else { DType::F32 };
+    let prior = training_prior(&data);
+    let write_prior = |dir: &Path| -> anyhow::Result<()> {
+        match &prior {
+            Some(p) => p.write(&dir.join(DEPTH_PRIOR_FILE)).map_err(anyhow::Error::msg),
+            None => Ok(()),
+        }
+    };
     match (&student_full, &student_lora) {
-        (Some(m), _) => write_model_dir(&run.out.join("model"), &config, &m.weights(dtype)?)?,
+        (Some(m), _) => {
+            write_model_dir(&run.out.join("model"), &config, &m.weights(dtype)?)?;
+            write_prior(&run.out.join("model"))?;
+        }
         (None, Some((_, lora))) => {
             let dir = run.out.join("adapter");
             std::fs::create_dir_all(&dir)?;
@@ -370,6 +482,7 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
                 let merged: std::collections::HashMap<String, Tensor> =
                     lora.merged(&base)?.into_iter().map(|(k, v)| Ok((k, v.to_dtype(dtype)?))).collect::<candle_core::Result<_>>()?;
                 write_model_dir(&run.out.join("merged"), &config, &merged)?;
+                write_prior(&run.out.join("merged"))?;
             }
         }
         _ => unreachable!("one student kind"),
@@ -384,10 +497,17 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
         let s = evaluate(student, &held, run.frames, Input::Events)?;
         let t = evaluate(&teacher, &held, run.frames, Input::Rgb)?;
         let te = evaluate(&teacher, &held, run.frames, Input::Events)?;
+        let zero = evaluate_on(student, &held, run.frames, Input::Events, Ablation::Zero)?;
+        let shuffled = evaluate_on(student, &held, run.frames, Input::Events, Ablation::Shuffle)?;
         print_eval("student (events)", &s);
+        print_eval("  on all-zero frames", &zero);
+        print_eval("  on shuffled events", &shuffled);
         print_eval("teacher (RGB)", &t);
         print_eval("teacher on events", &te);
+        let base = baseline_summary(prior.as_ref(), &held, run.frames);
+        print_baselines(&base);
         summary["eval"] = serde_json::json!({"student_events": s, "teacher_rgb": t, "teacher_events": te,
+            "baselines": {"zero_input": zero, "shuffled_input": shuffled, "trivial": base},
             "folders": held.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>()});
     }
     write_json(&run.out.join("train.json"), &summary)

@@ -313,6 +313,25 @@ fn the_shipped_model_reconstructs_the_street_sample() {
     assert!(d1 >= 0.85, "depth delta1 {d1}");
     assert!(abs30 < 1.2, "mean abs depth error at 30 m {abs30}");
     assert!(ate < 0.8, "ATE {ate}");
+    // The baselines beside it, on the same frames: the same model on blank and on shuffled
+    // event frames (re-run with this output's settings), the per-pixel prior, static cameras
+    // and constant velocity.
+    let base = json_of(&run(&["eval", "--json", "--baselines", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("street")]));
+    assert_eq!(base["depth"], eval["depth"], "the model's own numbers do not change with --baselines");
+    let b = &base["baselines"];
+    for k in ["zero_input", "shuffled_input"] {
+        assert_eq!(b[k]["frames_matched"], eval["frames_matched"], "{k} on the same frames: {b}");
+        assert!(b[k]["depth"]["absrel"].as_f64().unwrap().is_finite(), "{k}: {b}");
+        assert!(b[k]["trajectory"]["ate"].as_f64().unwrap().is_finite(), "{k}: {b}");
+    }
+    assert_ne!(b["zero_input"]["depth"], eval["depth"], "the zero-input run fed the events after all");
+    assert!(b["depth_prior"]["depth"]["absrel"].as_f64().unwrap() > 0.0, "{b}");
+    assert!(b["depth_prior"]["source"].as_str().unwrap().contains("other frames"), "the shipped model has no depth_prior.npy: {b}");
+    // samples/street drives straight at 6 m/s with a sway: static cameras are far off, constant
+    // velocity from the first two poses close.
+    let static_ate = b["static_cameras"]["trajectory"]["ate"].as_f64().unwrap();
+    let cv_ate = b["constant_velocity"]["trajectory"]["ate"].as_f64().unwrap();
+    assert!(static_ate > 1.0 && cv_ate < static_ate / 3.0, "static {static_ate} / constant velocity {cv_ate}");
     // Frames went through the spill file, which is gone from the output.
     assert!(!out_dir.join(".frames.spill").exists(), "the frame spill file is left in the output");
     assert_eq!(std::fs::read_dir(&out_dir).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with('.')).count(), 0);

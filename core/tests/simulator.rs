@@ -156,3 +156,66 @@ fn depth_and_poses_land_on_the_mesh_and_events_round_trip() {
         assert_eq!(std::fs::read(dir.path().join(f)).unwrap(), std::fs::read(dir3.path().join(f)).unwrap(), "{f} differs between runs");
     }
 }
+
+fn shared() -> std::path::PathBuf {
+    let dir = std::env::var_os("EVRECON_SHARED")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+    assert!(
+        dir.join("data/sim-regressions/box-clutter.ply").is_file(),
+        "the shared test data is missing: expected {}/data/sim-regressions (set EVRECON_SHARED to its folder)",
+        dir.display()
+    );
+    dir
+}
+
+/// The box-clutter path once made the step controller shrink to 1 us after a frame boundary
+/// cut a step short (0.3 s in 0.5 s, then no end in sight). The whole 0.5 s now takes about
+/// a hundred renders; the bound on renders is what a slow machine cannot blur.
+#[test]
+fn the_box_clutter_regression_finishes_in_a_bounded_number_of_renders() {
+    let dir = shared().join("data/sim-regressions");
+    let mut cfg = SimConfig::new(SceneKind::Mesh(dir.join("box-clutter.ply")), 31, 0.5).with_resolution(168, 126);
+    cfg.trajectory_file = Some(dir.join("box-clutter-path.txt"));
+    let out = tempfile::tempdir().unwrap();
+    let summary = sim::simulate(&cfg, out.path(), |_| {}).unwrap();
+    assert_eq!(summary.frames, 11);
+    // 0.5 s at the 250 us floor would be 2,000 renders; the regression made millions.
+    assert!(summary.renders < 1000, "{} renders for 0.5 s", summary.renders);
+    assert!(summary.events > 10_000, "{} events", summary.events);
+}
+
+/// Every family, every motion and the randomised sensor simulate (short, small) with depth in
+/// every frame, and `--randomize-sensor` draws one of the presets deterministically.
+#[test]
+fn every_family_and_motion_simulates() {
+    use evrecon_core::sim::motion::Motion;
+    for (scene, motion) in [
+        (SceneKind::Street, Motion::Turning),
+        (SceneKind::Orbit, Motion::Handheld),
+        (SceneKind::Room, Motion::Sideways),
+        (SceneKind::Clutter, Motion::Forward),
+        (SceneKind::Random, Motion::Orbit),
+    ] {
+        let out = tempfile::tempdir().unwrap();
+        let mut cfg = SimConfig::new(scene.clone(), 4, 0.15).with_resolution(64, 48);
+        cfg.motion = Some(motion);
+        let s = sim::simulate(&cfg, out.path(), |_| {}).unwrap();
+        assert_eq!(s.frames, 4, "{scene:?}");
+        assert!(s.events > 0, "{scene:?} {motion:?}: no events");
+        let d = read_npy_f32(&out.path().join("depth/000003.npy"));
+        assert!(d.iter().filter(|v| **v > 0.0).count() > d.len() / 4, "{scene:?}: little depth");
+        let toml = std::fs::read_to_string(out.path().join("scene.toml")).unwrap();
+        assert!(toml.contains(&format!("motion = \"{}\"", motion.name())), "scene.toml records the motion");
+    }
+    let a = SimConfig::new(SceneKind::Room, 9, 1.0).randomize_sensor();
+    assert_eq!(a, SimConfig::new(SceneKind::Room, 9, 1.0).randomize_sensor());
+    let sizes: std::collections::BTreeSet<(u32, u32)> = (0..30).map(|s| SimConfig::new(SceneKind::Room, s, 1.0).randomize_sensor()).map(|c| (c.camera.width, c.camera.height)).collect();
+    assert_eq!(sizes.len(), 3, "all three presets drawn: {sizes:?}");
+    for s in 0..30 {
+        let c = SimConfig::new(SceneKind::Room, s, 1.0).randomize_sensor();
+        assert!((0.1..=0.5).contains(&c.events.c_pos) && (0.1..=0.5).contains(&c.events.c_neg));
+        let hfov = 2.0 * (c.camera.width as f64 / 2.0 / c.camera.fx).atan();
+        assert!((55f64.to_radians()..=100f64.to_radians()).contains(&hfov));
+    }
+}
