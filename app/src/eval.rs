@@ -17,6 +17,7 @@ use evrecon_recon::metrics::{
 use serde_json::{Value, json};
 
 use crate::cli::EvalArgs;
+use crate::reconstruct::{InputAblation, Settings};
 use crate::user_error;
 
 /// The prediction's depth resampled onto the GT pixel grid (nearest pixel through the same
@@ -66,7 +67,7 @@ fn parse_align(name: &str) -> anyhow::Result<ScaleAlign> {
 }
 
 /// A `reconstruct` output's frames paired with the ground truth's by timestamp (within 1 ms).
-fn matched_pairs(pred_dir: &Path, sim: &SimFolder) -> anyhow::Result<(Vec<(FrameGeometry, FrameGeometry)>, usize)> {
+fn matched_pairs(pred_dir: &Path, sim: &SimFolder, only: Option<&[i64]>) -> anyhow::Result<(Vec<(FrameGeometry, FrameGeometry)>, usize)> {
     let pred_file = pred_dir.join("predictions.safetensors");
     if !pred_file.is_file() {
         return Err(user_error(format!("{}: no predictions.safetensors (is it an `evrecon reconstruct` output folder?)", pred_dir.display())));
@@ -74,6 +75,9 @@ fn matched_pairs(pred_dir: &Path, sim: &SimFolder) -> anyhow::Result<(Vec<(Frame
     let (pred, _) = read_predictions(&pred_file)?;
     let mut pairs = Vec::new();
     for p in &pred {
+        if only.is_some_and(|times| !times.contains(&p.t_us)) {
+            continue;
+        }
         if let Some(k) = sim.frames.iter().position(|g| (g.t_us - p.t_us).abs() <= 1000) {
             pairs.push((p.clone(), sim.load_frame(k)?));
         }
@@ -108,8 +112,9 @@ fn depth_section(gts: &[&[f32]], preds: &[Vec<f32>], args: &EvalArgs, align: Sca
 }
 
 /// Every metric of one `reconstruct` output against the simulator folder.
-fn evaluate_output(pred_dir: &Path, sim: &SimFolder, args: &EvalArgs, align: ScaleAlign) -> anyhow::Result<serde_json::Map<String, Value>> {
-    let (pairs, predicted) = matched_pairs(pred_dir, sim)?;
+/// `only`: evaluate just the frames at these times (a baseline on the model's frames).
+fn evaluate_output(pred_dir: &Path, sim: &SimFolder, args: &EvalArgs, align: ScaleAlign, only: Option<&[i64]>) -> anyhow::Result<serde_json::Map<String, Value>> {
+    let (pairs, predicted) = matched_pairs(pred_dir, sim, only)?;
     let mut out = serde_json::Map::new();
     out.insert("frames_matched".into(), json!(pairs.len()));
     out.insert("frames_predicted".into(), json!(predicted));
@@ -166,22 +171,27 @@ fn baselines(args: &EvalArgs, sim: &SimFolder, align: ScaleAlign) -> anyhow::Res
     let report: Value = std::fs::read_to_string(&report_path)
         .map_err(|e| user_error(format!("{}: {e} (--baselines re-runs the output's reconstruct and needs its report.json)", report_path.display())))
         .and_then(|t| serde_json::from_str(&t).map_err(|e| user_error(format!("{}: {e}", report_path.display()))))?;
-    let (pairs, _) = matched_pairs(&args.pred, sim)?;
+    let (pairs, _) = matched_pairs(&args.pred, sim, None)?;
+    let model_times: Vec<i64> = pairs.iter().map(|(p, _)| p.t_us).collect();
     let mut out = serde_json::Map::new();
     let model = report.get("model").filter(|m| !m.is_null());
     // (a), (b): the same reconstruct on all-zero and on pixel-shuffled event frames.
     if let Some(model) = model {
-        let input = report["input"].as_str().map(PathBuf::from).filter(|p| p.exists()).unwrap_or_else(|| args.gt.clone());
+        let input = report["input"].as_str().map(PathBuf::from).ok_or_else(|| user_error(format!("{}: no input", report_path.display())))?;
+        if !input.exists() {
+            return Err(user_error(format!("{}: its input {} is not here (run eval where reconstruct ran)", report_path.display(), input.display())));
+        }
         let source = model["source"].as_str().map(PathBuf::from).ok_or_else(|| user_error(format!("{}: no model source", report_path.display())))?;
         if !source.exists() {
             return Err(user_error(format!("{}: the model {} is not here (run eval where reconstruct ran)", report_path.display(), source.display())));
         }
         let work = tempfile::tempdir()?;
-        let mut settings: Value = report["settings"].clone();
-        settings["input_ablation"] = json!("none");
-        let settings_toml: toml::Table = serde_json::from_value(settings).map_err(|e| user_error(format!("{}: settings: {e}", report_path.display())))?;
+        // Through the typed settings: TOML has no null, and unset settings are left out.
+        let mut settings: Settings =
+            serde_json::from_value(report["settings"].clone()).map_err(|e| user_error(format!("{}: settings: {e}", report_path.display())))?;
+        settings.input_ablation = InputAblation::None;
         let config = work.path().join("settings.toml");
-        std::fs::write(&config, toml::to_string(&settings_toml)?)?;
+        std::fs::write(&config, toml::to_string(&settings)?)?;
         let exe = std::env::current_exe()?;
         for (name, ablation) in [("zero_input", "zero"), ("shuffled_input", "shuffle")] {
             let dir = work.path().join(ablation);
@@ -200,7 +210,7 @@ fn baselines(args: &EvalArgs, sim: &SimFolder, align: ScaleAlign) -> anyhow::Res
             if !status.success() {
                 anyhow::bail!("the {ablation} baseline's reconstruct failed ({status})");
             }
-            let mut m = evaluate_output(&dir, sim, args, align)?;
+            let mut m = evaluate_output(&dir, sim, args, align, Some(&model_times))?;
             m.remove("temporal");
             out.insert(name.into(), Value::Object(m));
         }
@@ -221,18 +231,23 @@ fn baselines(args: &EvalArgs, sim: &SimFolder, align: ScaleAlign) -> anyhow::Res
     let (preds, source): (Vec<Vec<f32>>, String) = match &model_prior {
         Some((prior, path)) => (vec![prior.predict(gw, gh); pairs.len()], format!("the training set's ({})", path.display())),
         None => {
+            // Frames within 0.5 s of the one predicted are near-copies of it: leave them out
+            // too, unless that leaves nothing.
+            let times: Vec<i64> = pairs.iter().map(|(_, g)| g.t_us).collect();
             let priors: Vec<Vec<f32>> = (0..pairs.len())
                 .map(|i| {
+                    let far = |j: usize| (times[j] - times[i]).abs() > 500_000;
+                    let any_far = (0..pairs.len()).any(far);
                     let mut p = DepthPrior::new(gw, gh);
                     for (j, g) in gts.iter().enumerate() {
-                        if j != i {
+                        if j != i && (far(j) || !any_far) {
                             p.add(g, gw, gh);
                         }
                     }
                     p.predict(gw, gh)
                 })
                 .collect();
-            (priors, "the mean of the recording's other frames (the model has no depth_prior.npy)".into())
+            (priors, "the mean of the recording's other frames more than 0.5 s away (the model has no depth_prior.npy)".into())
         }
     };
     let mut prior = serde_json::Map::new();
@@ -255,7 +270,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         return Err(user_error(format!("{}: not a simulator folder (frames.txt, poses.txt, intrinsics.toml)", args.gt.display())));
     }
     let sim = SimFolder::open(&args.gt)?;
-    let mut out = evaluate_output(&args.pred, &sim, &args, align)?;
+    let mut out = evaluate_output(&args.pred, &sim, &args, align, None)?;
     if args.baselines {
         out.insert("baselines".into(), baselines(&args, &sim, align)?);
     }

@@ -16,8 +16,8 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
         "room" => SceneKind::Room,
         "clutter" => SceneKind::Clutter,
         "random" => SceneKind::Random,
-        "street-v1" => SceneKind::StreetV1,
-        "orbit-v1" => SceneKind::OrbitV1,
+        "street-v1" | "street_v1" => SceneKind::StreetV1,
+        "orbit-v1" | "orbit_v1" => SceneKind::OrbitV1,
         "edge" => SceneKind::Edge,
         file => {
             let p = std::path::PathBuf::from(file);

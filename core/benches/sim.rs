@@ -43,6 +43,26 @@ fn main() {
             row(name, seed, &SimConfig::new(scene.clone(), seed, duration));
         }
     }
+    // A mesh scene of ~10k triangles: 800 boxes of random size on a 20 m square, written as
+    // PLY and simulated as `--scene mesh.ply` (the default orbit around its bounds).
+    {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut b = evrecon_core::sim::scene::SceneBuilder::default();
+        let m = evrecon_core::sim::scene::Material { color: [0.8; 3], pattern: evrecon_core::sim::scene::Pattern::Flat, seed: 0 };
+        for _ in 0..800 {
+            let (x, y) = (rng.random_range(-10.0..10.0f32), rng.random_range(-10.0..10.0f32));
+            let (sx, sy, h) = (rng.random_range(0.1..0.6f32), rng.random_range(0.1..0.6f32), rng.random_range(0.1..2.0f32));
+            b.cuboid([x, y, 0.0], [x + sx, y + sy, h], m);
+        }
+        let mesh = b.build([0.5; 3]).expect("mesh").mesh;
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("boxes.ply");
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&path).expect("create"));
+        mesh.write_ply(&mut f).expect("write");
+        drop(f);
+        row(&format!("mesh, {} triangles", mesh.triangles.len()), 1, &SimConfig::new(SceneKind::Mesh(path), 1, duration));
+    }
     // The regression of ../shared/data/sim-regressions (a mesh and a path through it).
     let shared = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
     let dir = shared.join("data/sim-regressions");

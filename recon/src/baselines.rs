@@ -128,7 +128,7 @@ impl DepthPrior {
             .nth(1)
             .and_then(|r| r.split(')').next())
             .map(|s| s.split(',').filter_map(|v| v.trim().parse::<usize>().ok()).collect::<Vec<_>>())
-            .filter(|s| s.len() == 2 && s[0] > 0 && s[1] > 0 && s[0] * s[1] <= 1 << 24)
+            .filter(|s| s.len() == 2 && s[0] > 0 && s[1] > 0 && s[0].checked_mul(s[1]).is_some_and(|n| n <= 1 << 24))
             .ok_or_else(|| format!("{}: not a 2-D float32 .npy depth prior", path.display()))?;
         let (h, w) = (shape[0], shape[1]);
         let map = evrecon_core::sim::folder::read_npy_f32(path, h, w).map_err(|e| e.to_string())?;

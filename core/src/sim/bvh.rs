@@ -11,6 +11,8 @@
 const LEAF_SIZE: usize = 4;
 /// SAH bins per axis.
 const BINS: usize = 12;
+/// Deepest level of the tree (below the traversal stack's 64 entries).
+const MAX_DEPTH: usize = 60;
 
 #[derive(Clone, Copy, Debug)]
 struct Aabb {
@@ -79,8 +81,10 @@ impl Bvh {
         let mut order: Vec<u32> = (0..tris.len() as u32).collect();
         let mut nodes = Vec::with_capacity(2 * tris.len().max(1));
         nodes.push(Node { bounds: Aabb::EMPTY, first: 0, count: tris.len() as u32 });
-        let mut stack = vec![0usize];
-        while let Some(ni) = stack.pop() {
+        // (node, depth): nodes at `MAX_DEPTH` become leaves, so the traversal stack (one
+        // entry per level at most) cannot overflow.
+        let mut stack = vec![(0usize, 0usize)];
+        while let Some((ni, depth)) = stack.pop() {
             let (first, count) = (nodes[ni].first as usize, nodes[ni].count as usize);
             let mut bounds = Aabb::EMPTY;
             let mut cbounds = Aabb::EMPTY;
@@ -91,7 +95,7 @@ impl Bvh {
                 cbounds.grow(centroids[t as usize]);
             }
             nodes[ni].bounds = bounds;
-            if count <= LEAF_SIZE {
+            if count <= LEAF_SIZE || depth >= MAX_DEPTH {
                 continue;
             }
             // Binned SAH over the centroid extent of each axis.
@@ -163,8 +167,8 @@ impl Bvh {
             nodes.push(Node { bounds: Aabb::EMPTY, first: first as u32, count: mid as u32 });
             nodes.push(Node { bounds: Aabb::EMPTY, first: (first + mid) as u32, count: (count - mid) as u32 });
             nodes[ni] = Node { bounds, first: left as u32, count: 0 };
-            stack.push(left);
-            stack.push(left + 1);
+            stack.push((left, depth + 1));
+            stack.push((left + 1, depth + 1));
         }
         let tris_sorted = order.iter().map(|&t| tris[t as usize]).collect();
         Bvh { nodes, tris: tris_sorted, ids: order }
@@ -175,7 +179,9 @@ impl Bvh {
         if self.tris.is_empty() {
             return None;
         }
-        let inv = dir.map(|d| 1.0 / d);
+        // A zero component would give 0 * inf = NaN in the slab test for an origin on a box
+        // face; a tiny one gives 0 * 1e30 = 0 there and the right sign elsewhere.
+        let inv = dir.map(|d| 1.0 / if d == 0.0 { 1e-30 } else { d });
         let mut best = RayHit { t: max_t, triangle: u32::MAX };
         let mut stack = [0u32; 64];
         let mut sp = 0usize;
@@ -200,10 +206,9 @@ impl Bvh {
                 match (ta, tb) {
                     (Some(x), Some(y)) => {
                         let (near, far) = if x <= y { (a, b) } else { (b, a) };
-                        if sp < stack.len() {
-                            stack[sp] = far;
-                            sp += 1;
-                        }
+                        // At most one entry per level: MAX_DEPTH < 64.
+                        stack[sp] = far;
+                        sp += 1;
                         node = near;
                         continue;
                     }
@@ -234,9 +239,7 @@ impl Bvh {
     }
 }
 
-/// Entry distance of a ray into a box, if it enters before `max_t`. NaNs from 0 * inf (an
-/// origin on a slab plane with a zero direction component) drop out of min/max, which keep
-/// the other operand.
+/// Entry distance of a ray into a box, if it enters before `max_t`.
 #[inline(always)]
 fn slab(b: &Aabb, o: [f32; 3], inv: [f32; 3], max_t: f32) -> Option<f32> {
     let mut t0 = 0f32;

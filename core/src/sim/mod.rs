@@ -251,11 +251,12 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError>
                 None => Trajectory::Orbit { radius: 1.6 * size, height: center[2] + 0.6 * size, target: center, period: 10.0, phase: 0.0 },
                 Some(Motion::Orbit) => {
                     let target = nalgebra::Point3::from(center);
+                    // The orbit's own circle is the free space (it is not clamped in x, y).
                     let stage = motion::Stage {
                         start: target + nalgebra::Vector3::new(1.6 * size, 0.0, 0.6 * size),
                         heading: std::f64::consts::FRAC_PI_2,
-                        free_lo: target,
-                        free_hi: target,
+                        free_lo: target - nalgebra::Vector3::repeat(2.0 * size),
+                        free_hi: target + nalgebra::Vector3::repeat(2.0 * size),
                         speed: std::f64::consts::TAU * 1.6 * size / 10.0,
                         orbit_target: target,
                         orbit_radius: 1.6 * size,

@@ -102,14 +102,15 @@ fn stop_factor(t: f64, t0: f64, len: f64) -> f64 {
     }
     let ramp = len / 3.0;
     let x = t - t0;
+    // f: how far into the stop, 0 at the ramps' outer ends, 1 in the middle third.
     let f = if x < ramp {
         x / ramp
     } else if x > 2.0 * ramp {
         (len - x) / ramp
     } else {
-        0.0
+        1.0
     };
-    0.5 + 0.5 * (std::f64::consts::PI * (1.0 - f)).cos()
+    0.5 + 0.5 * (std::f64::consts::PI * f).cos()
 }
 
 /// World-from-camera rotation for a camera whose optical axis has `yaw` (radians from +x
@@ -128,6 +129,7 @@ const SAMPLE_DT: f64 = 0.005;
 /// Builds a path of `motion` (not `Random`: resolve it first) in `stage`, `duration` seconds
 /// long, deterministic from `seed`.
 pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Trajectory {
+    let duration = if duration.is_finite() { duration.clamp(0.0, 3600.0) } else { 0.0 };
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d6f_7469_6f6e);
     let wave = |rng: &mut ChaCha8Rng, hz: f64| Wave::new(rng, hz);
     let speed_wave = wave(&mut rng, 0.6);
@@ -172,6 +174,7 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
     let mut travel_yaw = stage.heading;
     let mut view_yaw_turn = 0.0f64;
     let mut orbit_angle = orbit_phase;
+    let mut turn_index = 0usize;
     let n = (duration / SAMPLE_DT).ceil() as usize + 2;
     let mut samples = Vec::with_capacity(n);
     for i in 0..n {
@@ -181,7 +184,7 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
             let eye = Point3::new(
                 stage.orbit_target.x + stage.orbit_radius * orbit_angle.cos(),
                 stage.orbit_target.y + stage.orbit_radius * orbit_angle.sin(),
-                orbit_height + 0.15 * stage.orbit_radius * height_wave.at(t),
+                (orbit_height + 0.15 * stage.orbit_radius * height_wave.at(t)).clamp(stage.free_lo.z, stage.free_hi.z),
             );
             let d = stage.orbit_target - eye;
             let yaw = d.y.atan2(d.x) + amp_yaw * yaw_wave.at(t);
@@ -189,7 +192,10 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
             orbit_angle += orbit_dir * v / stage.orbit_radius.max(0.1) * SAMPLE_DT;
             Isometry3::from_parts(Translation3::from(eye.coords), camera_rotation(yaw, pitch, amp_roll * roll_wave.at(t)))
         } else {
-            let turn = turns.iter().rev().find(|(t0, _)| *t0 <= t).map(|x| x.1).unwrap_or(0.0);
+            while turn_index + 1 < turns.len() && turns[turn_index + 1].0 <= t {
+                turn_index += 1;
+            }
+            let turn = turns.get(turn_index).map_or(0.0, |x| x.1);
             let dir = match motion {
                 Motion::Handheld => travel_yaw + amp_travel * yaw_wave.at(0.37 * t + 3.0),
                 Motion::Turning => travel_yaw + view_yaw_turn,
@@ -267,10 +273,12 @@ mod tests {
                     let da = (a.rotation.inverse() * b.rotation).angle().to_degrees();
                     assert!(da < 2.0, "{motion:?} seed {seed}: {da} deg in 5 ms");
                 }
-                if motion != Motion::Orbit {
+                {
                     for (_, p) in &poses {
                         let c = p.translation.vector;
-                        for k in 0..3 {
+                        // An orbit keeps its circle; only its height is held in the free space.
+                        let axes = if motion == Motion::Orbit { 2..3 } else { 0..3 };
+                        for k in axes {
                             assert!(c[k] >= s.free_lo[k] - 1e-9 && c[k] <= s.free_hi[k] + 1e-9, "{motion:?} left the free space: {c:?}");
                         }
                     }

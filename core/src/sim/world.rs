@@ -256,8 +256,10 @@ fn street_structure(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> Layout {
         }
     }
     // Sometimes the street ends in a building, sometimes in open sky.
+    let mut free_end = 120.0f64;
     if rng.random_bool(0.6) {
         let yb = rng.random_range(40.0..150.0f32);
+        free_end = free_end.min(yb as f64 - 3.0);
         let m = random_material(rng, 0.1 + yb / 100.0);
         b.cuboid([-half_width - 2.0, yb, 0.0], [half_width + 2.0, yb + 8.0, rng.random_range(5.0..30.0)], m);
     }
@@ -268,7 +270,7 @@ fn street_structure(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> Layout {
             start: Point3::new(rng.random_range(-0.5 * lane..0.5 * lane), 0.0, z),
             heading: std::f64::consts::FRAC_PI_2 + rng.random_range(-0.05..0.05),
             free_lo: Point3::new(-lane, -10.0, 0.8),
-            free_hi: Point3::new(lane, 120.0, 2.6),
+            free_hi: Point3::new(lane, free_end, 2.6),
             speed: rng.random_range(2.0..7.0),
             orbit_target: Point3::new(0.0, 8.0, 1.0),
             orbit_radius: lane.min(4.0),
