@@ -66,6 +66,8 @@ fn teacher_then_student_train_resume_and_load() {
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(teacher.join("train.json")).unwrap()).unwrap();
     let d1 = summary["eval"]["teacher_rgb"]["delta1"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&d1), "delta1 {d1}");
+    assert!(summary["eval"]["baselines"]["zero_input"]["delta1"].is_number(), "{}", summary["eval"]);
+    assert!(teacher.join("model/depth_prior.npy").is_file(), "the teacher's model directory lacks depth_prior.npy");
     assert!(std::fs::read(teacher.join("losses.png")).unwrap().starts_with(b"\x89PNG"));
 
     // A run stopped after 7 steps and resumed ends with the same bytes as the uninterrupted one.
@@ -124,6 +126,17 @@ fn teacher_then_student_train_resume_and_load() {
     for k in ["student_events", "teacher_rgb", "teacher_events"] {
         assert!(summary["eval"][k]["abs_30"].as_f64().unwrap().is_finite(), "{k} has no 30 m error");
     }
+    // The five baselines beside the student, on the same held-out sequences.
+    let b = &summary["eval"]["baselines"];
+    for k in ["zero_input", "shuffled_input"] {
+        assert_eq!(b[k]["sequences"], summary["eval"]["student_events"]["sequences"], "{k}: {b}");
+        assert!(b[k]["absrel"].as_f64().unwrap().is_finite(), "{k}: {b}");
+    }
+    assert!(b["trivial"]["depth_prior"]["absrel"].as_f64().unwrap() > 0.0, "{b}");
+    assert!(b["trivial"]["static_cameras_ate"].as_f64().unwrap() > 0.0, "{b}");
+    assert!(b["trivial"]["constant_velocity_ate"].as_f64().unwrap().is_finite(), "{b}");
+    // The training set's prior travels with the model, for `eval --baselines`.
+    assert!(merged.join("depth_prior.npy").is_file(), "merged/ lacks depth_prior.npy");
 
     // Full fine-tuning with f16 weights.
     let full = tmp.path().join("full");
