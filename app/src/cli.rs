@@ -186,6 +186,11 @@ pub struct DistillArgs {
     /// Huber threshold of the camera term (divided by it; 1 = VGGT's loss, small = smooth L1).
     #[arg(long, default_value_t = 1.0)]
     pub camera_delta: f64,
+    /// Weight of VGGT's supervised losses (camera x5, depth, points) on the student's own
+    /// predictions from the events against the simulator's ground truth (not in the paper,
+    /// which has no ground truth; 0 = the paper's losses).
+    #[arg(long, default_value_t = 0.0)]
+    pub supervised: f64,
     /// CMFM confidence regulariser alpha.
     #[arg(long, default_value_t = 0.2)]
     pub conf_alpha: f64,

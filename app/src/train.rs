@@ -430,7 +430,11 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
         alpha: args.conf_alpha,
         camera: args.camera,
         camera_delta: args.camera_delta,
+        supervised: args.supervised,
     };
+    if !(args.supervised >= 0.0 && args.supervised.is_finite()) {
+        return Err(user_error(format!("--supervised {}: must be a number >= 0", args.supervised)));
+    }
     if !(0.0..=1.0).contains(&args.mix_rate) {
         return Err(user_error(format!("--mix-rate {}: must be in [0, 1]", args.mix_rate)));
     }

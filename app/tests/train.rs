@@ -138,15 +138,18 @@ fn teacher_then_student_train_resume_and_load() {
     // The training set's prior travels with the model, for `eval --baselines`.
     assert!(merged.join("depth_prior.npy").is_file(), "merged/ lacks depth_prior.npy");
 
-    // Full fine-tuning with f16 weights.
+    // Full fine-tuning with f16 weights, supervised on the ground truth as well.
     let full = tmp.path().join("full");
-    let mut f = vec!["distill", "--teacher", s(&teacher_model), "--data", s(&street), "--out", s(&full), "--steps", "3", "--full", "--half"];
+    let mut f = vec!["distill", "--teacher", s(&teacher_model), "--data", s(&street), "--out", s(&full), "--steps", "3", "--full", "--half", "--supervised", "1"];
     f.extend(common);
     ok(evrecon(&f));
     let bytes = std::fs::read(full.join("model/weights.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     assert!(st.tensors().iter().all(|(_, t)| t.dtype() == safetensors::Dtype::F16));
     ok(evrecon(&["model", "info", "--model", s(&full.join("model"))]));
+    let header = std::fs::read_to_string(full.join("losses.csv")).unwrap().lines().next().unwrap().to_string();
+    assert_eq!(header, "step,lr,total,cmfm,tcd,stfd,sup_camera,sup_depth,sup_points,grad_norm", "the supervised terms are logged");
+    assert!(losses(&full).iter().all(|r| r.iter().all(|v| v.is_finite())));
 }
 
 #[test]

@@ -139,11 +139,11 @@ fn teacher_and_student() -> (Vggt, TrainableModel) {
 fn distillation_losses_match_finite_differences() {
     let (teacher, student) = teacher_and_student();
     let batch = SequenceBatch::new(&recording(2), 0, 3, DType::F64, &Device::Cpu).unwrap();
-    let cfg = DistillLossConfig { camera: 1.0, ..Default::default() };
+    let cfg = DistillLossConfig { camera: 1.0, supervised: 1.0, ..Default::default() };
     let mixed = [false, true, false];
     let vars = probes(&student);
     let eval = || train::distill_loss(&student.model, &teacher, &batch, &cfg, &mixed).unwrap();
-    for term in ["cmfm", "stfd", "tcd", "camera"] {
+    for term in ["cmfm", "stfd", "tcd", "camera", "sup_camera", "sup_depth", "sup_points"] {
         let n = check_term(term, &vars, &eval);
         println!("{term}: {n} gradient entries match");
         assert!(n >= 4, "{term}: only {n} entries had a gradient to compare");

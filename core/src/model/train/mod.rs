@@ -223,12 +223,19 @@ fn per_frame(t: &Tensor) -> Result<Tensor> {
 
 /// VGGT's supervised loss of `model` on the RGB frames of `batch`.
 pub fn teacher_loss(model: &Vggt, batch: &SequenceBatch, cfg: &TeacherLossConfig) -> std::result::Result<LossTerms, super::ModelError> {
-    let p = model.forward(&batch.rgb, false)?;
+    let (total, [camera, depth, points]) = supervised_loss(model, &batch.rgb, batch, cfg)?;
+    Ok(LossTerms { total, terms: vec![("camera", camera), ("depth", depth), ("points", points)] })
+}
+
+/// VGGT's supervised loss of `model` on `images` (a batch's RGB or event frames) against the
+/// batch's ground truth: the weighted total and the camera, depth and point terms.
+fn supervised_loss(model: &Vggt, images: &Tensor, batch: &SequenceBatch, cfg: &TeacherLossConfig) -> std::result::Result<(Tensor, [Tensor; 3]), super::ModelError> {
+    let p = model.forward(images, false)?;
     let camera = losses::camera_loss(&p.pose_enc_list, &batch.pose_enc, cfg.gamma, cfg.camera_delta)?;
     let depth = losses::conf_regression(&per_frame(&p.depth)?, &batch.depth, &per_frame(&p.depth_conf)?, &batch.mask, cfg.alpha)?;
     let points = losses::conf_regression(&per_frame(&p.world_points)?, &batch.points, &per_frame(&p.world_points_conf)?, &batch.mask, cfg.alpha)?;
     let total = (((&camera * cfg.camera)? + (&depth * cfg.depth)?)? + (&points * cfg.points)?)?;
-    Ok(LossTerms { total, terms: vec![("camera", camera), ("depth", depth), ("points", points)] })
+    Ok((total, [camera, depth, points]))
 }
 
 /// Weights and switches of the distillation losses.
@@ -251,11 +258,17 @@ pub struct DistillLossConfig {
     /// Huber threshold of the camera term, which is divided by it (1: VGGT's loss).
     #[serde(default = "one")]
     pub camera_delta: f64,
+    /// Weight of VGGT's supervised losses on the student's own event predictions against the
+    /// ground truth (camera x5 + depth + points, as the teacher's). Not in the paper, which
+    /// has no ground truth for its events; a simulator has it exactly, and the paper's losses
+    /// alone let a small student copy the teacher's prior instead of reading the events.
+    #[serde(default)]
+    pub supervised: f64,
 }
 
 impl Default for DistillLossConfig {
     fn default() -> Self {
-        DistillLossConfig { mix_rate: 0.25, cmfm: 1.0, stfd: 0.1, tcd: 0.2, alpha: 0.2, camera: 0.0, camera_delta: 1.0 }
+        DistillLossConfig { mix_rate: 0.25, cmfm: 1.0, stfd: 0.1, tcd: 0.2, alpha: 0.2, camera: 0.0, camera_delta: 1.0, supervised: 0.0 }
     }
 }
 
@@ -333,6 +346,12 @@ pub fn distill_loss(
             total = (total + (&camera * cfg.camera)?)?;
             terms.push(("camera", camera));
         }
+    }
+    if cfg.supervised != 0.0 {
+        let sup_cfg = TeacherLossConfig { alpha: cfg.alpha, camera_delta: cfg.camera_delta, ..TeacherLossConfig::default() };
+        let (sup, [camera, depth, points]) = supervised_loss(student, &batch.events, batch, &sup_cfg)?;
+        total = (total + (sup * cfg.supervised)?)?;
+        terms.extend([("sup_camera", camera), ("sup_depth", depth), ("sup_points", points)]);
     }
     Ok(LossTerms { total, terms })
 }
