@@ -113,7 +113,13 @@ fn depth_section(gts: &[&[f32]], preds: &[Vec<f32>], args: &EvalArgs, align: Sca
 
 /// Every metric of one `reconstruct` output against the simulator folder.
 /// `only`: evaluate just the frames at these times (a baseline on the model's frames).
-fn evaluate_output(pred_dir: &Path, sim: &SimFolder, args: &EvalArgs, align: ScaleAlign, only: Option<&[i64]>) -> anyhow::Result<serde_json::Map<String, Value>> {
+fn evaluate_output(
+    pred_dir: &Path,
+    sim: &SimFolder,
+    args: &EvalArgs,
+    align: ScaleAlign,
+    only: Option<&[i64]>,
+) -> anyhow::Result<serde_json::Map<String, Value>> {
     let (pairs, predicted) = matched_pairs(pred_dir, sim, only)?;
     let mut out = serde_json::Map::new();
     out.insert("frames_matched".into(), json!(pairs.len()));

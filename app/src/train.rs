@@ -232,7 +232,8 @@ fn baseline_summary(prior: Option<&DepthPrior>, recordings: &[TrainingRecording]
         }
     }
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
-    let prior_json = mean_metrics(&per).map(|m| serde_json::json!({"delta1": m.delta[0], "absrel": m.abs_rel, "abs": m.mean_abs, "frames": prior.map(|p| p.frames())}));
+    let prior_json =
+        mean_metrics(&per).map(|m| serde_json::json!({"delta1": m.delta[0], "absrel": m.abs_rel, "abs": m.mean_abs, "frames": prior.map(|p| p.frames())}));
     serde_json::json!({
         "depth_prior": prior_json,
         "static_cameras_ate": mean(&static_ate),

@@ -140,7 +140,8 @@ fn teacher_then_student_train_resume_and_load() {
 
     // Full fine-tuning with f16 weights, supervised on the ground truth as well.
     let full = tmp.path().join("full");
-    let mut f = vec!["distill", "--teacher", s(&teacher_model), "--data", s(&street), "--out", s(&full), "--steps", "3", "--full", "--half", "--supervised", "1"];
+    let mut f =
+        vec!["distill", "--teacher", s(&teacher_model), "--data", s(&street), "--out", s(&full), "--steps", "3", "--full", "--half", "--supervised", "1"];
     f.extend(common);
     ok(evrecon(&f));
     let bytes = std::fs::read(full.join("model/weights.safetensors")).unwrap();

@@ -32,13 +32,9 @@ fn main() {
             summary.events as f64 / wall / 1e6
         );
     };
-    for (name, scene) in [
-        ("street", SceneKind::Street),
-        ("orbit", SceneKind::Orbit),
-        ("room", SceneKind::Room),
-        ("clutter", SceneKind::Clutter),
-        ("random", SceneKind::Random),
-    ] {
+    for (name, scene) in
+        [("street", SceneKind::Street), ("orbit", SceneKind::Orbit), ("room", SceneKind::Room), ("clutter", SceneKind::Clutter), ("random", SceneKind::Random)]
+    {
         for &seed in &seeds {
             row(name, seed, &SimConfig::new(scene.clone(), seed, duration));
         }

@@ -210,7 +210,8 @@ fn every_family_and_motion_simulates() {
     }
     let a = SimConfig::new(SceneKind::Room, 9, 1.0).randomize_sensor();
     assert_eq!(a, SimConfig::new(SceneKind::Room, 9, 1.0).randomize_sensor());
-    let sizes: std::collections::BTreeSet<(u32, u32)> = (0..30).map(|s| SimConfig::new(SceneKind::Room, s, 1.0).randomize_sensor()).map(|c| (c.camera.width, c.camera.height)).collect();
+    let sizes: std::collections::BTreeSet<(u32, u32)> =
+        (0..30).map(|s| SimConfig::new(SceneKind::Room, s, 1.0).randomize_sensor()).map(|c| (c.camera.width, c.camera.height)).collect();
     assert_eq!(sizes.len(), 3, "all three presets drawn: {sizes:?}");
     for s in 0..30 {
         let c = SimConfig::new(SceneKind::Room, s, 1.0).randomize_sensor();

@@ -179,8 +179,8 @@ pub fn constant_velocity_ate(gt_world_from_cam: &[Isometry3<f64>]) -> Option<f64
 /// A pixel permutation of a frame (same seed, same permutation): the "shuffled events"
 /// baseline input keeps each frame's event counts and values but none of their layout.
 pub fn shuffle_pixels(channels: &mut [f32], pixels: usize, seed: u64) {
-    use rand::seq::SliceRandom;
     use rand::SeedableRng;
+    use rand::seq::SliceRandom;
     assert!(pixels > 0 && channels.len() % pixels == 0, "channels x pixels");
     let mut perm: Vec<usize> = (0..pixels).collect();
     perm.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));

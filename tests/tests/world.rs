@@ -44,13 +44,8 @@ fn prior_absrel(scene: &SceneKind, train_seed: u64, test_seed: u64) -> f64 {
 fn a_prior_from_one_seed_fails_on_another() {
     let mut lines = Vec::new();
     let mut failures = Vec::new();
-    for (scene, floor) in [
-        (SceneKind::Room, 0.25),
-        (SceneKind::Clutter, 0.25),
-        (SceneKind::Random, 0.25),
-        (SceneKind::Street, 0.15),
-        (SceneKind::Orbit, 0.15),
-    ] {
+    for (scene, floor) in [(SceneKind::Room, 0.25), (SceneKind::Clutter, 0.25), (SceneKind::Random, 0.25), (SceneKind::Street, 0.15), (SceneKind::Orbit, 0.15)]
+    {
         // Two pairs of seeds per family: the floor must hold for both.
         for (a, b) in [(1, 2), (3, 4)] {
             let r = prior_absrel(&scene, a, b);

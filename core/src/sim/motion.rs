@@ -238,7 +238,7 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
     Trajectory::Samples(samples)
 }
 
-/// The path's camera centres every `every` samples (for placing obstacles clear of it).
+/// The path's camera centres every 20 ms (for placing obstacles clear of it).
 pub fn centres(path: &Trajectory, duration: f64) -> Vec<Point3<f64>> {
     let n = (duration / 0.02).ceil() as usize + 1;
     (0..=n).map(|i| Point3::from(path.pose(i as f64 * 0.02, None).translation.vector)).collect()

@@ -239,7 +239,8 @@ fn street_structure(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> Layout {
                 let far = side * (half_width + rng.random_range(25.0..60.0));
                 let m = random_material(rng, 0.5);
                 let h = rng.random_range(6.0..30.0);
-                let (lo, hi) = if side < 0.0 { ([far - 8.0, y - 4.0, 0.0], [far, y + len + 4.0, h]) } else { ([far, y - 4.0, 0.0], [far + 8.0, y + len + 4.0, h]) };
+                let (lo, hi) =
+                    if side < 0.0 { ([far - 8.0, y - 4.0, 0.0], [far, y + len + 4.0, h]) } else { ([far, y - 4.0, 0.0], [far + 8.0, y + len + 4.0, h]) };
                 b.cuboid(lo, hi, m);
                 y += len;
                 continue;

@@ -229,7 +229,12 @@ pub fn teacher_loss(model: &Vggt, batch: &SequenceBatch, cfg: &TeacherLossConfig
 
 /// VGGT's supervised loss of `model` on `images` (a batch's RGB or event frames) against the
 /// batch's ground truth: the weighted total and the camera, depth and point terms.
-fn supervised_loss(model: &Vggt, images: &Tensor, batch: &SequenceBatch, cfg: &TeacherLossConfig) -> std::result::Result<(Tensor, [Tensor; 3]), super::ModelError> {
+fn supervised_loss(
+    model: &Vggt,
+    images: &Tensor,
+    batch: &SequenceBatch,
+    cfg: &TeacherLossConfig,
+) -> std::result::Result<(Tensor, [Tensor; 3]), super::ModelError> {
     let p = model.forward(images, false)?;
     let camera = losses::camera_loss(&p.pose_enc_list, &batch.pose_enc, cfg.gamma, cfg.camera_delta)?;
     let depth = losses::conf_regression(&per_frame(&p.depth)?, &batch.depth, &per_frame(&p.depth_conf)?, &batch.mask, cfg.alpha)?;
