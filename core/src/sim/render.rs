@@ -54,7 +54,7 @@ pub fn render(scene: &Scene, camera: &CameraModel, rays: &[Vector3<f64>], world_
             let len = r.norm();
             let d = rot * (r / len);
             let dir = [d.x as f32, d.y as f32, d.z as f32];
-            match scene.cast_pixel(o, dir, 1.0e4, pixel_angle) {
+            match scene.cast(o, dir, 1.0e4, pixel_angle) {
                 Some(hit) => {
                     rgb_row[x] = hit.color;
                     // Distance along the unit ray -> z in the camera frame.

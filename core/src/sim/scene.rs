@@ -105,17 +105,13 @@ fn value_noise(u: f32, v: f32, seed: u32) -> f32 {
 }
 
 impl Material {
-    /// Radiance at surface coordinates (u, v) (metres in the surface plane), point-sampled.
-    pub fn shade(&self, u: f32, v: f32) -> [f32; 3] {
-        self.shade_filtered(u, v, 0.0)
-    }
-
-    /// Radiance at (u, v) as a pixel covering `footprint` metres of the surface sees it: the
+    /// Radiance at surface coordinates (u, v) (metres in the surface plane) as a pixel
+    /// covering `footprint` metres of the surface sees it (0 = point-sampled): the
     /// pattern's contrast fades to its mean as the footprint grows past the pattern's finest
     /// detail (a box-filter level of detail). A real pixel integrates over its footprint;
     /// point-sampled detail finer than a pixel aliases instead, every pixel flickers at every
     /// step, and the simulator's step control renders at its floor.
-    pub fn shade_filtered(&self, u: f32, v: f32, footprint: f32) -> [f32; 3] {
+    pub fn shade(&self, u: f32, v: f32, footprint: f32) -> [f32; 3] {
         let (k, mean, finest) = match self.pattern {
             Pattern::Flat => (1.0, 1.0, f32::INFINITY),
             Pattern::Noise { scale } => {
@@ -271,14 +267,9 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
 }
 
 impl Scene {
-    /// Casts a ray (unit direction) and shades the hit.
-    pub fn cast(&self, origin: [f32; 3], dir: [f32; 3], max_dist: f32) -> Option<Hit> {
-        self.cast_pixel(origin, dir, max_dist, 0.0)
-    }
-
-    /// [`Scene::cast`] for a camera pixel subtending `pixel_angle` radians: textures are
-    /// filtered to the pixel's footprint on the surface.
-    pub fn cast_pixel(&self, origin: [f32; 3], dir: [f32; 3], max_dist: f32, pixel_angle: f32) -> Option<Hit> {
+    /// Casts a ray (unit direction) for a camera pixel subtending `pixel_angle` radians and
+    /// shades the hit, textures filtered to the pixel's footprint on the surface.
+    pub fn cast(&self, origin: [f32; 3], dir: [f32; 3], max_dist: f32, pixel_angle: f32) -> Option<Hit> {
         let hit = self.bvh.cast(origin, dir, max_dist)?;
         let tri = hit.triangle as usize;
         let d = hit.t;
@@ -311,7 +302,7 @@ impl Scene {
             // The footprint grows with distance and with the incidence angle.
             let cos = dot(normal, dir).abs().max(0.05);
             let footprint = if self.point_sampled { 0.0 } else { d * pixel_angle / cos };
-            self.materials[m as usize].shade_filtered(u, v, footprint)
+            self.materials[m as usize].shade(u, v, footprint)
         };
         // Fixed sun plus sky light: static lighting, so brightness changes come from motion.
         let sun = [0.35f32, -0.45, 0.82];

@@ -173,8 +173,6 @@ pub struct World {
     pub builder: SceneBuilder,
     /// The camera path.
     pub path: Trajectory,
-    /// The motion the path was made with (`None` for a given trajectory).
-    pub motion: Option<Motion>,
 }
 
 /// Lays out a family for a seed, with the given motion or an explicit trajectory.
@@ -187,13 +185,7 @@ pub fn build(family: Family, seed: u64, duration: f64, motion: Option<Motion>, t
         Family::Room => room_structure(&mut b, &mut rng),
         Family::Clutter => clutter_structure(&mut b, &mut rng),
     };
-    let (path, motion) = match trajectory {
-        Some(t) => (t, None),
-        None => {
-            let m = resolve_motion(family, motion, seed);
-            (motion::generate(m, &stage.stage, duration, seed), Some(m))
-        }
-    };
+    let path = trajectory.unwrap_or_else(|| motion::generate(resolve_motion(family, motion, seed), &stage.stage, duration, seed));
     let clear = Clearance { centres: motion::centres(&path, duration), distance: stage.clearance };
     match family {
         Family::Street => street_objects(&mut b, &mut rng, &stage, &clear),
@@ -201,7 +193,7 @@ pub fn build(family: Family, seed: u64, duration: f64, motion: Option<Motion>, t
         Family::Room => room_objects(&mut b, &mut rng, &stage, &clear),
         Family::Clutter => clutter_objects(&mut b, &mut rng, &stage, &clear),
     }
-    World { builder: b, path, motion }
+    World { builder: b, path }
 }
 
 /// What a family's fixed structure leaves for the objects and the camera.
