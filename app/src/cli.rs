@@ -115,6 +115,19 @@ pub struct TrainRunArgs {
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Mirror half of the training sequences left-right (images, events, depth and poses), so
+    /// that depth cannot be learnt from pixel position alone.
+    #[arg(long)]
+    pub mirror: bool,
+    /// Weight of the camera-geometry losses of the supervised terms (pi3's: world points
+    /// composed from the predicted depth and poses, all-pairs relative poses, one fitted scale
+    /// shared by points and translations, which ties the translation to the depth); 0 = off.
+    /// In `distill` they join the --supervised terms.
+    #[arg(long, default_value_t = 0.0)]
+    pub geometry: f64,
+    /// Weight of the relative-translation term inside --geometry (pi3: 100).
+    #[arg(long, default_value_t = 100.0)]
+    pub relative_translation: f64,
 }
 
 /// `evrecon train-teacher`.
@@ -153,7 +166,9 @@ pub struct DistillArgs {
     #[command(flatten)]
     pub run: TrainRunArgs,
     /// The frozen RGB teacher: a model directory (config.json + weights.safetensors), e.g.
-    /// VGGT-1B converted, or a `train-teacher` run's `model/`.
+    /// VGGT-1B converted, or a `train-teacher` run's `model/`. The student starts from its
+    /// weights; with every distillation weight 0 (--cmfm 0 --stfd 0 --tcd 0, --camera 0) it
+    /// is only that starting point and is never run (supervised training of the student).
     #[arg(long)]
     pub teacher: PathBuf,
     /// Train every weight of the student (small models) instead of a LoRA adapter.
@@ -200,7 +215,20 @@ pub struct DistillArgs {
 #[derive(Debug, Args)]
 pub struct ReconstructArgs {
     /// A recording (any supported format) or a simulator folder (events.raw|txt + ground truth).
-    pub input: PathBuf,
+    #[arg(required_unless_present = "predictions", conflicts_with = "predictions")]
+    pub input: Option<PathBuf>,
+    /// Geometry from files instead of the network (alignment, checks, fusion, meshing and every
+    /// export still run): a previous run's predictions.safetensors, or the official VGGT demo's
+    /// predictions.npz (depth, depth_conf, extrinsic, intrinsic [, images, world_points,
+    /// world_points_conf]); several .npz files are chunks, chained as network chunks are
+    /// (consecutive files share frames: those with equal --frame-times, else --overlap).
+    #[arg(long, num_args = 1..)]
+    pub predictions: Vec<PathBuf>,
+    /// With --predictions of .npz files: the frames' times, one per line in microseconds, per
+    /// frame in file order (shared frames listed again in each file); without it frames are
+    /// timed by their index x --window-ms, which `eval` cannot match to ground truth.
+    #[arg(long, requires = "predictions")]
+    pub frame_times: Option<PathBuf>,
     /// Output folder (must not exist unless --force).
     #[arg(long, short)]
     pub out: PathBuf,
@@ -294,6 +322,13 @@ pub struct ReconstructArgs {
     /// --baselines` runs to show whether a model reads its input [none].
     #[arg(long, value_enum)]
     pub input_ablation: Option<crate::reconstruct::InputAblation>,
+    /// Where each frame's camera comes from: head (the camera head), point-map (fitted from
+    /// the frame's depth onto its point map, as DUSt3R initialises poses; the fitted scale is
+    /// a check that the two heads agree), icp (each frame tracked onto the previous one's depth
+    /// by point-to-plane ICP from the head's relative pose), or auto (per chunk, whichever
+    /// agrees best with the depth under the multi-view check) [auto].
+    #[arg(long, value_parser = parse_pose_source)]
+    pub poses: Option<evrecon_recon::poses::PoseSource>,
     /// Print a JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
@@ -559,4 +594,8 @@ pub struct SimulateArgs {
     /// Replace the output folder if it exists.
     #[arg(long)]
     pub force: bool,
+}
+
+fn parse_pose_source(s: &str) -> Result<evrecon_recon::poses::PoseSource, String> {
+    evrecon_recon::poses::PoseSource::parse(s).ok_or_else(|| format!("{s:?}: use head, point-map, icp or auto"))
 }

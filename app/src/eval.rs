@@ -304,6 +304,11 @@ fn print_table(v: &Value) {
             }
         }
     }
+    // The depth and the trajectory are aligned to the ground truth with their own scales; a
+    // model whose cameras move as far as its depth says they should gets a ratio near 1.
+    if let (Some(d), Some(t)) = (v["depth"]["scale"].as_f64(), v["trajectory"]["scale"].as_f64()) {
+        println!("scales to the ground truth: depth {d:.4}, trajectory {t:.4} (ratio {:.3})", t / d);
+    }
     if let Some(b) = v.get("baselines") {
         println!("beside the baselines (same frames)");
         println!("  {:<22} {:>9} {:>9} {:>9}", "", "absrel", "delta1", "ATE");

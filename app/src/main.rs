@@ -65,6 +65,7 @@ fn main() -> ExitCode {
         }
     };
     init_logging(cli.quiet, cli.verbose);
+    output::install_stop_handler();
     match try_main(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {

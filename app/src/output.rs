@@ -1,11 +1,61 @@
 //! Output folders that appear complete or not at all: everything is written into a staging
-//! folder beside the target and renamed into place at the end.
+//! folder beside the target and renamed into place at the end. A run that is stopped (Ctrl-C,
+//! SIGTERM, SIGHUP) removes its staging folders before it exits, and a staging folder left by
+//! a process that no longer runs (killed with SIGKILL, a crash of the machine) is removed by
+//! the next run that writes beside it.
 
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 use anyhow::Context;
 
 use crate::user_error;
+
+/// Staging folders of this process that are not committed yet: what a stop signal removes.
+static LIVE_STAGING: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+/// Exit status of a run stopped by a signal (the shell's 128 + SIGINT / SIGTERM convention
+/// is not known here; 130 says "interrupted").
+const EXIT_INTERRUPTED: i32 = 130;
+
+/// Installs the stop-signal handler (once, at start-up): it removes every live staging folder
+/// and exits, so that a stopped run leaves nothing behind.
+pub fn install_stop_handler() {
+    let _ = ctrlc::set_handler(|| {
+        let dirs = LIVE_STAGING.lock().map(|d| d.clone()).unwrap_or_default();
+        // Other threads may still be writing into them: retry until they are gone.
+        for d in dirs {
+            for _ in 0..20 {
+                if std::fs::remove_dir_all(&d).is_ok() || !d.exists() {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(25));
+            }
+        }
+        eprintln!("evrecon: stopped; partial output removed");
+        std::process::exit(EXIT_INTERRUPTED);
+    });
+}
+
+/// Whether the process `pid` still runs (Linux: /proc; elsewhere it is assumed to, so that
+/// nothing of a live run is ever removed).
+fn process_alive(pid: u32) -> bool {
+    if cfg!(target_os = "linux") { Path::new("/proc").join(pid.to_string()).exists() } else { true }
+}
+
+/// Removes `.NAME.partial-PID` folders in `parent` whose process is gone.
+fn remove_stale_staging(parent: &Path, name: &str) {
+    let prefix = format!(".{name}.partial-");
+    let Ok(entries) = std::fs::read_dir(parent) else { return };
+    for e in entries.flatten() {
+        let file_name = e.file_name();
+        let Some(pid) = file_name.to_str().and_then(|n| n.strip_prefix(&prefix)).and_then(|p| p.parse::<u32>().ok()) else { continue };
+        if pid != std::process::id() && !process_alive(pid) {
+            tracing::info!(folder = %e.path().display(), "removing the staging folder of a run that no longer runs");
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
 
 /// A staging folder for an output folder.
 pub struct StagedDir {
@@ -26,9 +76,13 @@ impl StagedDir {
             _ => PathBuf::from("."),
         };
         std::fs::create_dir_all(&parent).with_context(|| format!("creating {}", parent.display()))?;
+        remove_stale_staging(&parent, &name.to_string_lossy());
         let staging = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
         if staging.exists() {
             std::fs::remove_dir_all(&staging).ok();
+        }
+        if let Ok(mut live) = LIVE_STAGING.lock() {
+            live.push(staging.clone());
         }
         std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
         Ok(Self { target: target.to_path_buf(), staging, committed: false })
@@ -52,6 +106,9 @@ impl StagedDir {
 
 impl Drop for StagedDir {
     fn drop(&mut self) {
+        if let Ok(mut live) = LIVE_STAGING.lock() {
+            live.retain(|d| d != &self.staging);
+        }
         if !self.committed {
             let _ = std::fs::remove_dir_all(&self.staging);
         }

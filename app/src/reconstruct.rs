@@ -19,10 +19,11 @@ use evrecon_core::sim::folder::SimFolder;
 use evrecon_export::colmap::{ColmapFormat, build_model, write_model};
 use evrecon_export::glb::{GlbContent, write_glb};
 use evrecon_export::ply::{PlyEncoding, write_mesh, write_point_cloud};
-use evrecon_export::predictions::write_predictions;
+use evrecon_export::predictions::{PointMapData, read_predictions, read_vggt_npz, write_predictions};
 use evrecon_recon::align::{AlignOptions, ChunkChainer, LinkReport};
 use evrecon_recon::fusion::{Fusion, FusionOptions, FusionReport, extent_sample};
 use evrecon_recon::loops::{CorrectedFrames, LoopOptions, LoopReport, chunk_of_frames, close_loops};
+use evrecon_recon::poses::{PoseSource, TrackReport, apply_point_map_fit, fit_point_map, multiview_agreement, track_frames};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
@@ -93,6 +94,8 @@ pub struct Settings {
     pub tsdf: TsdfOptions,
     /// Baseline input instead of the events.
     pub input_ablation: InputAblation,
+    /// Where the cameras come from (head, point-map, auto).
+    pub poses: PoseSource,
 }
 
 impl Default for Settings {
@@ -119,6 +122,7 @@ impl Default for Settings {
             fusion: None,
             tsdf: TsdfOptions::default(),
             input_ablation: InputAblation::None,
+            poses: PoseSource::default(),
         }
     }
 }
@@ -169,6 +173,9 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
     if let Some(a) = args.input_ablation {
         s.input_ablation = a;
     }
+    if let Some(p) = args.poses {
+        s.poses = p;
+    }
     if !matches!(s.geometry.as_str(), "model" | "gt") {
         return Err(user_error(format!("--geometry {:?}: use model or gt", s.geometry)));
     }
@@ -196,6 +203,18 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
             return Err(user_error(format!("--voxel {v} must be >= 0 (0 = no downsampling)")));
         }
     }
+    if s.threads == Some(0) {
+        return Err(user_error("--threads 0: give at least 1 (leave it out for all cores)"));
+    }
+    if s.max_points == Some(0) {
+        return Err(user_error("--max-points 0: give at least 1 (leave it out for no cap)"));
+    }
+    // The tables: a bad value names its setting and where it came from.
+    let from = if sources.is_empty() { "the flags".to_string() } else { sources.join(" + ") };
+    let tables = [s.align.validate(), s.loops.validate(), s.tsdf.validate(), s.fusion.as_ref().map_or(Ok(()), |f| f.validate())];
+    if let Some(e) = tables.into_iter().find_map(Result::err) {
+        return Err(user_error(format!("{from}: {e}")));
+    }
     Ok((s, model_dir))
 }
 
@@ -215,6 +234,9 @@ struct Report {
     events_outside_frame: u64,
     timings_s: serde_json::Map<String, serde_json::Value>,
     alignment: Vec<LinkReport>,
+    /// Per network chunk, where its cameras came from (`--poses`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    poses: Vec<ChunkPoses>,
     /// Loop closure (absent unless asked for).
     #[serde(skip_serializing_if = "Option::is_none")]
     loop_closure: Option<LoopReport>,
@@ -276,12 +298,16 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         // Fails only if the pool was already built, which nothing before this does.
         let _ = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global();
     }
-    let sim = SimFolder::is_sim_folder(&args.input).then(|| SimFolder::open(&args.input)).transpose()?;
+    // What the run reads: the recording, or the first predictions file.
+    let input: PathBuf =
+        args.input.clone().or_else(|| args.predictions.first().cloned()).ok_or_else(|| user_error("give a recording or --predictions FILE"))?;
+    let from_files = !args.predictions.is_empty();
+    if from_files && s.geometry == "gt" {
+        return Err(user_error("--predictions replaces the network; --geometry gt reads a simulator folder instead: give one of them"));
+    }
+    let sim = (!from_files && SimFolder::is_sim_folder(&input)).then(|| SimFolder::open(&input)).transpose()?;
     if s.geometry == "gt" && sim.is_none() {
-        return Err(user_error(format!(
-            "--geometry gt needs a simulator folder; {} is not one (no frames.txt, poses.txt, intrinsics.toml)",
-            args.input.display()
-        )));
+        return Err(user_error(format!("--geometry gt needs a simulator folder; {} is not one (no frames.txt, poses.txt, intrinsics.toml)", input.display())));
     }
     let model_src = match (&args.model, &args.weights) {
         (None, None) if s.geometry == "model" => model_dir.map(|dir| {
@@ -291,22 +317,36 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         (None, None) => None,
         _ => Some(ModelSourceArgs { model: args.model.clone(), weights: args.weights.clone(), config: args.model_config.clone(), lora: args.lora.clone() }),
     };
-    if s.geometry == "model" && model_src.is_none() {
+    if s.geometry == "model" && model_src.is_none() && !from_files {
         return Err(user_error(NO_MODEL));
     }
+    let frame_times = args.frame_times.as_deref().map(read_frame_times).transpose()?;
     let staged = StagedDir::create(&args.out, args.force)?;
     let mut clock = Stopwatch(serde_json::Map::new(), Instant::now());
     let mut warnings = Vec::new();
     let mut report_model = None;
+    let mut pose_reports = Vec::new();
     // Frames go to a spill file in the staged folder as they are made, and every later pass
     // reads them back one at a time: memory does not grow with the recording.
     let mut store = FrameStore::create(&staged.path().join(".frames.spill")).map_err(user_error)?;
-    let scale = s.scale.map(nalgebra::Similarity3::from_scaling);
-    let source = if s.geometry == "gt" { "the ground truth" } else { "the network's output" };
+    // A previous run's predictions.safetensors holds its frames after --scale: applying it again
+    // would scale twice.
+    let already_scaled = from_files && !args.predictions.iter().any(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz")));
+    if already_scaled && s.scale.is_some() {
+        warnings.push("--scale is not applied to a predictions.safetensors: its frames are as the run that wrote it scaled them".into());
+    }
+    let scale = s.scale.filter(|_| !already_scaled).map(nalgebra::Similarity3::from_scaling);
+    let source = if s.geometry == "gt" {
+        "the ground truth"
+    } else if from_files {
+        "the predictions file"
+    } else {
+        "the network's output"
+    };
     let keep = |store: &mut FrameStore, mut f: FrameGeometry, image: Option<&[u8]>| -> anyhow::Result<()> {
         // NaN confidences or a non-finite pose mean broken weights or ground truth: say so
         // here, naming the input, rather than fuse garbage.
-        f.validate().map_err(|e| user_error(format!("{}: {e} in {source}", args.input.display())))?;
+        f.validate().map_err(|e| user_error(format!("{}: {e} in {source}", input.display())))?;
         if let Some(g) = &scale {
             evrecon_recon::align::transform_frame(&mut f, g);
         }
@@ -323,6 +363,11 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         clock.lap("load_ground_truth");
         let images: Vec<PathBuf> = sim.frames.iter().map(|f| f.rgb.clone()).collect();
         (Vec::new(), 0u64, 0u64, 0usize, Some([sim.camera.width, sim.camera.height]), None, ImageSource::Files(images))
+    } else if from_files {
+        let run = from_prediction_files(&args.predictions, frame_times.as_deref(), &s, &mut warnings, &mut |f, image| keep(&mut store, f, Some(image)))?;
+        clock.lap("read_predictions");
+        pose_reports = run.poses;
+        (run.links, 0, 0, run.chunks, None, Some(run.net_size), ImageSource::Stored)
     } else {
         let src = model_src.as_ref().expect("checked");
         let t = Instant::now();
@@ -339,12 +384,13 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         }));
         clock.lap("load_model");
         let run = run_network(&args, &s, sim.as_ref(), &model, quiet, &mut clock, &mut warnings, &mut |f, image| keep(&mut store, f, Some(image)))?;
+        pose_reports = run.poses;
         (run.links, run.events, run.cropped, run.chunks, Some(run.sensor), Some(run.net_size), ImageSource::Stored)
     };
     store.finish_writing().map_err(anyhow::Error::msg)?;
     store.sort_by_index();
     if store.is_empty() {
-        return Err(user_error(format!("{}: no frames in the selected time range", args.input.display())));
+        return Err(user_error(format!("{}: no frames in the selected time range", input.display())));
     }
     let mut loop_report = None;
     let corrected;
@@ -468,8 +514,14 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     outputs.push("report.json".into());
     let report = Report {
         evrecon_version: env!("CARGO_PKG_VERSION"),
-        input: args.input.display().to_string(),
-        geometry_source: if s.geometry == "gt" { "ground truth depth and poses of the simulator folder (no network)".into() } else { "network".into() },
+        input: input.display().to_string(),
+        geometry_source: if s.geometry == "gt" {
+            "ground truth depth and poses of the simulator folder (no network)".into()
+        } else if from_files {
+            format!("predictions files (no network): {}", args.predictions.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "))
+        } else {
+            "network".into()
+        },
         model: report_model,
         sensor,
         network_input: net_size,
@@ -479,12 +531,14 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         events_outside_frame: cropped,
         timings_s: clock.0.clone(),
         alignment: links,
+        poses: pose_reports,
         loop_closure: loop_report,
         fusion: fusion_report,
         mesh: mesh_report,
         scale: match (s.geometry.as_str(), s.scale) {
             ("gt", None) => "metric (ground truth)".into(),
             (_, Some(k)) => format!("metric: the given --scale {k} applied"),
+            _ if from_files => "as in the predictions files (chained into the first file's frame)".into(),
             _ => "up to scale: chunk 0's first camera, the network's normalised units (give --scale for metres)".into(),
         },
         outputs,
@@ -562,6 +616,7 @@ impl ImageSource {
 
 struct NetworkRun {
     links: Vec<LinkReport>,
+    poses: Vec<ChunkPoses>,
     events: u64,
     cropped: u64,
     chunks: usize,
@@ -590,7 +645,7 @@ fn run_network(
     }
     let file = match sim {
         Some(sim) => sim.events_file()?,
-        None => args.input.clone(),
+        None => args.input.clone().ok_or_else(|| user_error("no recording given"))?,
     };
     let input = InputArgs { file: file.clone(), format: args.format.clone(), geometry: args.sensor.clone(), columns: "auto".into(), time_unit: "auto".into() };
     let mut stream = input.open()?;
@@ -623,6 +678,7 @@ fn run_network(
     let mut builder = FrameBuilder::new(representation, map);
     let mut windows = Windows::new(stream, schedule);
     let mut chainer = ChunkChainer::new(s.align.clone());
+    let mut pose_reports = Vec::new();
     let mut buffer: Vec<EventFrame> = Vec::new();
     let mut first_index = 0usize;
     // Event frame images by frame index, until their frame leaves the chainer.
@@ -646,8 +702,11 @@ fn run_network(
                          clock: &mut Stopwatch|
      -> anyhow::Result<()> {
         clock.lap("event_frames");
-        let geoms = predict_chunk(model, buffer, first, width, height, s.points == "point-head", s.input_ablation)?;
+        let (raw, points) = predict_chunk(model, buffer, first, width, height, s.points == "point-head", s.input_ablation)?;
         clock.lap("network");
+        let (geoms, report) = choose_poses(raw, &points, s.poses, &s.align);
+        pose_reports.push(report);
+        clock.lap("poses");
         let aligned = chainer.push(geoms, next_overlap)?;
         clock.lap("alignment");
         emit(aligned, images)
@@ -682,12 +741,12 @@ fn run_network(
     let links = std::mem::take(&mut chainer.links);
     emit(chainer.finish(), &mut images)?;
     let cropped = builder.dropped_outside as u64;
-    Ok(NetworkRun { links, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height] })
+    Ok(NetworkRun { links, poses: pose_reports, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height] })
 }
 
 /// One network pass over a chunk of event frames: per frame, depth, confidence and camera
 /// (with `point_head`, depth = z of the point map in the frame's predicted camera and the
-/// point map's confidence).
+/// point map's confidence), and per frame the point map with its confidence.
 fn predict_chunk(
     model: &Vggt,
     frames: &[EventFrame],
@@ -696,7 +755,7 @@ fn predict_chunk(
     height: u32,
     point_head: bool,
     ablation: InputAblation,
-) -> anyhow::Result<Vec<FrameGeometry>> {
+) -> anyhow::Result<(Vec<FrameGeometry>, Vec<PointMapData>)> {
     let (w, h) = (width as usize, height as usize);
     let mut data = Vec::with_capacity(frames.len() * 3 * w * h);
     for (k, f) in frames.iter().enumerate() {
@@ -713,8 +772,9 @@ fn predict_chunk(
     let p = model.forward(&images, false)?;
     let s = frames.len();
     let depth: Vec<f32> = p.depth.flatten_all()?.to_vec1()?;
-    let conf: Vec<f32> = if point_head { p.world_points_conf.flatten_all()?.to_vec1()? } else { p.depth_conf.flatten_all()?.to_vec1()? };
-    let points: Vec<f32> = if point_head { p.world_points.flatten_all()?.to_vec1()? } else { Vec::new() };
+    let point_conf: Vec<f32> = p.world_points_conf.flatten_all()?.to_vec1()?;
+    let conf: Vec<f32> = if point_head { point_conf.clone() } else { p.depth_conf.flatten_all()?.to_vec1()? };
+    let points: Vec<f32> = p.world_points.flatten_all()?.to_vec1()?;
     let enc: Vec<f32> = p.pose_enc_list.last().context("no pose encoding")?.flatten_all()?.to_vec1()?;
     let px = w * h;
     let mut out = Vec::with_capacity(s);
@@ -746,5 +806,281 @@ fn predict_chunk(
             colors: Some(f.to_rgb8().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()),
         });
     }
-    Ok(out)
+    let maps = (0..s)
+        .map(|k| PointMapData {
+            points: points[k * px * 3..(k + 1) * px * 3].chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            confidence: point_conf[k * px..(k + 1) * px].to_vec(),
+        })
+        .collect();
+    Ok((out, maps))
+}
+
+/// What `--poses` made of one chunk (report.json's `poses`).
+#[derive(Clone, Debug, Serialize)]
+struct ChunkPoses {
+    /// First frame of the chunk.
+    first_frame: usize,
+    /// The pose source used for the chunk's frames.
+    chosen: &'static str,
+    /// Multi-view agreement (fraction of sampled pixels that another frame of the chunk
+    /// confirms within the fusion's relative depth tolerance) of the head's poses.
+    agreement_head: Option<f64>,
+    /// The same for the point-map poses (absent when not computed).
+    agreement_point_map: Option<f64>,
+    /// The same for the ICP-tracked poses (absent when not computed).
+    agreement_icp: Option<f64>,
+    /// Median, min and max over the frames of the point-map fit's scale (point map / depth;
+    /// 1 where the depth and point heads agree on scale).
+    point_map_scale: Option<[f64; 3]>,
+    /// Median of the fits' median residuals (relative to the point map's radius).
+    point_map_median_residual: Option<f64>,
+    /// Frames whose point-map fit failed (too few valid pixels, degenerate) and kept the
+    /// head's pose.
+    point_map_failed: usize,
+    /// What tracking made of the chunk (absent when not computed).
+    icp: Option<TrackReport>,
+}
+
+/// Relative depth tolerance of the pose choice: the fusion check's default (1 %) is too strict
+/// for a small network's depth, and the choice needs a signal for both candidates.
+const POSE_AGREEMENT_TOLERANCE: f64 = 0.05;
+
+/// Sampling stride of the agreement check: about 600 pixels a frame.
+fn agreement_stride(frame: &FrameGeometry) -> usize {
+    (frame.depth.len() / 600).max(1)
+}
+
+/// Applies `--poses` to one chunk: the head's frames as predicted, every frame's pose fitted
+/// onto its point map, the frames tracked on their depth (ICP), or (auto) whichever of these
+/// the multi-view check prefers.
+fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: PoseSource, align: &AlignOptions) -> (Vec<FrameGeometry>, ChunkPoses) {
+    let first_frame = head.first().map_or(0, |f| f.index);
+    let stride = head.first().map_or(1, agreement_stride);
+    let mut report = ChunkPoses {
+        first_frame,
+        chosen: "head",
+        agreement_head: None,
+        agreement_point_map: None,
+        agreement_icp: None,
+        point_map_scale: None,
+        point_map_median_residual: None,
+        point_map_failed: 0,
+        icp: None,
+    };
+    if source == PoseSource::Head {
+        return (head, report);
+    }
+    let mut candidates: Vec<(&'static str, Vec<FrameGeometry>, Option<f64>)> = Vec::new();
+    if matches!(source, PoseSource::PointMap | PoseSource::Auto) && maps.len() == head.len() {
+        let mut fitted = head.clone();
+        let (mut scales, mut residuals) = (Vec::new(), Vec::new());
+        for (f, m) in fitted.iter_mut().zip(maps) {
+            match fit_point_map(f, &m.points, &m.confidence, align) {
+                Some(fit) => {
+                    scales.push(fit.scale);
+                    residuals.push(fit.fit.median_residual);
+                    apply_point_map_fit(f, &fit.fit.transform);
+                }
+                None => report.point_map_failed += 1,
+            }
+        }
+        let median = |v: &mut Vec<f64>| -> Option<f64> {
+            v.sort_by(f64::total_cmp);
+            (!v.is_empty()).then(|| v[v.len() / 2])
+        };
+        report.point_map_median_residual = median(&mut residuals);
+        if let Some(m) = median(&mut scales) {
+            report.point_map_scale = Some([m, scales[0], scales[scales.len() - 1]]);
+        }
+        report.agreement_point_map = multiview_agreement(&fitted, stride, POSE_AGREEMENT_TOLERANCE);
+        candidates.push(("point-map", fitted, report.agreement_point_map));
+    }
+    if matches!(source, PoseSource::Icp | PoseSource::Auto) {
+        let mut tracked = head.clone();
+        report.icp = Some(track_frames(&mut tracked, ICP_ITERATIONS, ICP_MIN_INLIERS));
+        report.agreement_icp = multiview_agreement(&tracked, stride, POSE_AGREEMENT_TOLERANCE);
+        candidates.push(("icp", tracked, report.agreement_icp));
+    }
+    if source != PoseSource::Auto {
+        if let Some((name, frames, _)) = candidates.pop() {
+            report.chosen = name;
+            return (frames, report);
+        }
+        return (head, report);
+    }
+    report.agreement_head = multiview_agreement(&head, stride, POSE_AGREEMENT_TOLERANCE);
+    // Ties (or no signal) keep the head: it is what the network was trained to predict.
+    let mut best = (report.agreement_head.unwrap_or(0.0), None);
+    for (k, (_, _, a)) in candidates.iter().enumerate() {
+        if a.unwrap_or(0.0) > best.0 {
+            best = (a.unwrap_or(0.0), Some(k));
+        }
+    }
+    match best.1 {
+        Some(k) => {
+            let (name, frames, _) = candidates.swap_remove(k);
+            report.chosen = name;
+            (frames, report)
+        }
+        None => (head, report),
+    }
+}
+
+/// ICP iterations per frame of `--poses icp` (Open3D's RGB-D odometry runs 20 / 10 / 5 over
+/// its pyramid; one level of 30 reaches the same fits on these depth sizes).
+const ICP_ITERATIONS: usize = 30;
+/// Inlier ratio below which a frame's ICP fit is not trusted and the head's relative pose stays.
+const ICP_MIN_INLIERS: f64 = 0.3;
+
+/// Reads `--frame-times`: one integer time in microseconds per non-empty line.
+fn read_frame_times(path: &Path) -> anyhow::Result<Vec<i64>> {
+    let text = std::fs::read_to_string(path).map_err(|e| user_error(format!("{}: {e}", path.display())))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            l.trim().parse::<i64>().map_err(|_| user_error(format!("{}: line {}: {:?} is not a time in microseconds", path.display(), i + 1, l.trim())))
+        })
+        .collect()
+}
+
+/// The image COLMAP gets for a frame: its colours, or (a file without any) its inverse depth
+/// as grey, so that the model stays complete and a viewer shows something true.
+fn frame_image(f: &FrameGeometry) -> Vec<u8> {
+    if let Some(c) = &f.colors {
+        return c.iter().flatten().copied().collect();
+    }
+    let inv: Vec<f32> = f.depth.iter().map(|d| if *d > 0.0 && d.is_finite() { 1.0 / d } else { 0.0 }).collect();
+    let max = inv.iter().copied().fold(0f32, f32::max).max(1e-12);
+    inv.iter().flat_map(|v| [(v / max * 255.0).round() as u8; 3]).collect()
+}
+
+/// What reading predictions files made.
+struct FilesRun {
+    links: Vec<LinkReport>,
+    poses: Vec<ChunkPoses>,
+    chunks: usize,
+    net_size: [u32; 2],
+}
+
+/// Geometry from `--predictions`: one evrecon predictions.safetensors (already one aligned
+/// scene: its frames go to `keep` as they are), or VGGT .npz chunks chained as network chunks
+/// are (shared frames found by equal frame times, else `--overlap`), each through `--poses`.
+fn from_prediction_files(
+    files: &[PathBuf],
+    times: Option<&[i64]>,
+    s: &Settings,
+    warnings: &mut Vec<String>,
+    keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
+) -> anyhow::Result<FilesRun> {
+    let is_npz = |p: &Path| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz"));
+    if !files.iter().any(|p| is_npz(p)) {
+        let [file] = files else {
+            return Err(user_error("--predictions: give one predictions.safetensors (a whole scene), or .npz chunks"));
+        };
+        if times.is_some() {
+            return Err(user_error("--frame-times: a predictions.safetensors carries its frame times"));
+        }
+        let (frames, _) = read_predictions(file).map_err(|e| user_error(e.to_string()))?;
+        let first = frames.first().map(|f| [f.camera.width, f.camera.height]).unwrap_or_default();
+        for f in frames {
+            let image = frame_image(&f);
+            keep(f, &image)?;
+        }
+        return Ok(FilesRun { links: Vec::new(), poses: Vec::new(), chunks: 1, net_size: first });
+    }
+    if let Some(p) = files.iter().find(|p| !is_npz(p)) {
+        return Err(user_error(format!("{}: chunks must all be .npz (a predictions.safetensors is a whole scene: give it alone)", p.display())));
+    }
+    if times.is_none() {
+        warnings.push(format!("--predictions without --frame-times: frames are timed by index x {} ms, which no ground truth matches", s.window_ms));
+    }
+    let mut chainer = ChunkChainer::new(s.align.clone());
+    let mut poses = Vec::new();
+    let (mut next_time, mut first_index) = (0usize, 0usize);
+    let mut previous: Vec<(usize, i64)> = Vec::new(); // (index, time) of the last chunk's frames
+    let mut net_size = [0u32; 2];
+    let window_us = (s.window_ms * 1000.0).round() as i64;
+    let mut loaded = Vec::new();
+    for file in files {
+        let (mut frames, maps) = read_vggt_npz(file, None).map_err(|e| user_error(e.to_string()))?;
+        let n = frames.len();
+        // The file's own times: the next n of --frame-times.
+        let own: Option<Vec<i64>> = match times {
+            Some(t) => {
+                let slice = t.get(next_time..next_time + n).ok_or_else(|| {
+                    user_error(format!("--frame-times holds {} times; {} needs {} more from line {}", t.len(), file.display(), n, next_time + 1))
+                })?;
+                next_time += n;
+                Some(slice.to_vec())
+            }
+            None => None,
+        };
+        if let Some(t) = &own {
+            if let Some(k) = (1..t.len()).find(|&k| t[k] <= t[k - 1]) {
+                return Err(user_error(format!(
+                    "--frame-times: the times of {} are not increasing ({} then {} at its frames {} and {})",
+                    file.display(),
+                    t[k - 1],
+                    t[k],
+                    k - 1,
+                    k
+                )));
+            }
+        }
+        // Shared frames: the longest tail of the previous chunk whose times begin this one,
+        // else --overlap.
+        let shared = match (&own, previous.is_empty()) {
+            (_, true) => 0,
+            (Some(t), false) => {
+                (1..=previous.len().min(n)).rev().find(|&k| previous[previous.len() - k..].iter().zip(t).all(|((_, p), q)| p == q)).unwrap_or(0)
+            }
+            (None, false) => s.overlap.min(n.saturating_sub(1)).min(previous.len()),
+        };
+        let start_of_shared = previous.len() - shared;
+        if !previous.is_empty() && shared == 0 {
+            return Err(user_error(format!(
+                "{}: shares no frame with the previous file (equal --frame-times, or --overlap): chunks cannot be chained without shared frames",
+                file.display()
+            )));
+        }
+        for (k, f) in frames.iter_mut().enumerate() {
+            f.index = if k < shared { previous[start_of_shared + k].0 } else { first_index + k - shared };
+            f.t_us = own.as_ref().map_or(f.index as i64 * window_us, |t| t[k]);
+        }
+        first_index += n - shared;
+        previous = frames.iter().map(|f| (f.index, f.t_us)).collect();
+        net_size = frames.first().map(|f| [f.camera.width, f.camera.height]).unwrap_or(net_size);
+        loaded.push((file.clone(), frames, maps, shared));
+    }
+    if let Some(t) = times {
+        if next_time != t.len() {
+            return Err(user_error(format!("--frame-times holds {} times but the files have {next_time} frames", t.len())));
+        }
+    }
+    let count = loaded.len();
+    for k in 0..count {
+        let (file, frames, maps, _) = std::mem::replace(&mut loaded[k], (PathBuf::new(), Vec::new(), None, 0));
+        let next_shared = loaded.get(k + 1).map_or(0, |l| l.3);
+        let (frames, report) = match &maps {
+            Some(m) => choose_poses(frames, m, s.poses, &s.align),
+            None => {
+                if s.poses == PoseSource::PointMap {
+                    return Err(user_error(format!("{}: --poses point-map needs world_points and world_points_conf in the file", file.display())));
+                }
+                // Without point maps auto weighs the head against ICP only.
+                choose_poses(frames, &[], s.poses, &s.align)
+            }
+        };
+        poses.push(report);
+        for f in chainer.push(frames, next_shared).map_err(|e| user_error(format!("{}: {e}", file.display())))? {
+            let image = frame_image(&f);
+            keep(f, &image)?;
+        }
+    }
+    for f in chainer.finish() {
+        let image = frame_image(&f);
+        keep(f, &image)?;
+    }
+    Ok(FilesRun { links: std::mem::take(&mut chainer.links), poses, chunks: count, net_size })
 }

@@ -29,7 +29,13 @@ fn sim_folders(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
             continue;
         }
         let entries = std::fs::read_dir(p).map_err(|e| user_error(format!("{}: {e}", p.display())))?;
-        let mut found: Vec<PathBuf> = entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|d| SimFolder::is_sim_folder(d)).collect();
+        // Hidden entries are skipped: `.NAME.partial-PID` is a simulation still being written.
+        let mut found: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok())
+            .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
+            .map(|e| e.path())
+            .filter(|d| SimFolder::is_sim_folder(d))
+            .collect();
         if found.is_empty() {
             return Err(user_error(format!("{}: neither a simulator folder nor a folder of them (make some with `evrecon simulate --fps 20`)", p.display())));
         }
@@ -63,7 +69,18 @@ fn options(run: &TrainRunArgs) -> TrainOptions {
         optimizer: AdamWConfig { lr: run.lr, weight_decay: run.weight_decay, clip_norm: run.clip, ..Default::default() },
         warmup: run.warmup,
         seed: run.seed,
+        mirror: run.mirror,
     }
+}
+
+/// Checks the loss weights every training command shares.
+fn check_geometry(run: &TrainRunArgs) -> anyhow::Result<()> {
+    for (name, v) in [("--geometry", run.geometry), ("--relative-translation", run.relative_translation)] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(user_error(format!("{name} {v}: must be a number >= 0")));
+        }
+    }
+    Ok(())
 }
 
 fn prepare_out(run: &TrainRunArgs) -> anyhow::Result<()> {
@@ -352,6 +369,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
     if !(args.camera_delta > 0.0 && args.camera_delta.is_finite()) {
         return Err(user_error(format!("--camera-delta {}: must be a positive number", args.camera_delta)));
     }
+    check_geometry(run)?;
     prepare_out(run)?;
     let data = load_recordings(&run.data, &config, run)?;
     let model = match &args.init {
@@ -370,6 +388,8 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
         points: args.point_weight,
         alpha: args.conf_alpha,
         camera_delta: args.camera_delta,
+        geometry: run.geometry,
+        relative_translation: run.relative_translation,
         ..Default::default()
     };
     let mut trainer = Trainer::new(&model.model, vars.clone(), Task::Teacher(loss), &data, options(run)).map_err(user_error)?;
@@ -418,11 +438,6 @@ fn plot_legend(csv: &Path) -> serde_json::Value {
 /// `evrecon distill`.
 pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     let run = &args.run;
-    prepare_out(run)?;
-    let teacher = Vggt::load_dir(&args.teacher, &Device::Cpu)?;
-    let config = teacher.config.clone();
-    let data = load_recordings(&run.data, &config, run)?;
-    let weights_path = args.teacher.join(WEIGHTS_FILE);
     let loss = DistillLossConfig {
         mix_rate: args.mix_rate,
         cmfm: args.cmfm,
@@ -432,13 +447,32 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
         camera: args.camera,
         camera_delta: args.camera_delta,
         supervised: args.supervised,
+        geometry: run.geometry,
+        relative_translation: run.relative_translation,
     };
+    check_geometry(run)?;
+    if run.geometry != 0.0 && args.supervised == 0.0 {
+        return Err(user_error("--geometry: the camera-geometry losses are part of the supervised terms; give --supervised W too"));
+    }
+    if !loss.uses_teacher() && args.supervised == 0.0 {
+        return Err(user_error("every loss weight is 0 (--cmfm, --stfd, --tcd, --camera, --supervised): nothing to train"));
+    }
     if !(args.supervised >= 0.0 && args.supervised.is_finite()) {
         return Err(user_error(format!("--supervised {}: must be a number >= 0", args.supervised)));
     }
     if !(0.0..=1.0).contains(&args.mix_rate) {
         return Err(user_error(format!("--mix-rate {}: must be in [0, 1]", args.mix_rate)));
     }
+    for (name, v) in [("--cmfm", args.cmfm), ("--stfd", args.stfd), ("--tcd", args.tcd), ("--camera", args.camera)] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(user_error(format!("{name} {v}: must be a number >= 0")));
+        }
+    }
+    prepare_out(run)?;
+    let teacher = Vggt::load_dir(&args.teacher, &Device::Cpu)?;
+    let config = teacher.config.clone();
+    let data = load_recordings(&run.data, &config, run)?;
+    let weights_path = args.teacher.join(WEIGHTS_FILE);
     // The student: a trainable copy of the teacher (full) or the teacher plus LoRA variables.
     let (student_full, student_lora) = if args.full {
         let base = candle_core::safetensors::load(&weights_path, &Device::Cpu).with_context(|| format!("reading {}", weights_path.display()))?;

@@ -123,3 +123,36 @@ fn simulate_refuses_bad_flags() {
     assert_eq!(r.status.code(), Some(2));
     assert!(!dir.path().join("s").exists());
 }
+
+/// The staging folders (`.NAME.partial-PID`) of `parent`.
+fn staging_folders(parent: &std::path::Path) -> Vec<String> {
+    std::fs::read_dir(parent).unwrap().filter_map(|e| e.ok()?.file_name().into_string().ok()).filter(|n| n.contains(".partial-")).collect()
+}
+
+#[cfg(unix)]
+#[test]
+fn a_stopped_run_leaves_no_partial_output_and_stale_staging_is_cleared() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("sim");
+    // A long simulation, stopped with SIGTERM once its staging folder exists.
+    let mut child = bin().args(["simulate", "-q", "--scene", "street", "--duration", "60", "--out"]).arg(&out_dir).spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    while staging_folders(tmp.path()).is_empty() {
+        assert!(t0.elapsed().as_secs() < 60, "no staging folder appeared");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let killed = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(killed.success());
+    let status = child.wait().unwrap();
+    assert!(!status.success(), "a stopped run must not exit 0");
+    assert!(staging_folders(tmp.path()).is_empty(), "left behind: {:?}", staging_folders(tmp.path()));
+    assert!(!out_dir.exists());
+    // A staging folder of a process that is gone (SIGKILL, a crash) goes with the next run.
+    let stale = tmp.path().join(".sim.partial-4000000000");
+    std::fs::create_dir_all(stale.join("frames")).unwrap();
+    let out = bin().args(["simulate", "-q", "--scene", "orbit", "--duration", "0.2", "--resolution", "64x48", "--out"]).arg(&out_dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(!stale.exists(), "the stale staging folder is still there");
+    assert!(out_dir.join("scene.toml").is_file());
+}

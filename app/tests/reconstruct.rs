@@ -355,3 +355,27 @@ fn the_shipped_model_reconstructs_the_street_sample() {
     assert!(eval["depth"]["delta1"].as_f64().unwrap() >= 0.85, "{eval}");
     assert!(eval["trajectory"]["ate"].as_f64().unwrap() < 0.8, "{eval}");
 }
+
+#[test]
+fn settings_out_of_range_name_the_setting_and_write_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (toml, setting) in [
+        ("[tsdf]\nvoxel = 0.0\n", "[tsdf] voxel = 0"),
+        ("[align]\nmax_correspondences = 0\n", "[align] max_correspondences = 0"),
+        ("[fusion]\nconf_percentile = 150.0\n", "[fusion] conf_percentile = 150"),
+        ("[loops]\nmax_chunks = 0\n", "[loops] max_chunks = 0"),
+        ("[fusion.consistency]\nneighbours = 0\n", "[fusion.consistency] neighbours = 0"),
+    ] {
+        let cfg = tmp.path().join("run.toml");
+        std::fs::write(&cfg, toml).unwrap();
+        let out_dir = tmp.path().join("out");
+        let out = run(&["reconstruct", "-q", "--geometry", "gt", "--config"], &[&cfg, &samples().join("street"), Path::new("--out"), &out_dir]);
+        assert_eq!(out.status.code(), Some(2), "{toml}");
+        let msg = String::from_utf8_lossy(&out.stderr);
+        assert!(msg.contains(setting) && msg.contains("run.toml"), "{toml}: {msg}");
+        assert!(!out_dir.exists());
+    }
+    let out = run(&["reconstruct", "-q", "--geometry", "gt", "--threads", "0"], &[&samples().join("street"), Path::new("--out"), &tmp.path().join("t")]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--threads 0"));
+}

@@ -147,7 +147,7 @@ mod tests {
 
 /// The start of a safetensors file (u64 header length, then the JSON header padded with
 /// spaces so the data starts 8-byte aligned, as the reference writer does) for tensors laid
-/// out back to back in `tensors` order: `(name, dtype, shape)`, dtype `F32`, `F64` or `I64`.
+/// out back to back in `tensors` order: `(name, dtype, shape)`, dtype `U8`, `F32`, `F64` or `I64`.
 /// For writers that stream the data after it; the `safetensors` crate serialises only from
 /// memory.
 pub fn safetensors_prefix(metadata: &BTreeMap<String, String>, tensors: &[(&str, &str, Vec<usize>)]) -> std::io::Result<Vec<u8>> {
@@ -158,6 +158,7 @@ pub fn safetensors_prefix(metadata: &BTreeMap<String, String>, tensors: &[(&str,
     let mut offset = 0usize;
     for (name, dtype, shape) in tensors {
         let size = match *dtype {
+            "U8" => 1,
             "F32" => 4,
             "F64" | "I64" => 8,
             other => return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("safetensors_prefix: dtype {other} not supported"))),

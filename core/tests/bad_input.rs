@@ -215,3 +215,23 @@ proptest! {
         let _ = decode(&p);
     }
 }
+
+/// One timestamp corrupted to ~2^62 us (a flipped high bit) is an error naming the file and
+/// the event, not a recording of 146,000 years whose empty windows run without end.
+#[test]
+fn an_absurd_forward_jump_in_time_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = "0 1 1 1\n1000 2 1 0\n2000 3 1 1\n4611686018427387904 4 1 1\n3000 5 1 0\n";
+    let p = write(dir.path(), "jump.txt", text.as_bytes());
+    let opts = OpenOptions { geometry: Some(events::Geometry { width: 8, height: 8 }), ..Default::default() };
+    let e = match events::open_with(&p, &opts).and_then(|mut s| s.read_all()) {
+        Ok(b) => panic!("expected an error, got {} events", b.len()),
+        Err(e) => e,
+    };
+    assert!(matches!(e, EventError::TimeJump { index: 3, .. }), "{e:?}");
+    let msg = e.to_string();
+    assert!(msg.contains("jump.txt") && msg.contains("event 3") && msg.contains("corrupt"), "{msg}");
+    // A long but plausible pause (an hour) is data.
+    let p = write(dir.path(), "pause.txt", b"0 1 1 1\n3600000000 2 1 0\n");
+    assert_eq!(events::open_with(&p, &opts).unwrap().read_all().unwrap().len(), 2);
+}

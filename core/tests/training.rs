@@ -118,6 +118,59 @@ fn teacher_losses_match_finite_differences() {
     let eval = || train::teacher_loss(&model.model, &batch, &smooth).unwrap();
     let n = check_term("camera", &vars, &eval);
     assert!(n >= 4, "smooth-L1 camera: only {n} entries had a gradient to compare");
+    // The camera-geometry terms (composed points, all-pairs relative poses, fitted scale).
+    let geo = TeacherLossConfig { geometry: 1.0, ..TeacherLossConfig::default() };
+    let eval = || train::teacher_loss(&model.model, &batch, &geo).unwrap();
+    for term in ["geo_points", "rel_rotation", "rel_translation"] {
+        let n = check_term(term, &vars, &eval);
+        println!("{term}: {n} gradient entries match");
+        assert!(n >= 3, "{term}: only {n} entries had a gradient to compare");
+    }
+}
+
+/// The geometry terms are zero on the ground truth itself, at any global scale, mirrored or
+/// not (so the mirrored batch's depth, rays, points and poses agree with each other), and
+/// not zero when the translations are wrong.
+#[test]
+fn pose_geometry_is_zero_on_ground_truth_at_any_scale() {
+    use evrecon_core::model::train::losses::pose_geometry;
+    let rec = recording(4);
+    for mirror in [false, true] {
+        let b = SequenceBatch::augmented(&rec, 0, 3, mirror, DType::F64, &Device::Cpu).unwrap();
+        let enc = b.pose_enc.squeeze(0).unwrap();
+        for scale in [1.0, 2.5] {
+            let t = (enc.narrow(1, 0, 3).unwrap() * scale).unwrap();
+            let scaled = Tensor::cat(&[t, enc.narrow(1, 3, 6).unwrap()], 1).unwrap();
+            let g = pose_geometry(&(&b.depth * scale).unwrap(), &scaled, &b.rays, &b.points, &enc, &b.mask).unwrap();
+            // The batch is built from f32 data: points recomposed from f32 depth, rays and
+            // quaternions agree with the f32 ground-truth points to ~1e-7 relative.
+            for (name, v, tol) in [("points", &g.points, 1e-5), ("rotation", &g.rotation, 1e-9), ("translation", &g.translation, 1e-9)] {
+                let v = scalar(v);
+                assert!(v.abs() < tol, "mirror {mirror}, scale {scale}: {name} term {v} on the ground truth");
+            }
+        }
+        // Translations of the wrong length against the depth: both terms see it.
+        let t = (enc.narrow(1, 0, 3).unwrap() * 0.3).unwrap();
+        let short = Tensor::cat(&[t, enc.narrow(1, 3, 6).unwrap()], 1).unwrap();
+        let g = pose_geometry(&b.depth, &short, &b.rays, &b.points, &enc, &b.mask).unwrap();
+        assert!(scalar(&g.points) > 1e-3 && scalar(&g.translation) > 1e-6, "mirror {mirror}: under-moving cameras not penalised");
+    }
+    // Mirroring keeps the normalisation and flips x of every point.
+    let plain = SequenceBatch::new(&rec, 0, 3, DType::F64, &Device::Cpu).unwrap();
+    let flipped = SequenceBatch::augmented(&rec, 0, 3, true, DType::F64, &Device::Cpu).unwrap();
+    assert!((plain.scale - flipped.scale).abs() < 1e-12);
+    let p: Vec<f64> = plain.points.flatten_all().unwrap().to_vec1().unwrap();
+    let f: Vec<f64> = flipped.points.flatten_all().unwrap().to_vec1().unwrap();
+    let (h, w) = (H, W);
+    for s in 0..3 {
+        for y in 0..h {
+            for x in 0..w {
+                let a = ((s * h + y) * w + x) * 3;
+                let b = ((s * h + y) * w + (w - 1 - x)) * 3;
+                assert!((p[a] + f[b]).abs() < 1e-9 && (p[a + 1] - f[b + 1]).abs() < 1e-9 && (p[a + 2] - f[b + 2]).abs() < 1e-9);
+            }
+        }
+    }
 }
 
 /// A frozen teacher (constant tensors) and a student starting from it, both f64.

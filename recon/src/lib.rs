@@ -7,4 +7,6 @@ pub mod baselines;
 pub mod fusion;
 pub mod loops;
 pub mod metrics;
+pub mod poses;
+pub mod settings;
 pub mod tsdf;

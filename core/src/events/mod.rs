@@ -24,6 +24,7 @@ mod hdf5;
 pub use h5_writer::DsecWriter;
 mod nmnist;
 mod npy;
+pub use npy::read_float_array;
 mod raw_header;
 mod text;
 
@@ -294,6 +295,26 @@ pub enum EventError {
         /// The tolerated backward step.
         tolerance_us: i64,
     },
+    /// Time jumps forward by more than any recording pauses: a corrupt timestamp (a flipped
+    /// high bit reads as ~2^63 us), which would otherwise make every later stage run for as
+    /// long as the jump, not as long as the data.
+    #[error(
+        "{path}: event {index} jumps forward in time by {:.1} s (t = {t_us} us after {previous_us} us; at most {:.0} s are accepted): the timestamp is corrupt; cut the file before it (--t-end) or repair it",
+        (*t_us as f64 - *previous_us as f64) / 1e6,
+        *max_gap_us as f64 / 1e6
+    )]
+    TimeJump {
+        /// The file.
+        path: PathBuf,
+        /// Index of the offending event in the stream.
+        index: u64,
+        /// Its time.
+        t_us: i64,
+        /// The largest time seen before it.
+        previous_us: i64,
+        /// The largest forward step accepted.
+        max_gap_us: i64,
+    },
     /// The HDF5 layer refused the file.
     #[error("{path}: HDF5 {dataset}: {why}")]
     Hdf5 {
@@ -351,11 +372,24 @@ pub struct OpenOptions {
     /// Backward time steps up to this many microseconds are kept and counted (EVT3 streams
     /// interleave slightly out-of-order TIME_LOW words); larger steps are an error.
     pub time_jitter_tolerance_us: i64,
+    /// Forward steps in time larger than this (microseconds) between consecutive events are an
+    /// error ([`EventError::TimeJump`]): no recording pauses for days, a corrupt timestamp does.
+    pub max_forward_gap_us: i64,
 }
+
+/// The default [`OpenOptions::max_forward_gap_us`]: 24 hours.
+pub const DEFAULT_MAX_FORWARD_GAP_US: i64 = 24 * 3600 * 1_000_000;
 
 impl Default for OpenOptions {
     fn default() -> Self {
-        Self { format: None, geometry: None, text: TextOptions::default(), batch_events: DEFAULT_BATCH_EVENTS, time_jitter_tolerance_us: 1000 }
+        Self {
+            format: None,
+            geometry: None,
+            text: TextOptions::default(),
+            batch_events: DEFAULT_BATCH_EVENTS,
+            time_jitter_tolerance_us: 1000,
+            max_forward_gap_us: DEFAULT_MAX_FORWARD_GAP_US,
+        }
     }
 }
 
@@ -381,6 +415,7 @@ pub struct EventStream {
     decoder: Box<dyn Decoder>,
     batch_events: usize,
     tolerance_us: i64,
+    max_gap_us: i64,
     max_t: i64,
     emitted: u64,
     outside_sensor: u64,
@@ -461,7 +496,8 @@ impl EventStream {
         if clean {
             for i in 0..n {
                 let t = out.t[i];
-                let ok = t >= max_t && out.x[i] < w && out.y[i] < h;
+                let jump = max_t != i64::MIN && t.saturating_sub(max_t) > self.max_gap_us;
+                let ok = t >= max_t && !jump && out.x[i] < w && out.y[i] < h;
                 max_t = max_t.max(t);
                 if !ok {
                     clean = false;
@@ -482,6 +518,15 @@ impl EventStream {
                     continue;
                 }
                 self.seek_to = None;
+            }
+            if self.max_t != i64::MIN && t.saturating_sub(self.max_t) > self.max_gap_us {
+                return Err(EventError::TimeJump {
+                    path: self.info.path.clone(),
+                    index: self.emitted + k as u64,
+                    t_us: t,
+                    previous_us: self.max_t,
+                    max_gap_us: self.max_gap_us,
+                });
             }
             if t < self.max_t {
                 if self.max_t.saturating_sub(t) > self.tolerance_us {
@@ -558,6 +603,7 @@ pub fn open_with(path: impl AsRef<Path>, options: &OpenOptions) -> Result<EventS
         decoder,
         batch_events: options.batch_events.max(1),
         tolerance_us: options.time_jitter_tolerance_us.max(0),
+        max_gap_us: options.max_forward_gap_us.max(1),
         max_t: i64::MIN,
         emitted: 0,
         outside_sensor: 0,

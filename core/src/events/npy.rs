@@ -288,6 +288,26 @@ fn read_header(r: &mut impl Read, what: &str) -> std::result::Result<NpyHeader, 
     Ok(NpyHeader { fields, scalar, itemsize, shape, data_offset: (pre_len + len) as u64 })
 }
 
+/// Reads one plain (non-structured) float or integer `.npy` array from `r` as f32, with its
+/// shape: the predictions files of other tools (the VGGT demo's `predictions.npz` members).
+/// `what` names the array in errors; arrays of more than `max_elements` values are refused
+/// before anything is allocated for them.
+pub fn read_float_array(r: &mut impl Read, what: &str, max_elements: u64) -> std::result::Result<(Vec<usize>, Vec<f32>), String> {
+    let h = read_header(r, what)?;
+    let Some(scalar) = h.scalar else { return Err(format!("{what}: a structured array, expected plain numbers")) };
+    let count = h
+        .shape
+        .iter()
+        .try_fold(1u64, |a, d| a.checked_mul(*d))
+        .filter(|n| *n <= max_elements)
+        .ok_or_else(|| format!("{what}: shape {:?} holds more than {max_elements} values", h.shape))?;
+    let size = scalar.size();
+    let mut bytes = vec![0u8; count as usize * size];
+    r.read_exact(&mut bytes).map_err(|_| format!("{what}: truncated (shape {:?} needs {} data bytes)", h.shape, bytes.len()))?;
+    let values = bytes.chunks_exact(size).map(|b| if scalar.is_float() { scalar.read(b).1 as f32 } else { scalar.read(b).0 as f32 }).collect();
+    Ok((h.shape.iter().map(|d| *d as usize).collect(), values))
+}
+
 /// Where each of t, x, y, p sits in a record.
 #[derive(Clone, Copy, Debug)]
 struct Column {

@@ -151,8 +151,39 @@ pub struct SequenceBatch {
     pub mask: Tensor,
     /// Pose encodings [1, S, 9] (T, quaternion xyzw, fov_h, fov_w).
     pub pose_enc: Tensor,
+    /// Pixel rays of the intrinsics `((x - cx) / fx, (y - cy) / fy, 1)` [H, W, 3], to compose
+    /// points from depth.
+    pub rays: Tensor,
     /// The metric-to-normalised scale divisor.
     pub scale: f64,
+}
+
+/// Frame `f` mirrored left-right, as seen by a mirrored camera in a mirrored world: images
+/// and depth flipped along x, the pose conjugated by the reflection `F = diag(-1, 1, 1)`
+/// (`R' = F R F`, `t' = F t`, still a rotation), so points, depth and poses stay consistent.
+fn mirrored(f: &TrainingFrame, w: usize, h: usize) -> TrainingFrame {
+    let flip = |data: &[f32], channels: usize| -> Vec<f32> {
+        let mut out = vec![0f32; data.len()];
+        for c in 0..channels {
+            for y in 0..h {
+                let row = (c * h + y) * w;
+                for x in 0..w {
+                    out[row + x] = data[row + w - 1 - x];
+                }
+            }
+        }
+        out
+    };
+    let r = f.cam_from_world.rotation.to_rotation_matrix().into_inner();
+    let reflect = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(-1.0, 1.0, 1.0));
+    let r = nalgebra::Rotation3::from_matrix_unchecked(reflect * r * reflect);
+    let t = f.cam_from_world.translation.vector;
+    TrainingFrame {
+        rgb: flip(&f.rgb, 3),
+        events: flip(&f.events, 3),
+        depth: flip(&f.depth, 1),
+        cam_from_world: Isometry3::from_parts(nalgebra::Translation3::new(-t.x, t.y, t.z), nalgebra::UnitQuaternion::from_rotation_matrix(&r)),
+    }
 }
 
 /// VGGT's `extri_intri_to_pose_encoding` for one camera.
@@ -167,9 +198,24 @@ pub fn pose_encoding(cam_from_world: &Isometry3<f64>, camera: &CameraModel) -> [
 impl SequenceBatch {
     /// Frames `[start, start + len)` of a recording, in `dtype`.
     pub fn new(rec: &TrainingRecording, start: usize, len: usize, dtype: DType, device: &Device) -> candle_core::Result<Self> {
-        let frames = &rec.frames[start..start + len];
-        let cam = &rec.camera;
+        Self::augmented(rec, start, len, false, dtype, device)
+    }
+
+    /// As [`SequenceBatch::new`], mirrored left-right when `mirror` (an augmentation that keeps
+    /// a network from learning depth from pixel position alone; see `mirrored`).
+    pub fn augmented(rec: &TrainingRecording, start: usize, len: usize, mirror: bool, dtype: DType, device: &Device) -> candle_core::Result<Self> {
+        let mut cam = rec.camera;
         let (w, h) = (cam.width as usize, cam.height as usize);
+        let flipped: Vec<TrainingFrame>;
+        let frames = if mirror {
+            // x' = w - 1 - x maps the principal point to w - 1 - cx.
+            cam.cx = (w - 1) as f64 - cam.cx;
+            flipped = rec.frames[start..start + len].iter().map(|f| mirrored(f, w, h)).collect();
+            &flipped[..]
+        } else {
+            &rec.frames[start..start + len]
+        };
+        let cam = &cam;
         let first_from_world = frames[0].cam_from_world;
         // Points of every frame in the first camera's frame, and their mean distance.
         let mut points = vec![0f32; len * h * w * 3];
@@ -204,6 +250,7 @@ impl SequenceBatch {
             rel.translation.vector /= scale;
             enc.extend(pose_encoding(&rel, cam).map(|v| v as f32));
         }
+        let rays: Vec<f32> = (0..h * w).flat_map(|k| [((k % w) as f64 - cam.cx) / cam.fx, ((k / w) as f64 - cam.cy) / cam.fy, 1.0].map(|v| v as f32)).collect();
         let image = |pick: fn(&TrainingFrame) -> &Vec<f32>| -> candle_core::Result<Tensor> {
             let data: Vec<f32> = frames.iter().flat_map(|f| pick(f).iter().copied()).collect();
             Tensor::from_vec(data, (1, len, 3, h, w), device)?.to_dtype(dtype)
@@ -215,6 +262,7 @@ impl SequenceBatch {
             points: Tensor::from_vec(points, (len, h, w, 3), device)?.to_dtype(dtype)?,
             mask: Tensor::from_vec(mask, (len, h, w), device)?.to_dtype(dtype)?,
             pose_enc: Tensor::from_vec(enc, (1, len, 9), device)?.to_dtype(dtype)?,
+            rays: Tensor::from_vec(rays, (h, w, 3), device)?.to_dtype(dtype)?,
             scale,
         })
     }

@@ -104,3 +104,105 @@ pub fn tcd(d_mix: &Tensor, d_img: &Tensor) -> Result<Tensor> {
     let di = (d_img.narrow(0, 1, s - 1)? - d_img.narrow(0, 0, s - 1)?)?.abs()?;
     (dm - di)?.abs()?.mean_all()
 }
+
+/// Rotation matrices [S, 3, 3] of quaternions [S, 4] (x, y, z, w, any norm), as the
+/// reference's `quat_to_mat` after normalisation: `s = 2 / |q|^2`.
+pub fn quat_to_rotation(q: &Tensor) -> Result<Tensor> {
+    let s = q.dim(0)?;
+    let c = |i: usize| q.narrow(1, i, 1);
+    let (x, y, z, w) = (c(0)?, c(1)?, c(2)?, c(3)?);
+    // The epsilon keeps a collapsed (all-zero) quaternion from giving inf / NaN.
+    let scale = ((q.sqr()?.sum_keepdim(1)? + 1e-12)?.recip()? * 2.0)?;
+    let one = x.ones_like()?;
+    let m = |a: &Tensor, b: &Tensor| -> Result<Tensor> { (a * b)? * &scale };
+    let entries = [
+        (&one - (m(&y, &y)? + m(&z, &z)?)?)?,
+        (m(&x, &y)? - m(&z, &w)?)?,
+        (m(&x, &z)? + m(&y, &w)?)?,
+        (m(&x, &y)? + m(&z, &w)?)?,
+        (&one - (m(&x, &x)? + m(&z, &z)?)?)?,
+        (m(&y, &z)? - m(&x, &w)?)?,
+        (m(&x, &z)? - m(&y, &w)?)?,
+        (m(&y, &z)? + m(&x, &w)?)?,
+        (&one - (m(&x, &x)? + m(&y, &y)?)?)?,
+    ];
+    Tensor::cat(&entries, 1)?.reshape((s, 3, 3))
+}
+
+/// Rotations [S, 3, 3] and translations [S, 3] of pose encodings [S, 9] (camera-from-world).
+pub fn encoding_to_pose(enc: &Tensor) -> Result<(Tensor, Tensor)> {
+    Ok((quat_to_rotation(&enc.narrow(1, 3, 4)?)?, enc.narrow(1, 0, 3)?))
+}
+
+/// World points [S, H*W, 3] composed from depth [S, H, W, 1], the pixel rays [H, W, 3] of the
+/// intrinsics and the cameras (`X_w = R^T (d ray - t)`), so that a point loss on them trains
+/// the poses as well as the depth (pi3 composes its world points the same way).
+pub fn compose_world_points(depth: &Tensor, rays: &Tensor, rotation: &Tensor, translation: &Tensor) -> Result<Tensor> {
+    let (s, h, w, _) = depth.dims4()?;
+    let cam = depth.broadcast_mul(&rays.unsqueeze(0)?)?.reshape((s, h * w, 3))?;
+    // Row vectors: (X_c - t)^T R = (R^T (X_c - t))^T.
+    cam.broadcast_sub(&translation.unsqueeze(1)?)?.matmul(rotation)
+}
+
+/// The least-squares scale `s` that brings `pred` [S, N, 3] onto `target` over the mask
+/// [S, N]: `sum m <p, t> / sum m |p|^2`, a scalar tensor that stays in the graph (so the
+/// losses that use it are exactly invariant to the prediction's global scale).
+pub fn alignment_scale(pred: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let m = mask.unsqueeze(2)?;
+    let num = (pred * target)?.broadcast_mul(&m)?.sum_all()?;
+    let den = (pred.sqr()?.broadcast_mul(&m)?.sum_all()? + 1e-9)?;
+    num / den
+}
+
+/// Relative poses of every ordered pair: `R_ij = R_i R_j^T` [S, S, 3, 3] and
+/// `t_ij = t_i - R_ij t_j` [S, S, 3] (camera i from camera j).
+pub fn relative_poses(rotation: &Tensor, translation: &Tensor) -> Result<(Tensor, Tensor)> {
+    let s = rotation.dim(0)?;
+    let r_i = rotation.unsqueeze(1)?.broadcast_as((s, s, 3, 3))?.contiguous()?;
+    let r_j_t = rotation.transpose(1, 2)?.unsqueeze(0)?.broadcast_as((s, s, 3, 3))?.contiguous()?;
+    let r_ij = r_i.matmul(&r_j_t)?;
+    let t_j = translation.unsqueeze(0)?.unsqueeze(3)?.broadcast_as((s, s, 3, 1))?.contiguous()?;
+    let rotated = r_ij.matmul(&t_j)?.squeeze(3)?;
+    let t_ij = translation.unsqueeze(1)?.broadcast_sub(&rotated)?;
+    Ok((r_ij, t_ij))
+}
+
+/// The camera-geometry terms of pi3's training on one sequence: the predicted world points
+/// composed from depth and poses, one scale fitted to the ground-truth points and applied to
+/// the points and to every translation, then
+/// - `points`: mean over valid pixels of `|s X_pred - X_gt|_1`;
+/// - `rotation`: mean over pairs i != j of `|R_ij - R_ij_gt|_1` (matrix entries);
+/// - `translation`: mean over pairs of `huber(s t_ij, t_ij_gt, 0.1)` (pi3's delta), which the
+///   caller weighs (pi3: 100 against rotation).
+///
+/// Because the scale is shared, what is penalised is the ratio of translation to depth: a
+/// camera head that under-moves against its own depth pays for it however the scene is scaled.
+pub struct PoseGeometry {
+    /// Composed-points term.
+    pub points: Tensor,
+    /// All-pairs relative rotation term.
+    pub rotation: Tensor,
+    /// All-pairs relative translation term (Huber, unweighted).
+    pub translation: Tensor,
+}
+
+/// See [`PoseGeometry`]. `depth` [S, H, W, 1], `pose_enc` and `gt_pose_enc` [S, 9], `rays`
+/// [H, W, 3], `gt_points` [S, H, W, 3] (the first camera's frame), `mask` [S, H, W].
+pub fn pose_geometry(depth: &Tensor, pose_enc: &Tensor, rays: &Tensor, gt_points: &Tensor, gt_pose_enc: &Tensor, mask: &Tensor) -> Result<PoseGeometry> {
+    let (s, h, w, _) = depth.dims4()?;
+    let (rot, trans) = encoding_to_pose(pose_enc)?;
+    let pred = compose_world_points(depth, rays, &rot, &trans)?;
+    let target = gt_points.reshape((s, h * w, 3))?;
+    let m = mask.reshape((s, h * w))?;
+    let scale = alignment_scale(&pred, &target, &m)?;
+    let diff = pred.broadcast_mul(&scale)?.sub(&target)?.abs()?.sum(D::Minus1)?;
+    let points = masked_mean(&diff, &m)?;
+    let (r_ij, t_ij) = relative_poses(&rot, &trans)?;
+    let (gt_rot, gt_trans) = encoding_to_pose(gt_pose_enc)?;
+    let (gr_ij, gt_ij) = relative_poses(&gt_rot, &gt_trans)?;
+    // The diagonal (i = i) is the identity on both sides: mean over the S (S - 1) true pairs.
+    let pairs = ((s * s - s).max(1)) as f64;
+    let rotation = ((r_ij - gr_ij)?.abs()?.sum_all()? / (pairs * 9.0))?;
+    let translation = (huber(&t_ij.broadcast_mul(&scale)?, &gt_ij, 0.1)? * ((s * s) as f64 / pairs))?;
+    Ok(PoseGeometry { points, rotation, translation })
+}

@@ -204,15 +204,28 @@ pub struct TeacherLossConfig {
     /// Huber threshold of the camera loss, which is divided by it (VGGT: 1; small = smooth L1).
     #[serde(default = "one")]
     pub camera_delta: f64,
+    /// Weight of the camera-geometry terms ([`losses::pose_geometry`]: world points composed
+    /// from the predicted depth and poses, all-pairs relative poses, one fitted scale shared
+    /// by points and translations, as pi3 trains). Not in VGGT (0 there), whose losses never
+    /// tie the translation to the depth.
+    #[serde(default)]
+    pub geometry: f64,
+    /// Weight of the relative-translation term inside the geometry terms (pi3: 100).
+    #[serde(default = "hundred")]
+    pub relative_translation: f64,
 }
 
 fn one() -> f64 {
     1.0
 }
 
+fn hundred() -> f64 {
+    100.0
+}
+
 impl Default for TeacherLossConfig {
     fn default() -> Self {
-        TeacherLossConfig { camera: 5.0, depth: 1.0, points: 1.0, alpha: 0.2, gamma: 0.6, camera_delta: 1.0 }
+        TeacherLossConfig { camera: 5.0, depth: 1.0, points: 1.0, alpha: 0.2, gamma: 0.6, camera_delta: 1.0, geometry: 0.0, relative_translation: 100.0 }
     }
 }
 
@@ -223,24 +236,37 @@ fn per_frame(t: &Tensor) -> Result<Tensor> {
 
 /// VGGT's supervised loss of `model` on the RGB frames of `batch`.
 pub fn teacher_loss(model: &Vggt, batch: &SequenceBatch, cfg: &TeacherLossConfig) -> std::result::Result<LossTerms, super::ModelError> {
-    let (total, [camera, depth, points]) = supervised_loss(model, &batch.rgb, batch, cfg)?;
-    Ok(LossTerms { total, terms: vec![("camera", camera), ("depth", depth), ("points", points)] })
+    let (total, [camera, depth, points], geometry) = supervised_loss(model, &batch.rgb, batch, cfg)?;
+    let mut terms = vec![("camera", camera), ("depth", depth), ("points", points)];
+    if let Some(g) = geometry {
+        terms.extend([("geo_points", g.points), ("rel_rotation", g.rotation), ("rel_translation", g.translation)]);
+    }
+    Ok(LossTerms { total, terms })
 }
 
 /// VGGT's supervised loss of `model` on `images` (a batch's RGB or event frames) against the
-/// batch's ground truth: the weighted total and the camera, depth and point terms.
+/// batch's ground truth: the weighted total, the camera, depth and point terms, and the
+/// camera-geometry terms when `cfg.geometry` is not 0.
 fn supervised_loss(
     model: &Vggt,
     images: &Tensor,
     batch: &SequenceBatch,
     cfg: &TeacherLossConfig,
-) -> std::result::Result<(Tensor, [Tensor; 3]), super::ModelError> {
+) -> std::result::Result<(Tensor, [Tensor; 3], Option<losses::PoseGeometry>), super::ModelError> {
     let p = model.forward(images, false)?;
     let camera = losses::camera_loss(&p.pose_enc_list, &batch.pose_enc, cfg.gamma, cfg.camera_delta)?;
     let depth = losses::conf_regression(&per_frame(&p.depth)?, &batch.depth, &per_frame(&p.depth_conf)?, &batch.mask, cfg.alpha)?;
     let points = losses::conf_regression(&per_frame(&p.world_points)?, &batch.points, &per_frame(&p.world_points_conf)?, &batch.mask, cfg.alpha)?;
-    let total = (((&camera * cfg.camera)? + (&depth * cfg.depth)?)? + (&points * cfg.points)?)?;
-    Ok((total, [camera, depth, points]))
+    let mut total = (((&camera * cfg.camera)? + (&depth * cfg.depth)?)? + (&points * cfg.points)?)?;
+    let mut geometry = None;
+    if cfg.geometry != 0.0 {
+        let last = p.pose_enc_list.last().ok_or_else(|| candle_core::Error::Msg("no camera iterations".into()))?;
+        let g = losses::pose_geometry(&per_frame(&p.depth)?, &last.squeeze(0)?, &batch.rays, &batch.points, &batch.pose_enc.squeeze(0)?, &batch.mask)?;
+        let sum = ((&g.points + &g.rotation)? + (&g.translation * cfg.relative_translation)?)?;
+        total = (total + (sum * cfg.geometry)?)?;
+        geometry = Some(g);
+    }
+    Ok((total, [camera, depth, points], geometry))
 }
 
 /// Weights and switches of the distillation losses.
@@ -269,11 +295,37 @@ pub struct DistillLossConfig {
     /// alone let a small student copy the teacher's prior instead of reading the events.
     #[serde(default)]
     pub supervised: f64,
+    /// Weight of the camera-geometry terms inside the supervised loss (see
+    /// [`TeacherLossConfig::geometry`]); only with `supervised` > 0.
+    #[serde(default)]
+    pub geometry: f64,
+    /// See [`TeacherLossConfig::relative_translation`].
+    #[serde(default = "hundred")]
+    pub relative_translation: f64,
 }
 
 impl Default for DistillLossConfig {
     fn default() -> Self {
-        DistillLossConfig { mix_rate: 0.25, cmfm: 1.0, stfd: 0.1, tcd: 0.2, alpha: 0.2, camera: 0.0, camera_delta: 1.0, supervised: 0.0 }
+        DistillLossConfig {
+            mix_rate: 0.25,
+            cmfm: 1.0,
+            stfd: 0.1,
+            tcd: 0.2,
+            alpha: 0.2,
+            camera: 0.0,
+            camera_delta: 1.0,
+            supervised: 0.0,
+            geometry: 0.0,
+            relative_translation: 100.0,
+        }
+    }
+}
+
+impl DistillLossConfig {
+    /// Whether any term reads the teacher (with none, the run is supervised training of the
+    /// student alone and the teacher's forward pass is skipped).
+    pub fn uses_teacher(&self) -> bool {
+        self.cmfm != 0.0 || self.stfd != 0.0 || self.tcd != 0.0 || self.camera != 0.0
     }
 }
 
@@ -313,6 +365,44 @@ pub fn distill_loss(
     cfg: &DistillLossConfig,
     mixed: &[bool],
 ) -> std::result::Result<LossTerms, super::ModelError> {
+    let mut terms = Vec::new();
+    let mut total: Option<Tensor> = None;
+    if cfg.uses_teacher() {
+        let (t, distilled) = distillation_terms(student, teacher, batch, cfg, mixed)?;
+        total = Some(t);
+        terms = distilled;
+    }
+    if cfg.supervised != 0.0 {
+        let sup_cfg = TeacherLossConfig {
+            alpha: cfg.alpha,
+            camera_delta: cfg.camera_delta,
+            geometry: cfg.geometry,
+            relative_translation: cfg.relative_translation,
+            ..TeacherLossConfig::default()
+        };
+        let (sup, [camera, depth, points], geometry) = supervised_loss(student, &batch.events, batch, &sup_cfg)?;
+        let sup = (sup * cfg.supervised)?;
+        total = Some(match total {
+            Some(t) => (t + sup)?,
+            None => sup,
+        });
+        terms.extend([("sup_camera", camera), ("sup_depth", depth), ("sup_points", points)]);
+        if let Some(g) = geometry {
+            terms.extend([("geo_points", g.points), ("rel_rotation", g.rotation), ("rel_translation", g.translation)]);
+        }
+    }
+    let total = total.ok_or_else(|| super::ModelError::Input("every distillation and supervised loss weight is 0: nothing to train".into()))?;
+    Ok(LossTerms { total, terms })
+}
+
+/// The paper's distillation terms (and the camera distillation): the weighted sum and the terms.
+fn distillation_terms(
+    student: &Vggt,
+    teacher: &Vggt,
+    batch: &SequenceBatch,
+    cfg: &DistillLossConfig,
+    mixed: &[bool],
+) -> std::result::Result<(Tensor, Vec<(&'static str, Tensor)>), super::ModelError> {
     let (b, s, _, h, w) = batch.rgb.dims5()?;
     let depth_layers = student.config.depth_head.intermediate_layer_idx;
     let last = student.config.aggregator.depth - 1;
@@ -352,13 +442,7 @@ pub fn distill_loss(
             terms.push(("camera", camera));
         }
     }
-    if cfg.supervised != 0.0 {
-        let sup_cfg = TeacherLossConfig { alpha: cfg.alpha, camera_delta: cfg.camera_delta, ..TeacherLossConfig::default() };
-        let (sup, [camera, depth, points]) = supervised_loss(student, &batch.events, batch, &sup_cfg)?;
-        total = (total + (sup * cfg.supervised)?)?;
-        terms.extend([("sup_camera", camera), ("sup_depth", depth), ("sup_points", points)]);
-    }
-    Ok(LossTerms { total, terms })
+    Ok((total, terms))
 }
 
 /// What a training run optimises.
@@ -389,6 +473,9 @@ pub struct TrainOptions {
     pub warmup: usize,
     /// Seed of sequence order and CMFM frame choice.
     pub seed: u64,
+    /// Mirror half of the sequences left-right (drawn per step from the seed).
+    #[serde(default)]
+    pub mirror: bool,
 }
 
 /// One step's numbers.
@@ -457,7 +544,8 @@ impl<'a> Trainer<'a> {
     pub fn loss(&self, step: usize) -> std::result::Result<LossTerms, super::ModelError> {
         let i = rng_for(self.options.seed, step as u64, 1).random_range(0..self.sequences.len());
         let (r, start) = self.sequences[i];
-        let batch = SequenceBatch::new(&self.data[r], start, self.options.frames, self.model.dtype(), self.model.device())?;
+        let mirror = self.options.mirror && rng_for(self.options.seed, step as u64, 3).random_bool(0.5);
+        let batch = SequenceBatch::augmented(&self.data[r], start, self.options.frames, mirror, self.model.dtype(), self.model.device())?;
         match &self.task {
             Task::Teacher(cfg) => teacher_loss(self.model, &batch, cfg),
             Task::Distill { teacher, loss } => {

@@ -1,0 +1,180 @@
+//! `reconstruct --predictions`: geometry from files, without the network — a previous run's
+//! predictions.safetensors re-fused to the same bytes, and VGGT-demo `.npz` chunks (written
+//! here from a simulator folder's ground truth, the second chunk in another frame and scale)
+//! chained and evaluated against that ground truth.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use evrecon_core::sim::folder::SimFolder;
+use nalgebra::{Similarity3, Translation3, UnitQuaternion, Vector3};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_evrecon"))
+}
+
+fn samples() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+}
+
+fn run(args: &[&str], paths: &[&Path]) -> std::process::Output {
+    let mut c = bin();
+    c.args(args);
+    for p in paths {
+        c.arg(p);
+    }
+    c.output().unwrap()
+}
+
+fn ok(out: &std::process::Output) {
+    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
+fn a_previous_runs_predictions_fuse_to_the_same_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (first, again) = (tmp.path().join("first"), tmp.path().join("again"));
+    ok(&run(&["reconstruct", "-q", "--threads", "2", "--no-rrd"], &[&samples().join("orbit"), Path::new("--out"), &first]));
+    ok(&run(&["reconstruct", "-q", "--threads", "2", "--no-rrd", "--predictions"], &[&first.join("predictions.safetensors"), Path::new("--out"), &again]));
+    for f in
+        ["scene.ply", "mesh.ply", "scene.glb", "poses.txt", "predictions.safetensors", "colmap/points3D.txt", "colmap/images.txt", "colmap/images/000003.png"]
+    {
+        assert!(std::fs::read(first.join(f)).unwrap() == std::fs::read(again.join(f)).unwrap(), "{f} differs after re-fusing the predictions");
+    }
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(again.join("report.json")).unwrap()).unwrap();
+    assert!(report["geometry_source"].as_str().unwrap().starts_with("predictions files"), "{}", report["geometry_source"]);
+}
+
+/// A little-endian float32 `.npy` of `shape`.
+fn npy(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    assert_eq!(shape.iter().product::<usize>(), data.len());
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend((header.len() as u16).to_le_bytes());
+    out.extend(header.as_bytes());
+    for v in data {
+        out.extend(v.to_le_bytes());
+    }
+    out
+}
+
+fn write_npz(path: &Path, members: &[(&str, Vec<usize>, Vec<f32>)]) {
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
+    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    for (name, shape, data) in members {
+        zip.start_file(format!("{name}.npy"), opts).unwrap();
+        zip.write_all(&npy(shape, data)).unwrap();
+    }
+    zip.finish().unwrap();
+}
+
+/// The ground truth of `frames` of a simulator folder as a VGGT predictions.npz, every point
+/// moved by `g` (another chunk's frame and scale).
+fn gt_chunk(sim: &SimFolder, frames: std::ops::Range<usize>, g: &Similarity3<f64>, path: &Path, drop: Option<&str>) {
+    let (mut depth, mut conf, mut ext, mut intr, mut images) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let n = frames.len();
+    let (w, h) = (sim.camera.width as usize, sim.camera.height as usize);
+    for i in frames {
+        let f = sim.load_frame(i).unwrap();
+        depth.extend(f.depth.iter().map(|d| if d.is_finite() && *d > 0.0 { *d * g.scaling() as f32 } else { 0.0 }));
+        conf.extend(std::iter::repeat_n(1.0f32, w * h));
+        // The camera moves with the world: cam_from_world' = cam_from_world * g^-1, the
+        // translation scaled.
+        let wfc = f.cam_from_world.inverse();
+        let rot = g.isometry.rotation * wfc.rotation;
+        let trans = g.isometry.translation.vector + (g.isometry.rotation * wfc.translation.vector) * g.scaling();
+        let cfw = nalgebra::Isometry3::from_parts(Translation3::from(trans), rot).inverse().to_homogeneous();
+        for r in 0..3 {
+            for c in 0..4 {
+                ext.push(cfw[(r, c)] as f32);
+            }
+        }
+        let k = f.camera.k();
+        for r in 0..3 {
+            for c in 0..3 {
+                intr.push(k[(r, c)] as f32);
+            }
+        }
+        let colors = f.colors.unwrap();
+        for c in 0..3 {
+            images.extend(colors.iter().map(|p| p[c] as f32 / 255.0));
+        }
+    }
+    let members: Vec<(&str, Vec<usize>, Vec<f32>)> = vec![
+        ("depth", vec![n, h, w, 1], depth),
+        ("depth_conf", vec![n, h, w], conf),
+        ("extrinsic", vec![n, 3, 4], ext),
+        ("intrinsic", vec![n, 3, 3], intr),
+        ("images", vec![n, 3, h, w], images),
+    ];
+    let members: Vec<_> = members.into_iter().filter(|(name, _, _)| Some(*name) != drop).collect();
+    write_npz(path, &members);
+}
+
+#[test]
+fn vggt_npz_chunks_chain_into_the_ground_truth_scene() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = samples().join("street");
+    let sim = SimFolder::open(&rec).unwrap();
+    let n = sim.frames.len();
+    assert!(n >= 10);
+    let (a, b) = (tmp.path().join("a.npz"), tmp.path().join("b.npz"));
+    gt_chunk(&sim, 0..8, &Similarity3::identity(), &a, None);
+    // The second chunk shares frames 5, 6, 7 and lives in another frame at twice the scale.
+    let g = Similarity3::from_parts(Translation3::new(0.4, -1.0, 2.0), UnitQuaternion::from_scaled_axis(Vector3::new(0.1, 0.5, -0.2)), 2.0);
+    gt_chunk(&sim, 5..n, &g, &b, None);
+    let times: Vec<String> = (0..8).chain(5..n).map(|i| sim.frames[i].t_us.to_string()).collect();
+    let times_file = tmp.path().join("times.txt");
+    std::fs::write(&times_file, times.join("\n") + "\n").unwrap();
+    let out_dir = tmp.path().join("out");
+    ok(&run(
+        &["reconstruct", "-q", "--no-rrd", "--conf-percentile", "0", "--poses", "head", "--predictions"],
+        &[&a, &b, Path::new("--frame-times"), &times_file, Path::new("--out"), &out_dir],
+    ));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["frames"], n);
+    assert_eq!(report["chunks"], 2);
+    assert_eq!(report["alignment"][0]["shared_frames"], 3, "{}", report["alignment"]);
+    let eval = run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &rec]);
+    ok(&eval);
+    let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    assert_eq!(eval["frames_matched"], n);
+    assert!(eval["trajectory"]["ate"].as_f64().unwrap() < 1e-3, "{}", eval["trajectory"]);
+    assert!(eval["depth"]["absrel"].as_f64().unwrap() < 1e-4, "{}", eval["depth"]);
+
+    // Bad files: the file and the key or shape at fault, exit 2, nothing left behind.
+    let broken = tmp.path().join("broken.npz");
+    gt_chunk(&sim, 0..4, &Similarity3::identity(), &broken, Some("extrinsic"));
+    let bad_out = tmp.path().join("bad");
+    let out = run(&["reconstruct", "-q", "--predictions"], &[&broken, Path::new("--out"), &bad_out]);
+    assert_eq!(out.status.code(), Some(2));
+    let msg = String::from_utf8_lossy(&out.stderr);
+    assert!(msg.contains("broken.npz") && msg.contains("extrinsic"), "{msg}");
+    assert!(!bad_out.exists());
+    let wrong = tmp.path().join("wrong.npz");
+    write_npz(
+        &wrong,
+        &[
+            ("depth", vec![2, 4, 4, 1], vec![1.0; 32]),
+            ("depth_conf", vec![2, 4, 5], vec![1.0; 40]),
+            ("extrinsic", vec![2, 3, 4], vec![0.0; 24]),
+            ("intrinsic", vec![2, 3, 3], vec![0.0; 18]),
+        ],
+    );
+    let out = run(&["reconstruct", "-q", "--predictions"], &[&wrong, Path::new("--out"), &bad_out]);
+    assert_eq!(out.status.code(), Some(2));
+    let msg = String::from_utf8_lossy(&out.stderr);
+    assert!(msg.contains("wrong.npz") && msg.contains("depth_conf") && msg.contains("[2, 4, 5]"), "{msg}");
+    // Too few frame times for the files.
+    std::fs::write(&times_file, "0\n50000\n").unwrap();
+    let out = run(&["reconstruct", "-q", "--predictions"], &[&a, Path::new("--frame-times"), &times_file, Path::new("--out"), &bad_out]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--frame-times"));
+}

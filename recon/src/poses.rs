@@ -1,0 +1,279 @@
+//! Camera poses from the predicted geometry instead of the camera head. A VGGT-style network
+//! predicts each frame's depth (in its camera) and its point map (in the chunk's frame); when
+//! the camera head disagrees with them, the depth maps still hold the motion. DUSt3R
+//! initialises its poses the same way: a weighted Procrustes fit with scale between the depth
+//! back-projected in the camera frame and the point map.
+
+use evrecon_core::geometry::FrameGeometry;
+use nalgebra::{Point3, Similarity3};
+
+use crate::align::{AlignOptions, RobustFit, robust_similarity, transform_frame};
+use crate::loops::icp_similarity;
+
+/// Where `reconstruct` takes each frame's camera from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseSource {
+    /// The camera head's poses, as predicted.
+    Head,
+    /// Each frame's pose fitted from its own depth onto its point map.
+    PointMap,
+    /// Frame-to-frame tracking on the depth: each frame's surface fitted onto the previous
+    /// (already tracked) frame's by projective point-to-plane ICP, started from the head's
+    /// relative pose; frames whose fit fails keep the head's relative pose.
+    Icp,
+    /// Per chunk, whichever of head, point-map and icp agrees best with the depth across frames
+    /// (see [`multiview_agreement`]).
+    #[default]
+    Auto,
+}
+
+impl PoseSource {
+    /// Parses `head | point-map | auto`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "head" => Some(PoseSource::Head),
+            "point-map" | "point_map" => Some(PoseSource::PointMap),
+            "icp" => Some(PoseSource::Icp),
+            "auto" => Some(PoseSource::Auto),
+            _ => None,
+        }
+    }
+
+    /// The flag spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            PoseSource::Head => "head",
+            PoseSource::PointMap => "point-map",
+            PoseSource::Icp => "icp",
+            PoseSource::Auto => "auto",
+        }
+    }
+}
+
+/// One frame's pose fitted onto its point map.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PointMapFit {
+    /// Frame index.
+    pub frame: usize,
+    /// The fitted scale (point map / depth): 1 where the depth and point heads agree on scale,
+    /// the free check DUSt3R's initialisation gives.
+    pub scale: f64,
+    /// The robust fit's diagnostics (residuals relative to the point map's radius).
+    #[serde(flatten)]
+    pub fit: RobustFit,
+}
+
+/// Back-projects every `stride`-th valid pixel of a frame's depth into its camera frame:
+/// (pixel index, point).
+fn camera_points(frame: &FrameGeometry, stride: usize) -> Vec<(usize, Point3<f64>)> {
+    let cam = &frame.camera;
+    let w = frame.width();
+    (0..frame.depth.len())
+        .step_by(stride.max(1))
+        .filter_map(|i| {
+            let d = frame.depth[i] as f64;
+            if !(d > 0.0 && d.is_finite()) {
+                return None;
+            }
+            let (x, y) = ((i % w) as f64, (i / w) as f64);
+            Some((i, Point3::new((x - cam.cx) / cam.fx * d, (y - cam.cy) / cam.fy * d, d)))
+        })
+        .collect()
+}
+
+/// Fits the frame's `world_from_cam` (with scale) mapping its depth, back-projected in its
+/// camera, onto `world_points` (the point map, row-major `[x, y, z]` per pixel, in the frame
+/// the chunk's poses use), weighted by `confidence` (the point map's). `None` when fewer than
+/// `opts.min_correspondences / 10` pixels are valid in both or the fit is degenerate.
+pub fn fit_point_map(frame: &FrameGeometry, world_points: &[[f32; 3]], confidence: &[f32], opts: &AlignOptions) -> Option<PointMapFit> {
+    if world_points.len() != frame.depth.len() || confidence.len() != frame.depth.len() {
+        return None;
+    }
+    let stride = frame.depth.len().div_ceil(opts.max_correspondences.max(1));
+    let (mut src, mut dst, mut weight) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, p) in camera_points(frame, stride) {
+        let q = world_points[i];
+        let c = confidence[i] as f64;
+        if q.iter().all(|v| v.is_finite()) && c > 0.0 && c.is_finite() {
+            src.push(p);
+            dst.push(Point3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+            weight.push(c);
+        }
+    }
+    if src.len() < (opts.min_correspondences / 10).max(3) {
+        return None;
+    }
+    let fit = robust_similarity(&src, &dst, &weight, opts)?;
+    Some(PointMapFit { frame: frame.index, scale: fit.transform.scaling(), fit })
+}
+
+/// Gives `frame` the pose of a point-map fit: `world_from_cam` becomes the fit's rotation and
+/// translation and the depth is multiplied by its scale, so the frame's points land on the
+/// point map.
+pub fn apply_point_map_fit(frame: &mut FrameGeometry, world_from_cam: &Similarity3<f64>) {
+    frame.cam_from_world = world_from_cam.isometry.inverse();
+    let s = world_from_cam.scaling() as f32;
+    for d in &mut frame.depth {
+        *d *= s;
+    }
+}
+
+/// What frame-to-frame tracking made of a chunk.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct TrackReport {
+    /// Frames whose fit was kept.
+    pub tracked: usize,
+    /// Frames that kept the head's relative pose (fewer than 100 pairs met, or fewer than
+    /// `min_inlier_ratio` of them within 2 % of their depth).
+    pub kept_head: usize,
+    /// Median over tracked frames of the fit's median point-to-plane residual / depth.
+    pub median_residual: Option<f64>,
+}
+
+/// Tracks a chunk's frames on their depth: frame k starts at the head's pose relative to frame
+/// k - 1 (composed onto k - 1's tracked pose) and is then fitted onto k - 1's surface with
+/// [`icp_similarity`] (Sim(3): a small network's depth scale drifts from frame to frame, and
+/// the fit takes that out too). Frame 0 keeps its pose: it anchors the chunk.
+pub fn track_frames(frames: &mut [FrameGeometry], iterations: usize, min_inlier_ratio: f64) -> TrackReport {
+    let mut report = TrackReport::default();
+    let mut residuals = Vec::new();
+    // The head's relative poses, taken before any frame moves.
+    let relative: Vec<nalgebra::Isometry3<f64>> = frames.windows(2).map(|w| w[1].cam_from_world * w[0].world_from_cam()).collect();
+    for k in 1..frames.len() {
+        frames[k].cam_from_world = relative[k - 1] * frames[k - 1].cam_from_world;
+        let fit = icp_similarity(&frames[k - 1], &frames[k], iterations).filter(|f| f.inlier_ratio >= min_inlier_ratio);
+        match fit {
+            Some(f) => {
+                transform_frame(&mut frames[k], &f.transform);
+                residuals.push(f.median_residual);
+                report.tracked += 1;
+            }
+            None => report.kept_head += 1,
+        }
+    }
+    residuals.sort_by(f64::total_cmp);
+    report.median_residual = residuals.get(residuals.len() / 2).copied();
+    report
+}
+
+/// How well a chunk's frames agree with each other under the fusion's multi-view check:
+/// the fraction of (sampled pixel of frame a, other frame b) pairs where the pixel's point,
+/// projected into b, lands inside b on a valid depth within `max_relative_depth` of it. A
+/// point that leaves b's view or lands behind it counts as disagreeing, so poses that scatter
+/// the frames cannot score well by overlapping nowhere. Scale-free; larger is better. `None`
+/// with fewer than two frames or no valid pixel.
+pub fn multiview_agreement(frames: &[FrameGeometry], stride: usize, max_relative_depth: f64) -> Option<f64> {
+    if frames.len() < 2 {
+        return None;
+    }
+    let (mut agree, mut total) = (0usize, 0usize);
+    for (a, fa) in frames.iter().enumerate() {
+        let world_from_a = fa.world_from_cam();
+        let points: Vec<Point3<f64>> = camera_points(fa, stride).into_iter().map(|(_, p)| world_from_a * p).collect();
+        for (b, fb) in frames.iter().enumerate() {
+            if a == b {
+                continue;
+            }
+            let cam = &fb.camera;
+            let (w, h) = (fb.width() as f64, fb.height() as f64);
+            total += points.len();
+            for p in &points {
+                let q = fb.cam_from_world * p;
+                if !(q.z > 1e-12) {
+                    continue;
+                }
+                let (u, v) = (cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy);
+                if !(u >= -0.5 && v >= -0.5 && u < w - 0.5 && v < h - 0.5) {
+                    continue;
+                }
+                let d = fb.depth[(v.round() as usize) * fb.width() + u.round() as usize] as f64;
+                if d > 0.0 && d.is_finite() && (q.z - d).abs() <= max_relative_depth * d {
+                    agree += 1;
+                }
+            }
+        }
+    }
+    (total > 0).then(|| agree as f64 / total as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use evrecon_core::calib::{CameraModel, Distortion};
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+    // ICP samples every 4th pixel and needs 100 pairs: 80 x 60 gives it 300.
+    const W: usize = 80;
+    const H: usize = 60;
+
+    fn camera() -> CameraModel {
+        CameraModel { width: W as u32, height: H as u32, fx: 60.0, fy: 60.0, cx: 39.5, cy: 29.5, distortion: Distortion::None }
+    }
+
+    /// A frame looking at the tilted plane `z = 3 + 0.2 x` (world), and its exact point map.
+    fn frame(index: usize, cam_from_world: Isometry3<f64>) -> (FrameGeometry, Vec<[f32; 3]>) {
+        let cam = camera();
+        let wfc = cam_from_world.inverse();
+        let n = Vector3::new(-0.2, 0.0, 1.0);
+        let c = wfc.translation.vector;
+        let depth: Vec<f32> = (0..W * H)
+            .map(|i| {
+                let ray = wfc.rotation * Vector3::new(((i % W) as f64 - cam.cx) / cam.fx, ((i / W) as f64 - cam.cy) / cam.fy, 1.0);
+                ((3.0 - n.dot(&c)) / n.dot(&ray)) as f32
+            })
+            .collect();
+        let f = FrameGeometry { index, t_us: index as i64, camera: cam, cam_from_world, depth, confidence: vec![1.0; W * H], colors: None };
+        let points = camera_points(&f, 1).into_iter().map(|(_, p)| (wfc * p).coords.map(|v| v as f32).into()).collect();
+        (f, points)
+    }
+
+    fn pose(i: usize) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(0.1 * i as f64, 0.02 * i as f64, -0.05 * i as f64),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.01, 0.03 * i as f64, 0.0)),
+        )
+    }
+
+    #[test]
+    fn the_point_map_gives_back_the_pose_and_the_scale() {
+        let opts = AlignOptions::default();
+        let (truth, points) = frame(3, pose(3));
+        // A wrong camera-head pose and depth at half the point map's scale.
+        let mut f = truth.clone();
+        f.cam_from_world = Isometry3::identity();
+        f.depth.iter_mut().for_each(|d| *d *= 0.5);
+        let fit = fit_point_map(&f, &points, &f.confidence.clone(), &opts).expect("a fit");
+        assert!((fit.scale - 2.0).abs() < 1e-6, "scale {}", fit.scale);
+        assert!(fit.fit.median_residual < 1e-6);
+        apply_point_map_fit(&mut f, &fit.fit.transform);
+        let d = f.cam_from_world.inverse() * truth.cam_from_world;
+        assert!(d.translation.vector.norm() < 1e-6 && d.rotation.angle() < 1e-6, "pose off by {d:?}");
+        assert!(f.depth.iter().zip(&truth.depth).all(|(a, b)| (a - b).abs() < 1e-5));
+        // Mismatched sizes are no fit.
+        assert!(fit_point_map(&f, &points[1..], &f.confidence.clone(), &opts).is_none());
+    }
+
+    #[test]
+    fn tracking_on_the_depth_repairs_cameras_that_do_not_move() {
+        let truth: Vec<FrameGeometry> = (0..4).map(|i| frame(i, pose(i)).0).collect();
+        // A camera head that says the camera stands still.
+        let mut frames: Vec<FrameGeometry> = truth.iter().map(|f| FrameGeometry { cam_from_world: pose(0), ..f.clone() }).collect();
+        let report = track_frames(&mut frames, 30, 0.3);
+        assert_eq!(report.tracked + report.kept_head, 3);
+        let before = multiview_agreement(&truth.iter().map(|f| FrameGeometry { cam_from_world: pose(0), ..f.clone() }).collect::<Vec<_>>(), 3, 0.01).unwrap();
+        let after = multiview_agreement(&frames, 3, 0.01).unwrap();
+        assert!(report.tracked >= 2 && after > before + 0.2, "tracked {} frames; agreement {before:.3} -> {after:.3}", report.tracked);
+    }
+
+    #[test]
+    fn agreement_prefers_the_true_poses() {
+        let frames: Vec<FrameGeometry> = (0..4).map(|i| frame(i, pose(i)).0).collect();
+        let good = multiview_agreement(&frames, 3, 0.01).unwrap();
+        // Cameras that barely move although the depth says they do (today's camera head).
+        let still: Vec<FrameGeometry> = frames.iter().map(|f| FrameGeometry { cam_from_world: pose(0), ..f.clone() }).collect();
+        let bad = multiview_agreement(&still, 3, 0.01).unwrap();
+        assert!(good > 0.3 && bad < 0.5 * good, "true poses {good:.3} vs static {bad:.3}");
+        assert!(multiview_agreement(&frames[..1], 3, 0.01).is_none());
+    }
+}
