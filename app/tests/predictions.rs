@@ -78,9 +78,23 @@ fn write_npz(path: &Path, members: &[(&str, Vec<usize>, Vec<f32>)]) {
 /// The ground truth of `frames` of a simulator folder as a VGGT predictions.npz, every point
 /// moved by `g` (another chunk's frame and scale).
 fn gt_chunk(sim: &SimFolder, frames: std::ops::Range<usize>, g: &Similarity3<f64>, path: &Path, drop: Option<&str>) {
+    gt_chunk_with(sim, frames, g, path, drop, &|_, p| p)
+}
+
+/// As [`gt_chunk`], each frame's camera-from-world passed through `corrupt(k, pose)` (k counts
+/// the chunk's frames from 0).
+fn gt_chunk_with(
+    sim: &SimFolder,
+    frames: std::ops::Range<usize>,
+    g: &Similarity3<f64>,
+    path: &Path,
+    drop: Option<&str>,
+    corrupt: &dyn Fn(usize, nalgebra::Isometry3<f64>) -> nalgebra::Isometry3<f64>,
+) {
     let (mut depth, mut conf, mut ext, mut intr, mut images) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let n = frames.len();
     let (w, h) = (sim.camera.width as usize, sim.camera.height as usize);
+    let first = frames.start;
     for i in frames {
         let f = sim.load_frame(i).unwrap();
         depth.extend(f.depth.iter().map(|d| if d.is_finite() && *d > 0.0 { *d * g.scaling() as f32 } else { 0.0 }));
@@ -90,7 +104,7 @@ fn gt_chunk(sim: &SimFolder, frames: std::ops::Range<usize>, g: &Similarity3<f64
         let wfc = f.cam_from_world.inverse();
         let rot = g.isometry.rotation * wfc.rotation;
         let trans = g.isometry.translation.vector + (g.isometry.rotation * wfc.translation.vector) * g.scaling();
-        let cfw = nalgebra::Isometry3::from_parts(Translation3::from(trans), rot).inverse().to_homogeneous();
+        let cfw = corrupt(i - first, nalgebra::Isometry3::from_parts(Translation3::from(trans), rot).inverse()).to_homogeneous();
         for r in 0..3 {
             for c in 0..4 {
                 ext.push(cfw[(r, c)] as f32);
@@ -177,4 +191,70 @@ fn vggt_npz_chunks_chain_into_the_ground_truth_scene() {
     let out = run(&["reconstruct", "-q", "--predictions"], &[&a, Path::new("--frame-times"), &times_file, Path::new("--out"), &bad_out]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--frame-times"));
+}
+
+/// Ground-truth depth with cameras that barely move (translations x 0.1 about frame 0, 2 deg
+/// of rotation noise per frame): tracking on the depth brings the trajectory back, the camera
+/// head's poses do not.
+#[test]
+fn tracking_on_the_depth_repairs_corrupted_cameras() {
+    use rand::{Rng, SeedableRng};
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = samples().join("orbit");
+    let sim = SimFolder::open(&rec).unwrap();
+    let n = sim.frames.len();
+    let first = sim.frames[0].cam_from_world;
+    let noise: Vec<Vector3<f64>> = {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        (0..n)
+            .map(|_| Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)).normalize() * 2f64.to_radians())
+            .collect()
+    };
+    let corrupt = |k: usize, cfw: nalgebra::Isometry3<f64>| -> nalgebra::Isometry3<f64> {
+        if k == 0 {
+            return cfw;
+        }
+        // The camera's motion relative to frame 0, its translation cut to a tenth.
+        let mut rel = cfw * first.inverse();
+        rel.translation.vector *= 0.1;
+        rel.rotation = UnitQuaternion::from_scaled_axis(noise[k]) * rel.rotation;
+        rel * first
+    };
+    let npz = tmp.path().join("corrupted.npz");
+    gt_chunk_with(&sim, 0..n, &Similarity3::identity(), &npz, None, &corrupt);
+    let times_file = tmp.path().join("times.txt");
+    std::fs::write(&times_file, sim.frames.iter().map(|f| f.t_us.to_string()).collect::<Vec<_>>().join("\n")).unwrap();
+    let path_length: f64 =
+        sim.frames.windows(2).map(|w| (w[1].cam_from_world.inverse().translation.vector - w[0].cam_from_world.inverse().translation.vector).norm()).sum();
+    // Ground-truth depth is consistent by construction: the multi-view check (which needs
+    // three agreeing views of a pixel) is off, so the F-score measures the poses.
+    let cfg = tmp.path().join("run.toml");
+    std::fs::write(&cfg, "[fusion.consistency]\nmin_views = 0\n").unwrap();
+    let mut results = Vec::new();
+    for poses in ["head", "icp", "auto"] {
+        let out_dir = tmp.path().join(poses);
+        ok(&run(
+            &["reconstruct", "-q", "--no-rrd", "--conf-percentile", "0", "--poses", poses, "--config"],
+            &[&cfg, Path::new("--predictions"), &npz, Path::new("--frame-times"), &times_file, Path::new("--out"), &out_dir],
+        ));
+        let eval = run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &rec]);
+        ok(&eval);
+        let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+        let ate = eval["trajectory"]["ate"].as_f64().unwrap();
+        let fscore = eval["geometry"]["fscore"].as_f64().unwrap_or(0.0);
+        let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+        println!("--poses {poses}: ATE {ate:.4} (path {path_length:.3}), F-score {fscore:.3}, {}", report["poses"][0]);
+        results.push((poses, ate, fscore, report["poses"][0]["chosen"].clone()));
+    }
+    // (ATE aligns with a Sim(3), which takes out the uniform part of the shortening: what is
+    // left of the head's error shows in the geometry.)
+    let (_, _, head_f, _) = &results[0];
+    assert!(*head_f < 0.3, "the corrupted head is not that bad: F-score {head_f}");
+    for (poses, ate, fscore, chosen) in &results[1..] {
+        assert!(*ate <= 0.05 * path_length, "--poses {poses}: ATE {ate:.4} > 5 % of the path {path_length:.3}");
+        assert!(*fscore >= 0.8, "--poses {poses}: F-score {fscore:.3} at 5 cm");
+        if *poses == "auto" {
+            assert_eq!(chosen, "icp", "auto should pick the tracked poses");
+        }
+    }
 }

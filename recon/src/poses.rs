@@ -8,7 +8,7 @@ use evrecon_core::geometry::FrameGeometry;
 use nalgebra::{Point3, Similarity3};
 
 use crate::align::{AlignOptions, RobustFit, robust_similarity, transform_frame};
-use crate::loops::icp_similarity;
+use crate::loops::icp_fit;
 
 /// Where `reconstruct` takes each frame's camera from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -131,26 +131,48 @@ pub struct TrackReport {
     pub median_residual: Option<f64>,
 }
 
-/// Tracks a chunk's frames on their depth: frame k starts at the head's pose relative to frame
-/// k - 1 (composed onto k - 1's tracked pose) and is then fitted onto k - 1's surface with
-/// [`icp_similarity`] (Sim(3): a small network's depth scale drifts from frame to frame, and
-/// the fit takes that out too). Frame 0 keeps its pose: it anchors the chunk.
+/// Tracks a chunk's frames on their depth: frame k is fitted onto frame k - 1's surface by
+/// rigid point-to-plane ICP ([`icp_fit`]; the frames of one network pass share a depth scale,
+/// and a free scale per frame would drift) from three starting points — the head's pose relative to
+/// k - 1, the last tracked step repeated, standing still — and the fit with the most inliers
+/// wins. Frame 0 keeps its pose: it anchors the chunk.
 pub fn track_frames(frames: &mut [FrameGeometry], iterations: usize, min_inlier_ratio: f64) -> TrackReport {
     let mut report = TrackReport::default();
     let mut residuals = Vec::new();
     // The head's relative poses, taken before any frame moves.
     let relative: Vec<nalgebra::Isometry3<f64>> = frames.windows(2).map(|w| w[1].cam_from_world * w[0].world_from_cam()).collect();
+    let mut last_motion: Option<nalgebra::Isometry3<f64>> = None;
     for k in 1..frames.len() {
-        frames[k].cam_from_world = relative[k - 1] * frames[k - 1].cam_from_world;
-        let fit = icp_similarity(&frames[k - 1], &frames[k], iterations).filter(|f| f.inlier_ratio >= min_inlier_ratio);
-        match fit {
-            Some(f) => {
-                transform_frame(&mut frames[k], &f.transform);
-                residuals.push(f.median_residual);
+        // Starting points, best fit wins: the head's relative pose, the motion of the last
+        // tracked step (constant velocity: the head may under-move), and standing still.
+        let prev = frames[k - 1].cam_from_world;
+        let mut starts = vec![relative[k - 1] * prev];
+        if let Some(m) = last_motion {
+            starts.push(m * prev);
+        }
+        starts.push(prev);
+        let mut best: Option<(FrameGeometry, f64, f64)> = None;
+        for start in starts {
+            let mut candidate = frames[k].clone();
+            candidate.cam_from_world = start;
+            let Some(fit) = icp_fit(&frames[k - 1], &candidate, iterations, true).filter(|f| f.inlier_ratio >= min_inlier_ratio) else { continue };
+            if best.as_ref().is_none_or(|b| fit.inlier_ratio > b.1) {
+                transform_frame(&mut candidate, &fit.transform);
+                best = Some((candidate, fit.inlier_ratio, fit.median_residual));
+            }
+        }
+        match best {
+            Some((tracked, _, residual)) => {
+                frames[k] = tracked;
+                residuals.push(residual);
                 report.tracked += 1;
             }
-            None => report.kept_head += 1,
+            None => {
+                frames[k].cam_from_world = relative[k - 1] * prev;
+                report.kept_head += 1;
+            }
         }
+        last_motion = Some(frames[k].cam_from_world * frames[k - 1].world_from_cam());
     }
     residuals.sort_by(f64::total_cmp);
     report.median_residual = residuals.get(residuals.len() / 2).copied();
