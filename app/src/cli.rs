@@ -325,8 +325,9 @@ pub struct ReconstructArgs {
     /// Where each frame's camera comes from: head (the camera head), point-map (fitted from
     /// the frame's depth onto its point map, as DUSt3R initialises poses; the fitted scale is
     /// a check that the two heads agree), icp (each frame tracked onto the previous one's depth
-    /// by point-to-plane ICP from the head's relative pose), or auto (per chunk, whichever
-    /// agrees best with the depth under the multi-view check) [auto].
+    /// by point-to-plane ICP from the head's relative pose), or auto (whichever agrees best
+    /// with the depth under the multi-view check on the first chunk, kept for the run: mixing
+    /// sources between chunks breaks the links) [auto].
     #[arg(long, value_parser = parse_pose_source)]
     pub poses: Option<evrecon_recon::poses::PoseSource>,
     /// Print a JSON summary on stdout.

@@ -679,6 +679,7 @@ fn run_network(
     let mut windows = Windows::new(stream, schedule);
     let mut chainer = ChunkChainer::new(s.align.clone());
     let mut pose_reports = Vec::new();
+    let mut pose_source = s.poses;
     let mut buffer: Vec<EventFrame> = Vec::new();
     let mut first_index = 0usize;
     // Event frame images by frame index, until their frame leaves the chainer.
@@ -704,7 +705,8 @@ fn run_network(
         clock.lap("event_frames");
         let (raw, points) = predict_chunk(model, buffer, first, width, height, s.points == "point-head", s.input_ablation)?;
         clock.lap("network");
-        let (geoms, report) = choose_poses(raw, &points, s.poses, &s.align);
+        let (geoms, report) = choose_poses(raw, &points, pose_source, &s.align);
+        pose_source = settle_pose_source(pose_source, &report);
         pose_reports.push(report);
         clock.lap("poses");
         let aligned = chainer.push(geoms, next_overlap)?;
@@ -926,6 +928,17 @@ fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: PoseSou
     }
 }
 
+/// `--poses auto` decides on the first chunk and keeps that source for the rest of the run:
+/// chunks posed by different sources disagree on the frames they share, and the link fit
+/// between them collapses (on samples/street a head-posed chunk linked to a tracked one got a
+/// scale of 0.03).
+fn settle_pose_source(current: PoseSource, report: &ChunkPoses) -> PoseSource {
+    if current != PoseSource::Auto {
+        return current;
+    }
+    PoseSource::parse(report.chosen).unwrap_or(PoseSource::Head)
+}
+
 /// ICP iterations per frame of `--poses icp` (Open3D's RGB-D odometry runs 20 / 10 / 5 over
 /// its pyramid; one level of 30 reaches the same fits on these depth sizes).
 const ICP_ITERATIONS: usize = 30;
@@ -997,6 +1010,7 @@ fn from_prediction_files(
     }
     let mut chainer = ChunkChainer::new(s.align.clone());
     let mut poses = Vec::new();
+    let mut pose_source = s.poses;
     let (mut next_time, mut first_index) = (0usize, 0usize);
     let mut previous: Vec<(usize, i64)> = Vec::new(); // (index, time) of the last chunk's frames
     let mut net_size = [0u32; 2];
@@ -1063,15 +1077,16 @@ fn from_prediction_files(
         let (file, frames, maps, _) = std::mem::replace(&mut loaded[k], (PathBuf::new(), Vec::new(), None, 0));
         let next_shared = loaded.get(k + 1).map_or(0, |l| l.3);
         let (frames, report) = match &maps {
-            Some(m) => choose_poses(frames, m, s.poses, &s.align),
+            Some(m) => choose_poses(frames, m, pose_source, &s.align),
             None => {
                 if s.poses == PoseSource::PointMap {
                     return Err(user_error(format!("{}: --poses point-map needs world_points and world_points_conf in the file", file.display())));
                 }
                 // Without point maps auto weighs the head against ICP only.
-                choose_poses(frames, &[], s.poses, &s.align)
+                choose_poses(frames, &[], pose_source, &s.align)
             }
         };
+        pose_source = settle_pose_source(pose_source, &report);
         poses.push(report);
         for f in chainer.push(frames, next_shared).map_err(|e| user_error(format!("{}: {e}", file.display())))? {
             let image = frame_image(&f);

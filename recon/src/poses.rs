@@ -19,11 +19,11 @@ pub enum PoseSource {
     /// Each frame's pose fitted from its own depth onto its point map.
     PointMap,
     /// Frame-to-frame tracking on the depth: each frame's surface fitted onto the previous
-    /// (already tracked) frame's by projective point-to-plane ICP, started from the head's
-    /// relative pose; frames whose fit fails keep the head's relative pose.
+    /// (already tracked) frame's by projective point-to-plane ICP (see [`track_frames`]);
+    /// frames whose fit fails keep the head's relative pose.
     Icp,
-    /// Per chunk, whichever of head, point-map and icp agrees best with the depth across frames
-    /// (see [`multiview_agreement`]).
+    /// Whichever of head, point-map and icp agrees best with the depth across frames
+    /// (`reconstruct` decides on the first chunk and keeps it; see [`multiview_agreement`]).
     #[default]
     Auto,
 }
