@@ -455,6 +455,14 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let mut mesh_report = None;
     if s.mesh {
         let voxel = s.tsdf.voxel.unwrap_or(extent / 512.0);
+        // The volume's work and memory grow with (extent / voxel)^2 and more: a voxel that is
+        // valid on its own but absurd for this scene is an error, not hours of meshing.
+        if extent / voxel > MAX_TSDF_VOXELS_ACROSS {
+            return Err(user_error(format!(
+                "[tsdf] voxel = {voxel}: too fine for this scene (extent {extent:.3}, {:.0} voxels across, at most {MAX_TSDF_VOXELS_ACROSS}); give a larger voxel or leave it out (extent / 512)",
+                extent / voxel
+            )));
+        }
         let mut vol = TsdfVolume::new(voxel, s.tsdf.clone());
         let bar = progress::stage(quiet, "mesh", frames.len() as u64);
         for start in (0..frames.len()).step_by(16) {
@@ -938,6 +946,9 @@ fn settle_pose_source(current: PoseSource, report: &ChunkPoses) -> PoseSource {
     }
     PoseSource::parse(report.chosen).unwrap_or(PoseSource::Head)
 }
+
+/// Finest TSDF voxel relative to the scene extent (8x the default of 512).
+const MAX_TSDF_VOXELS_ACROSS: f64 = 4096.0;
 
 /// ICP iterations per frame of `--poses icp` (Open3D's RGB-D odometry runs 20 / 10 / 5 over
 /// its pyramid; one level of 30 reaches the same fits on these depth sizes).

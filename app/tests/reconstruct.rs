@@ -379,3 +379,80 @@ fn settings_out_of_range_name_the_setting_and_write_nothing() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--threads 0"));
 }
+
+mod random_settings {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// (table, key, integer?) of settings a user may write into run.toml.
+    const KEYS: &[(&str, &str, bool)] = &[
+        ("", "chunk", true),
+        ("", "overlap", true),
+        ("", "conf_percentile", false),
+        ("", "voxel", false),
+        ("", "max_points", true),
+        ("", "scale", false),
+        ("align", "huber_relative", false),
+        ("align", "max_iterations", true),
+        ("align", "gate_percentile", false),
+        ("align", "max_correspondences", true),
+        ("align", "min_inlier_ratio", false),
+        ("fusion", "conf_percentile", false),
+        ("fusion", "min_confidence", false),
+        ("fusion", "voxel", false),
+        ("fusion.consistency", "neighbours", true),
+        ("fusion.consistency", "max_relative_depth", false),
+        ("fusion.consistency", "min_views", true),
+        ("fusion.outliers", "neighbours", true),
+        ("fusion.outliers", "std_ratio", false),
+        ("tsdf", "voxel", false),
+        ("tsdf", "trunc_voxels", false),
+        ("tsdf", "min_observations", false),
+        ("tsdf", "allocation_stride", true),
+        ("tsdf", "depth_max", false),
+        ("loops", "max_chunks", true),
+    ];
+    const FLOATS: &[&str] = &["-1.0", "0.0", "1e-12", "0.01", "0.5", "1.0", "3.0", "100.0", "1e12"];
+    const INTS: &[&str] = &["0", "1", "2", "3", "50", "1000000000"];
+
+    fn settings_file() -> impl Strategy<Value = String> {
+        proptest::collection::vec((0..KEYS.len(), 0..FLOATS.len().max(INTS.len())), 1..5).prop_map(|picks| {
+            let mut tables: std::collections::BTreeMap<&str, Vec<String>> = Default::default();
+            for (k, v) in picks {
+                let (table, key, int) = KEYS[k];
+                let value = if int { INTS[v % INTS.len()] } else { FLOATS[v % FLOATS.len()] };
+                let lines = tables.entry(table).or_default();
+                if !lines.iter().any(|l| l.starts_with(&format!("{key} ="))) {
+                    lines.push(format!("{key} = {value}"));
+                }
+            }
+            let mut text = tables.remove("").map(|l| l.join("\n") + "\n").unwrap_or_default();
+            for (table, lines) in tables {
+                text += &format!("[{table}]\n{}\n", lines.join("\n"));
+            }
+            text
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 24, failure_persistence: None, ..ProptestConfig::default() })]
+        /// Whatever a settings file says, `reconstruct` finishes (exit 0) or refuses it (exit 2
+        /// with a message) — never a panic (101) or a crash — and leaves no partial folder.
+        #[test]
+        fn reconstruct_exits_0_or_2_on_any_settings_file(text in settings_file()) {
+            let tmp = tempfile::tempdir().unwrap();
+            let cfg = tmp.path().join("run.toml");
+            std::fs::write(&cfg, &text).unwrap();
+            let out_dir = tmp.path().join("out");
+            let out = run(&["reconstruct", "-q", "--geometry", "gt", "--no-rrd", "--config"], &[&cfg, &samples().join("orbit"), Path::new("--out"), &out_dir]);
+            let code = out.status.code();
+            prop_assert!(code == Some(0) || code == Some(2), "exit {code:?} for\n{text}\n{}", String::from_utf8_lossy(&out.stderr));
+            if code == Some(2) {
+                prop_assert!(!out_dir.exists());
+                prop_assert!(!String::from_utf8_lossy(&out.stderr).trim().is_empty());
+            }
+            let left: Vec<_> = std::fs::read_dir(tmp.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".partial-")).collect();
+            prop_assert!(left.is_empty(), "staging left behind");
+        }
+    }
+}

@@ -105,7 +105,7 @@ impl TsdfOptions {
         if let Some(v) = self.voxel {
             check(t, "voxel", v, positive(v), "must be > 0")?;
         }
-        check(t, "trunc_voxels", self.trunc_voxels, positive(self.trunc_voxels) && self.trunc_voxels <= 1000.0, "must be in (0, 1000]")?;
+        check(t, "trunc_voxels", self.trunc_voxels, positive(self.trunc_voxels) && self.trunc_voxels <= 100.0, "must be in (0, 100]")?;
         check(t, "min_observations", self.min_observations, (self.min_observations as f64) >= 0.0 && self.min_observations.is_finite(), "must be >= 0")?;
         if let Some(d) = self.depth_max {
             check(t, "depth_max", d, d > 0.0 && d.is_finite(), "must be > 0")?;
