@@ -655,7 +655,9 @@ fn run_network(
         Some(sim) => sim.events_file()?,
         None => args.input.clone().ok_or_else(|| user_error("no recording given"))?,
     };
-    let input = InputArgs { file: file.clone(), format: args.format.clone(), geometry: args.sensor.clone(), columns: "auto".into(), time_unit: "auto".into() };
+    // A simulator folder's intrinsics.toml gives the sensor size that a text events file lacks.
+    let sensor_size = args.sensor.clone().or_else(|| sim.map(|s| format!("{}x{}", s.camera.width, s.camera.height)));
+    let input = InputArgs { file: file.clone(), format: args.format.clone(), geometry: sensor_size, columns: "auto".into(), time_unit: "auto".into() };
     let mut stream = input.open()?;
     let g =
         stream.info().geometry.ok_or_else(|| user_error(format!("{}: the file does not give the sensor size; pass --sensor WIDTHxHEIGHT", file.display())))?;

@@ -456,3 +456,17 @@ mod random_settings {
         }
     }
 }
+
+#[test]
+fn a_simulator_folder_with_text_events_takes_its_sensor_size_from_the_intrinsics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("txt");
+    let out = run(&["simulate", "-q", "--scene", "orbit", "--duration", "0.4", "--resolution", "112x84", "--events-format", "txt", "--out"], &[&rec]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(rec.join("events.txt").is_file());
+    let out_dir = tmp.path().join("out");
+    let summary = json_of(&run(&["reconstruct", "-q", "--json", "--no-rrd", "--no-mesh"], &[&rec, Path::new("--out"), &out_dir]));
+    assert_eq!(summary["frames"], 8, "0.4 s in 50 ms windows");
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["sensor"], serde_json::json!([112, 84]));
+}
