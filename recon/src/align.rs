@@ -462,8 +462,10 @@ impl ChunkChainer {
             }
         }
         let link_rot = (self.global.isometry.rotation.inverse() * transform.isometry.rotation).angle().to_degrees();
+        // Flags go into the link report; the caller warns once, at the end of the run (they
+        // were printed twice when this warned too).
         for f in &flags {
-            tracing::warn!("link {from_chunk}->{}: {f}", self.chunks);
+            tracing::debug!("link {from_chunk}->{}: {f}", self.chunks);
         }
         self.links.push(LinkReport {
             from_chunk,
