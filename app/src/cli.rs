@@ -450,7 +450,7 @@ pub struct ModelPreprocessArgs {
 #[derive(Debug, Args, Clone)]
 pub struct InputArgs {
     /// The recording (EVT3/EVT2 .raw, .dat, .aedat4, .aedat, DSEC/MVSEC/Monash .h5,
-    /// .txt/.csv, N-MNIST .bin, .npy/.npz).
+    /// .txt/.csv, N-MNIST .bin, .npy/.npz), or a simulator folder (its events file).
     pub file: PathBuf,
     /// Force the format instead of detecting it: evt3, evt2, dat, aedat4, aedat2, dsec, mvsec,
     /// monash, text, nmnist, npy, npz.
@@ -540,6 +540,17 @@ impl InputArgs {
 
     /// Opens the recording.
     pub fn open(&self) -> anyhow::Result<evrecon_core::events::EventStream> {
+        // A simulator folder stands for its events file, with its intrinsics' sensor size
+        // (a text events file does not store it).
+        if evrecon_core::sim::folder::SimFolder::is_sim_folder(&self.file) {
+            let sim = evrecon_core::sim::folder::SimFolder::open(&self.file)?;
+            let inner = InputArgs {
+                file: sim.events_file()?,
+                geometry: self.geometry.clone().or_else(|| Some(format!("{}x{}", sim.camera.width, sim.camera.height))),
+                ..self.clone()
+            };
+            return inner.open();
+        }
         Ok(evrecon_core::events::open_with(&self.file, &self.open_options()?)?)
     }
 }

@@ -469,4 +469,11 @@ fn a_simulator_folder_with_text_events_takes_its_sensor_size_from_the_intrinsics
     assert_eq!(summary["frames"], 8, "0.4 s in 50 ms windows");
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["sensor"], serde_json::json!([112, 84]));
+    // inspect and frames take the folder too.
+    let info = json_of(&run(&["inspect", "--json"], &[&rec]));
+    assert_eq!((info["width"].as_u64(), info["height"].as_u64()), (Some(112), Some(84)));
+    let frames_dir = tmp.path().join("frames");
+    let out = run(&["frames", "-q"], &[&rec, Path::new("--out"), &frames_dir]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(frames_dir.join("frames.safetensors").is_file());
 }
