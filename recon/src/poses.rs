@@ -67,17 +67,12 @@ pub struct PointMapFit {
 /// Back-projects every `stride`-th valid pixel of a frame's depth into its camera frame:
 /// (pixel index, point).
 fn camera_points(frame: &FrameGeometry, stride: usize) -> Vec<(usize, Point3<f64>)> {
-    let cam = &frame.camera;
     let w = frame.width();
     (0..frame.depth.len())
         .step_by(stride.max(1))
         .filter_map(|i| {
-            let d = frame.depth[i] as f64;
-            if !(d > 0.0 && d.is_finite()) {
-                return None;
-            }
-            let (x, y) = ((i % w) as f64, (i / w) as f64);
-            Some((i, Point3::new((x - cam.cx) / cam.fx * d, (y - cam.cy) / cam.fy * d, d)))
+            let (u, v) = (i % w, i / w);
+            frame.depth_at(u, v).map(|d| (i, frame.unproject_cam(u as f64, v as f64, d as f64)))
         })
         .collect()
 }
