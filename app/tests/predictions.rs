@@ -91,13 +91,27 @@ fn gt_chunk_with(
     drop: Option<&str>,
     corrupt: &dyn Fn(usize, nalgebra::Isometry3<f64>) -> nalgebra::Isometry3<f64>,
 ) {
+    gt_chunk_noisy(sim, frames, g, path, drop, corrupt, &|_, _, d| d)
+}
+
+/// As [`gt_chunk_with`], each depth passed through `noise(k, pixel, depth)`.
+#[allow(clippy::too_many_arguments)]
+fn gt_chunk_noisy(
+    sim: &SimFolder,
+    frames: std::ops::Range<usize>,
+    g: &Similarity3<f64>,
+    path: &Path,
+    drop: Option<&str>,
+    corrupt: &dyn Fn(usize, nalgebra::Isometry3<f64>) -> nalgebra::Isometry3<f64>,
+    noise: &dyn Fn(usize, usize, f32) -> f32,
+) {
     let (mut depth, mut conf, mut ext, mut intr, mut images) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let n = frames.len();
     let (w, h) = (sim.camera.width as usize, sim.camera.height as usize);
     let first = frames.start;
     for i in frames {
         let f = sim.load_frame(i).unwrap();
-        depth.extend(f.depth.iter().map(|d| if d.is_finite() && *d > 0.0 { *d * g.scaling() as f32 } else { 0.0 }));
+        depth.extend(f.depth.iter().enumerate().map(|(p, d)| if d.is_finite() && *d > 0.0 { noise(i - first, p, *d * g.scaling() as f32) } else { 0.0 }));
         conf.extend(std::iter::repeat_n(1.0f32, w * h));
         // The camera moves with the world: cam_from_world' = cam_from_world * g^-1, the
         // translation scaled.
@@ -193,18 +207,18 @@ fn vggt_npz_chunks_chain_into_the_ground_truth_scene() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--frame-times"));
 }
 
-/// Ground-truth depth with cameras that barely move (translations x 0.1 about frame 0, 2 deg
-/// of rotation noise per frame): tracking on the depth brings the trajectory back, the camera
-/// head's poses do not.
-#[test]
-fn tracking_on_the_depth_repairs_corrupted_cameras() {
+/// Ground-truth depth of samples/orbit (through `noise`) with cameras that barely move
+/// (translations x 0.1 about frame 0, 2 deg of rotation noise per frame), through
+/// `reconstruct --predictions --poses P` and `eval --tau TAU`: (poses, ATE, F-score, chosen)
+/// for head, icp and auto, and the path length.
+fn corrupted_cameras(noise: &dyn Fn(usize, usize, f32) -> f32, tau: &str) -> (Vec<(&'static str, f64, f64, serde_json::Value)>, f64) {
     use rand::{Rng, SeedableRng};
     let tmp = tempfile::tempdir().unwrap();
     let rec = samples().join("orbit");
     let sim = SimFolder::open(&rec).unwrap();
     let n = sim.frames.len();
     let first = sim.frames[0].cam_from_world;
-    let noise: Vec<Vector3<f64>> = {
+    let rotation_noise: Vec<Vector3<f64>> = {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         (0..n)
             .map(|_| Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)).normalize() * 2f64.to_radians())
@@ -217,17 +231,17 @@ fn tracking_on_the_depth_repairs_corrupted_cameras() {
         // The camera's motion relative to frame 0, its translation cut to a tenth.
         let mut rel = cfw * first.inverse();
         rel.translation.vector *= 0.1;
-        rel.rotation = UnitQuaternion::from_scaled_axis(noise[k]) * rel.rotation;
+        rel.rotation = UnitQuaternion::from_scaled_axis(rotation_noise[k]) * rel.rotation;
         rel * first
     };
     let npz = tmp.path().join("corrupted.npz");
-    gt_chunk_with(&sim, 0..n, &Similarity3::identity(), &npz, None, &corrupt);
+    gt_chunk_noisy(&sim, 0..n, &Similarity3::identity(), &npz, None, &corrupt, noise);
     let times_file = tmp.path().join("times.txt");
     std::fs::write(&times_file, sim.frames.iter().map(|f| f.t_us.to_string()).collect::<Vec<_>>().join("\n")).unwrap();
     let path_length: f64 =
         sim.frames.windows(2).map(|w| (w[1].cam_from_world.inverse().translation.vector - w[0].cam_from_world.inverse().translation.vector).norm()).sum();
-    // Ground-truth depth is consistent by construction: the multi-view check (which needs
-    // three agreeing views of a pixel) is off, so the F-score measures the poses.
+    // The multi-view check (three agreeing views of a pixel) is off, so the F-score measures
+    // the poses, not the fusion's filtering.
     let cfg = tmp.path().join("run.toml");
     std::fs::write(&cfg, "[fusion.consistency]\nmin_views = 0\n").unwrap();
     let mut results = Vec::new();
@@ -237,17 +251,24 @@ fn tracking_on_the_depth_repairs_corrupted_cameras() {
             &["reconstruct", "-q", "--no-rrd", "--conf-percentile", "0", "--poses", poses, "--config"],
             &[&cfg, Path::new("--predictions"), &npz, Path::new("--frame-times"), &times_file, Path::new("--out"), &out_dir],
         ));
-        let eval = run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &rec]);
+        let eval = run(&["eval", "--json", "--tau", tau, "--pred"], &[&out_dir, Path::new("--gt"), &rec]);
         ok(&eval);
         let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
         let ate = eval["trajectory"]["ate"].as_f64().unwrap();
         let fscore = eval["geometry"]["fscore"].as_f64().unwrap_or(0.0);
         let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
-        println!("--poses {poses}: ATE {ate:.4} (path {path_length:.3}), F-score {fscore:.3}, {}", report["poses"][0]);
+        println!("--poses {poses}: ATE {ate:.4} (path {path_length:.3}), F-score {fscore:.3} at {tau}, chosen {}", report["poses"][0]["chosen"]);
         results.push((poses, ate, fscore, report["poses"][0]["chosen"].clone()));
     }
-    // (ATE aligns with a Sim(3), which takes out the uniform part of the shortening: what is
-    // left of the head's error shows in the geometry.)
+    (results, path_length)
+}
+
+/// Tracking on the depth brings the corrupted trajectory back; the camera head's poses do not.
+/// (ATE aligns with a Sim(3), which takes out the uniform part of the shortening: what is
+/// left of the head's error shows in the geometry.)
+#[test]
+fn tracking_on_the_depth_repairs_corrupted_cameras() {
+    let (results, path_length) = corrupted_cameras(&|_, _, d| d, "0.05");
     let (_, _, head_f, _) = &results[0];
     assert!(*head_f < 0.3, "the corrupted head is not that bad: F-score {head_f}");
     for (poses, ate, fscore, chosen) in &results[1..] {
@@ -256,5 +277,25 @@ fn tracking_on_the_depth_repairs_corrupted_cameras() {
         if *poses == "auto" {
             assert_eq!(chosen, "icp", "auto should pick the tracked poses");
         }
+    }
+}
+
+/// The same with 3 % multiplicative depth noise per pixel and a 5 % scale jitter per frame
+/// (frame 0 exact): the issue asks F >= 0.6 at 10 cm. Not met yet (2026-12-16: icp ATE 0.48 of
+/// a 3.0 m path, F 0.000): rigid frame-to-frame tracking cannot take out a per-frame scale, and
+/// depth-map normals drown in 3 % noise. Run it with `--ignored`.
+#[test]
+#[ignore = "issue 15 open: tracking does not survive depth noise with scale jitter yet"]
+fn tracking_survives_noisy_depth_with_scale_jitter() {
+    let noise = |k: usize, p: usize, d: f32| -> f32 {
+        // A fixed hash of (frame, pixel) as the noise: the same bytes every run.
+        let h = ((k as u64 * 1_000_003 + p as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+        let jitter = if k == 0 { 1.0 } else { 1.0 + 0.05 * (((k * 7919) % 11) as f32 / 5.0 - 1.0) };
+        d * jitter * (1.0 + 0.03 * (2.0 * h - 1.0))
+    };
+    let (results, path_length) = corrupted_cameras(&noise, "0.1");
+    for (poses, ate, fscore, _) in &results[1..] {
+        assert!(*ate <= 0.05 * path_length, "--poses {poses}: ATE {ate:.4} > 5 % of the path {path_length:.3}");
+        assert!(*fscore >= 0.6, "--poses {poses}: F-score {fscore:.3} at 10 cm");
     }
 }
