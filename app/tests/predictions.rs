@@ -78,23 +78,11 @@ fn write_npz(path: &Path, members: &[(&str, Vec<usize>, Vec<f32>)]) {
 /// The ground truth of `frames` of a simulator folder as a VGGT predictions.npz, every point
 /// moved by `g` (another chunk's frame and scale).
 fn gt_chunk(sim: &SimFolder, frames: std::ops::Range<usize>, g: &Similarity3<f64>, path: &Path, drop: Option<&str>) {
-    gt_chunk_with(sim, frames, g, path, drop, &|_, p| p)
+    gt_chunk_noisy(sim, frames, g, path, drop, &|_, p| p, &|_, _, d| d)
 }
 
-/// As [`gt_chunk`], each frame's camera-from-world passed through `corrupt(k, pose)` (k counts
-/// the chunk's frames from 0).
-fn gt_chunk_with(
-    sim: &SimFolder,
-    frames: std::ops::Range<usize>,
-    g: &Similarity3<f64>,
-    path: &Path,
-    drop: Option<&str>,
-    corrupt: &dyn Fn(usize, nalgebra::Isometry3<f64>) -> nalgebra::Isometry3<f64>,
-) {
-    gt_chunk_noisy(sim, frames, g, path, drop, corrupt, &|_, _, d| d)
-}
-
-/// As [`gt_chunk_with`], each depth passed through `noise(k, pixel, depth)`.
+/// As [`gt_chunk`], each frame's camera-from-world passed through `corrupt(k, pose)` and each
+/// depth through `noise(k, pixel, depth)` (k counts the chunk's frames from 0).
 #[allow(clippy::too_many_arguments)]
 fn gt_chunk_noisy(
     sim: &SimFolder,
