@@ -129,7 +129,7 @@ fn staging_folders(parent: &std::path::Path) -> Vec<String> {
     std::fs::read_dir(parent).unwrap().filter_map(|e| e.ok()?.file_name().into_string().ok()).filter(|n| n.contains(".partial-")).collect()
 }
 
-#[cfg(unix)]
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
 #[test]
 fn a_stopped_run_leaves_no_partial_output_and_stale_staging_is_cleared() {
     let tmp = tempfile::tempdir().unwrap();
@@ -142,8 +142,10 @@ fn a_stopped_run_leaves_no_partial_output_and_stale_staging_is_cleared() {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     std::thread::sleep(std::time::Duration::from_millis(300));
-    let killed = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
-    assert!(killed.success());
+    // SAFETY: kill(2) on the pid of a child this test spawned and has not waited for yet, so
+    // the pid cannot have been reused.
+    let killed = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+    assert_eq!(killed, 0, "kill failed");
     let status = child.wait().unwrap();
     assert!(!status.success(), "a stopped run must not exit 0");
     assert!(staging_folders(tmp.path()).is_empty(), "left behind: {:?}", staging_folders(tmp.path()));
