@@ -870,7 +870,7 @@ fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: PoseSou
     let stride = head.first().map_or(1, agreement_stride);
     let mut report = ChunkPoses {
         first_frame,
-        chosen: "head",
+        chosen: PoseSource::Head.name(),
         agreement_head: None,
         agreement_point_map: None,
         agreement_icp: None,
@@ -905,13 +905,13 @@ fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: PoseSou
             report.point_map_scale = Some([m, scales[0], scales[scales.len() - 1]]);
         }
         report.agreement_point_map = multiview_agreement(&fitted, stride, POSE_AGREEMENT_TOLERANCE);
-        candidates.push(("point-map", fitted, report.agreement_point_map));
+        candidates.push((PoseSource::PointMap.name(), fitted, report.agreement_point_map));
     }
     if matches!(source, PoseSource::Icp | PoseSource::Auto) {
         let mut tracked = head.clone();
         report.icp = Some(track_frames(&mut tracked, ICP_ITERATIONS, ICP_MIN_INLIERS));
         report.agreement_icp = multiview_agreement(&tracked, stride, POSE_AGREEMENT_TOLERANCE);
-        candidates.push(("icp", tracked, report.agreement_icp));
+        candidates.push((PoseSource::Icp.name(), tracked, report.agreement_icp));
     }
     if source != PoseSource::Auto {
         if let Some((name, frames, _)) = candidates.pop() {
