@@ -262,6 +262,8 @@ pub struct ReconstructArgs {
     /// Sensor size WIDTHxHEIGHT for files that do not store it.
     #[arg(long)]
     pub sensor: Option<String>,
+    #[command(flatten)]
+    pub gaps: GapArgs,
     /// Window length in milliseconds [50].
     #[arg(long)]
     pub window_ms: Option<f64>,
@@ -465,6 +467,39 @@ pub struct InputArgs {
     /// Time unit of text files: auto (seconds if the value has a decimal point), s, us, ns.
     #[arg(long, default_value = "auto")]
     pub time_unit: String,
+    #[command(flatten)]
+    pub gaps: GapArgs,
+}
+
+/// What to do with stretches of a recording without events (a paused recording, a corrupt
+/// timestamp), so that the work is bounded by the events and not by their timestamps.
+#[derive(Debug, Args, Clone)]
+pub struct GapArgs {
+    /// Skip stretches without events longer than --max-gap-s (and forward jumps of any size)
+    /// instead of stopping with an error; the skipped gaps are reported.
+    #[arg(long)]
+    pub skip_gaps: bool,
+    /// The longest stretch without events, in seconds, that is cut into empty windows.
+    #[arg(long, default_value_t = 10.0)]
+    pub max_gap_s: f64,
+}
+
+impl GapArgs {
+    /// The windows' gap policy.
+    pub fn policy(&self) -> anyhow::Result<evrecon_core::repr::GapPolicy> {
+        use evrecon_core::repr::GapPolicy;
+        if !(self.max_gap_s > 0.0 && self.max_gap_s <= 1e9) {
+            return Err(crate::user_error(format!("--max-gap-s {}: must be a number of seconds in (0, 1e9]", self.max_gap_s)));
+        }
+        let max_empty_us = (self.max_gap_s * 1e6).round() as i64;
+        Ok(if self.skip_gaps { GapPolicy::Skip { max_empty_us } } else { GapPolicy::Fail { max_empty_us } })
+    }
+
+    /// The largest forward step between events the reader accepts: any with --skip-gaps (the
+    /// windows skip it), else the library's default.
+    pub fn max_forward_gap_us(&self) -> i64 {
+        if self.skip_gaps { i64::MAX } else { evrecon_core::events::DEFAULT_MAX_FORWARD_GAP_US }
+    }
 }
 
 /// `evrecon inspect`.
@@ -535,7 +570,13 @@ impl InputArgs {
             ColumnOrder::from_name(&self.columns).ok_or_else(|| crate::user_error(format!("--columns {:?}: use auto, txyp, xytp or xypt", self.columns)))?;
         let time_unit =
             TimeUnit::from_name(&self.time_unit).ok_or_else(|| crate::user_error(format!("--time-unit {:?}: use auto, s, us or ns", self.time_unit)))?;
-        Ok(OpenOptions { format, geometry, text: TextOptions { columns, time_unit }, ..OpenOptions::default() })
+        Ok(OpenOptions {
+            format,
+            geometry,
+            text: TextOptions { columns, time_unit },
+            max_forward_gap_us: self.gaps.max_forward_gap_us(),
+            ..OpenOptions::default()
+        })
     }
 
     /// Opens the recording.

@@ -5,7 +5,7 @@ use evrecon_core::calib::{CameraModel, InputMapping};
 use evrecon_core::events::Geometry;
 use evrecon_core::repr::{FrameBuilder, PixelMap, Representation, WindowSchedule, Windows};
 use evrecon_core::tensor_file::FrameTensorWriter;
-use tracing::info;
+use tracing::{info, warn};
 
 use crate::cli::FramesArgs;
 use crate::output::StagedDir;
@@ -83,7 +83,7 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
         writer.set_metadata("intrinsics", &serde_json::to_string(&out_cam)?);
     }
     let bar = progress::counter(quiet, "frames");
-    let mut windows = Windows::new(stream, schedule);
+    let mut windows = Windows::new(stream, schedule).with_gap_policy(args.input.gaps.policy()?);
     let mut count = 0usize;
     while let Some(window) = windows.next_window()? {
         let frame = builder.build(&window.events, window.t_start_us, window.t_end_us);
@@ -97,6 +97,9 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     let stats = windows.stream().stats();
+    if let Some(w) = crate::reconstruct::gap_warning(windows.gaps()) {
+        warn!("{w}");
+    }
     writer.finish()?;
     let out = staged.commit()?;
     info!(frames = count, dropped_by_map = builder.dropped_outside, "frames written");

@@ -657,7 +657,14 @@ fn run_network(
     };
     // A simulator folder's intrinsics.toml gives the sensor size that a text events file lacks.
     let sensor_size = args.sensor.clone().or_else(|| sim.map(|s| format!("{}x{}", s.camera.width, s.camera.height)));
-    let input = InputArgs { file: file.clone(), format: args.format.clone(), geometry: sensor_size, columns: "auto".into(), time_unit: "auto".into() };
+    let input = InputArgs {
+        file: file.clone(),
+        format: args.format.clone(),
+        geometry: sensor_size,
+        columns: "auto".into(),
+        time_unit: "auto".into(),
+        gaps: args.gaps.clone(),
+    };
     let mut stream = input.open()?;
     let g =
         stream.info().geometry.ok_or_else(|| user_error(format!("{}: the file does not give the sensor size; pass --sensor WIDTHxHEIGHT", file.display())))?;
@@ -686,7 +693,7 @@ fn run_network(
     let window_us = (s.window_ms * 1000.0).round() as i64;
     let schedule = WindowSchedule::FixedRate { length_us: window_us, start_us: s.t_start, end_us: s.t_end };
     let mut builder = FrameBuilder::new(representation, map);
-    let mut windows = Windows::new(stream, schedule);
+    let mut windows = Windows::new(stream, schedule).with_gap_policy(args.gaps.policy()?);
     let mut chainer = ChunkChainer::new(s.align.clone());
     let mut pose_reports = Vec::new();
     let mut pose_source = s.poses;
@@ -753,7 +760,17 @@ fn run_network(
     let links = std::mem::take(&mut chainer.links);
     emit(chainer.finish(), &mut images)?;
     let cropped = builder.dropped_outside as u64;
+    if let Some(w) = gap_warning(windows.gaps()) {
+        warnings.push(w);
+    }
     Ok(NetworkRun { links, poses: pose_reports, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height] })
+}
+
+/// The warning for the stretches without events that `--skip-gaps` skipped, if any.
+pub fn gap_warning(gaps: &[(i64, i64)]) -> Option<String> {
+    let (from, to) = *gaps.first()?;
+    let total: f64 = gaps.iter().map(|(a, b)| (*b as f64 - *a as f64) / 1e6).sum();
+    Some(format!("--skip-gaps skipped {} stretch(es) without events, {total:.1} s in all (the first from t = {from} us to {to} us)", gaps.len()))
 }
 
 /// One network pass over a chunk of event frames: per frame, depth, confidence and camera

@@ -4,7 +4,7 @@
 //! other. Conventions: OpenCV camera axes (x right, y down, z forward), poses as
 //! `cam_from_world` isometries, depth along the optical axis, 0 = no depth (sky, invalid).
 
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::calib::CameraModel;
 
@@ -197,6 +197,23 @@ pub fn tum_line(t_us: i64, world_from_cam: &Isometry3<f64>) -> String {
     let p = world_from_cam.translation.vector;
     let q = world_from_cam.rotation.into_inner();
     format!("{:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}\n", t_us as f64 * 1e-6, p.x, p.y, p.z, q.i, q.j, q.k, q.w)
+}
+
+/// The rotation of a 3x3 matrix read from a file, or `None` unless the matrix is finite and a
+/// rotation to within `tolerance` (largest entry of `R^T R - I`, and `|det R - 1|`). The
+/// projection onto the rotations is capped at 100 iterations: nalgebra's `from_matrix` iterates
+/// until it converges, which on some near-rotations (found by fuzzing the VGGT `.npz` reader)
+/// is never.
+pub fn rotation_from_matrix(r: &Matrix3<f64>, tolerance: f64) -> Option<UnitQuaternion<f64>> {
+    if !r.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let off = (r.transpose() * r - Matrix3::identity()).abs().max();
+    if off > tolerance || (r.determinant() - 1.0).abs() > tolerance {
+        return None;
+    }
+    let rot = Rotation3::from_matrix_eps(r, 1e-12, 100, Rotation3::identity());
+    Some(UnitQuaternion::from_rotation_matrix(&rot))
 }
 
 /// Parses TUM text into `(t_us, world_from_cam)` rows (comments and blank lines skipped).

@@ -268,7 +268,40 @@ mod tests {
 /// applied and COLOR_0 as vertex colours. Buffers: the GLB's binary chunk or external files
 /// beside a .gltf (embedded base64 data URIs are not read).
 fn read_gltf(path: &Path) -> Result<TriangleMesh, String> {
+    // The gltf crate (1.4) panics on some malformed files instead of returning an error (found
+    // by fuzzing: an accessor index past the end in its own validation, a GLB length below the
+    // header size, reads past a buffer's end): a panic there is a bad file, reported as one.
+    std::panic::catch_unwind(|| read_gltf_unguarded(path)).unwrap_or_else(|panic| Err(format!("not a readable glTF (malformed: {})", panic_text(&panic))))
+}
+
+fn panic_text(panic: &Box<dyn std::any::Any + Send>) -> String {
+    panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_else(|| "unknown".into())
+}
+
+fn read_gltf_unguarded(path: &Path) -> Result<TriangleMesh, String> {
     let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
+    // The two crate panics known, checked before the crate sees the file (the fuzzers abort on
+    // any panic, caught or not).
+    if bytes.starts_with(b"glTF") && bytes.get(8..12).is_none_or(|l| u32::from_le_bytes([l[0], l[1], l[2], l[3]]) < 12) {
+        return Err("not a readable GLB: the header's length field is below the 12-byte header".into());
+    }
+    let unchecked = gltf::Gltf::from_slice_without_validation(&bytes).map_err(|e| format!("not a readable glTF: {e}"))?;
+    let root = unchecked.as_json();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for p in &mesh.primitives {
+            if let Some(a) = p.attributes.values().chain(&p.indices).find(|a| a.value() >= root.accessors.len()) {
+                return Err(format!("not a readable glTF: mesh {m} names accessor {} of {}", a.value(), root.accessors.len()));
+            }
+            use gltf::json::mesh::Semantic;
+            let attribute = |s: Semantic| p.attributes.get(&gltf::json::validation::Checked::Valid(s));
+            for (accessor, what) in [(attribute(Semantic::Positions), "POSITION"), (attribute(Semantic::Colors(0)), "COLOR_0"), (p.indices.as_ref(), "indices")]
+            {
+                if let Some(a) = accessor {
+                    check_accessor(root, a.value(), what).map_err(|why| format!("not a readable glTF: mesh {m}: {why}"))?;
+                }
+            }
+        }
+    }
     let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| format!("not a readable glTF: {e}"))?;
     let mut buffers = Vec::new();
     for b in gltf.buffers() {
@@ -290,7 +323,14 @@ fn read_gltf(path: &Path) -> Result<TriangleMesh, String> {
     let mut mesh = TriangleMesh::default();
     let scene = gltf.default_scene().or_else(|| gltf.scenes().next()).ok_or("the file has no scene")?;
     let mut stack: Vec<(gltf::Node, [[f32; 4]; 4])> = scene.nodes().map(|n| (n, identity4())).collect();
+    // glTF nodes form trees (one parent each); a file whose children lead back in a cycle
+    // would otherwise be walked forever.
+    let (mut visits, nodes) = (0usize, gltf.nodes().count());
     while let Some((node, parent)) = stack.pop() {
+        visits += 1;
+        if visits > nodes {
+            return Err("the node hierarchy is not a tree (a node is reached twice, or children form a cycle)".into());
+        }
         let world = mul4(&parent, &node.transform().matrix());
         if let Some(m) = node.mesh() {
             for prim in m.primitives().filter(|p| p.mode() == gltf::mesh::Mode::Triangles) {
@@ -316,6 +356,34 @@ fn read_gltf(path: &Path) -> Result<TriangleMesh, String> {
         }
     }
     Ok(mesh)
+}
+
+/// The element types the glTF spec allows for the attributes read here, and a buffer-view
+/// stride no shorter than an element: the gltf crate's reader asserts both (a panic, not an
+/// error) when a file breaks them.
+fn check_accessor(root: &gltf::json::Root, index: usize, what: &str) -> Result<(), String> {
+    use gltf::json::accessor::{ComponentType as C, GenericComponentType, Type as T};
+    use gltf::json::validation::Checked::Valid;
+    let a = &root.accessors[index];
+    let (Valid(ty), Valid(GenericComponentType(ct))) = (&a.type_, &a.component_type) else {
+        return Err(format!("{what} accessor {index} has an unknown type"));
+    };
+    let allowed = match what {
+        "POSITION" => matches!((ty, ct), (T::Vec3, C::F32)),
+        "COLOR_0" => matches!((ty, ct), (T::Vec3 | T::Vec4, C::F32 | C::U8 | C::U16)),
+        _ => matches!((ty, ct), (T::Scalar, C::U8 | C::U16 | C::U32)),
+    };
+    if !allowed {
+        return Err(format!("{what} accessor {index} is {ty:?} of {ct:?}, which the glTF spec does not allow"));
+    }
+    let element = ty.multiplicity() * ct.size();
+    if let Some(view) = a.buffer_view.as_ref() {
+        let view = root.buffer_views.get(view.value()).ok_or_else(|| format!("{what} accessor {index} names a missing buffer view"))?;
+        if let Some(stride) = view.byte_stride.filter(|s| s.0 < element) {
+            return Err(format!("{what} accessor {index}: byte stride {} is shorter than its {element}-byte elements", stride.0));
+        }
+    }
+    Ok(())
 }
 
 fn identity4() -> [[f32; 4]; 4] {

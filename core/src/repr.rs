@@ -5,7 +5,7 @@
 //! The default model input ([`Representation::Tencode`]) is Tencode computed from the
 //! 5-bin voxel grid: `3 x H x W` in `[0, 1]`.
 
-use crate::events::{EventBatch, EventStream, Result};
+use crate::events::{EventBatch, EventError, EventStream, Result};
 
 /// Number of temporal bins of the voxel grid EventVGGT's lineage uses.
 pub const DEFAULT_BINS: usize = 5;
@@ -406,6 +406,29 @@ pub enum WindowSchedule {
     },
 }
 
+/// What [`Windows`] does with a stretch of time without events (fixed-rate schedules), so that
+/// the windows a recording gives are bounded by its events, not by its timestamps: ten events
+/// a day apart must not become 1.7 million empty windows.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum GapPolicy {
+    /// A stretch without events longer than `max_empty_us` is an [`EventError::Gap`].
+    Fail {
+        /// The longest stretch without events accepted.
+        max_empty_us: i64,
+    },
+    /// A stretch without events longer than `max_empty_us` is skipped: the next window is the
+    /// one holding the next event (window indices jump), and the gap is reported
+    /// ([`Windows::gaps`]).
+    Skip {
+        /// The longest stretch without events cut into empty windows.
+        max_empty_us: i64,
+    },
+}
+
+/// The default [`GapPolicy`]: no events for over 10 s is an error. Event cameras report noise
+/// events many times a second, so such a stretch is a paused recording or a corrupt timestamp.
+pub const DEFAULT_GAP_POLICY: GapPolicy = GapPolicy::Fail { max_empty_us: 10_000_000 };
+
 /// The events of one window.
 #[derive(Clone, Debug, Default)]
 pub struct Window {
@@ -430,12 +453,36 @@ pub struct Windows {
     head: usize,
     batch: EventBatch,
     exhausted: bool,
+    gap_policy: GapPolicy,
+    gaps: Vec<(i64, i64)>,
 }
 
 impl Windows {
-    /// Windows of `stream` per `schedule`.
+    /// Windows of `stream` per `schedule`, with the [`DEFAULT_GAP_POLICY`].
     pub fn new(stream: EventStream, schedule: WindowSchedule) -> Self {
-        Windows { stream, schedule, next_index: 0, buffer: EventBatch::default(), head: 0, batch: EventBatch::default(), exhausted: false }
+        Windows {
+            stream,
+            schedule,
+            next_index: 0,
+            buffer: EventBatch::default(),
+            head: 0,
+            batch: EventBatch::default(),
+            exhausted: false,
+            gap_policy: DEFAULT_GAP_POLICY,
+            gaps: Vec::new(),
+        }
+    }
+
+    /// The same windows with another [`GapPolicy`].
+    pub fn with_gap_policy(mut self, policy: GapPolicy) -> Self {
+        self.gap_policy = policy;
+        self
+    }
+
+    /// The stretches without events skipped so far (`[from, to)` in microseconds), under
+    /// [`GapPolicy::Skip`]: at most one per event.
+    pub fn gaps(&self) -> &[(i64, i64)] {
+        &self.gaps
     }
 
     /// The underlying stream (for its info and stats).
@@ -464,11 +511,12 @@ impl Windows {
                         t
                     }
                 };
-                let a = start + index as i64 * length;
+                // Past the end of the clock there is no window (a corrupt timestamp near 2^63).
+                let Some(a) = (index as i64).checked_mul(length).and_then(|o| start.checked_add(o)) else { return Ok(None) };
                 if end.is_some_and(|e| a >= e) {
                     return Ok(None);
                 }
-                let b = a + length;
+                let b = a.saturating_add(length);
                 // After the stream ends, stop once no buffered event is left to place.
                 if self.exhausted && self.last_buffered().is_none_or(|t| t < a) {
                     return Ok(None);
@@ -510,10 +558,28 @@ impl Windows {
 
     /// The next window, or `None` after the last.
     pub fn next_window(&mut self) -> Result<Option<Window>> {
-        let index = self.next_index;
-        let Some((a, b)) = self.bounds(index)? else { return Ok(None) };
+        let mut index = self.next_index;
+        let Some((mut a, mut b)) = self.bounds(index)? else { return Ok(None) };
         self.fill_until(b)?;
         self.skip_before(a);
+        if let WindowSchedule::FixedRate { length_us, .. } = self.schedule {
+            // The buffer holds an event at or after b (or the stream ended), so the first one
+            // at or after a is known.
+            let (GapPolicy::Fail { max_empty_us } | GapPolicy::Skip { max_empty_us }) = self.gap_policy;
+            if let Some(&next) = self.buffer.t.get(self.head).filter(|&&t| t.saturating_sub(a) > max_empty_us) {
+                if let GapPolicy::Fail { .. } = self.gap_policy {
+                    return Err(EventError::Gap { path: self.stream.info().path.clone(), from_us: a, to_us: next, max_empty_us });
+                }
+                self.gaps.push((a, next));
+                let empty_windows = next.saturating_sub(a) / length_us.max(1);
+                index = index.saturating_add(usize::try_from(empty_windows).unwrap_or(usize::MAX));
+                self.next_index = index;
+                let Some(bounds) = self.bounds(index)? else { return Ok(None) };
+                (a, b) = bounds;
+                self.fill_until(b)?;
+                self.skip_before(a);
+            }
+        }
         let end = self.head + self.buffer.t[self.head..].partition_point(|&x| x < b);
         let mut events = EventBatch::with_capacity(end - self.head);
         events.extend_from(&self.buffer, self.head..end);
@@ -623,5 +689,30 @@ mod tests {
         let w: Vec<Window> = Windows::new(stream, schedule).collect::<Result<_>>().unwrap();
         let count = |a: i64, b: i64| (0..1000).filter(|i| (a..b).contains(&(i * 137))).count();
         assert_eq!(w.iter().map(|w| w.events.len()).collect::<Vec<_>>(), vec![count(0, 10_000), count(5000, 15_000), count(10_000, 20_000)]);
+    }
+
+    /// A stretch without events longer than the policy's limit is an error naming the file, or
+    /// (skipped) one jump of the window index: the windows are bounded by the events, even
+    /// when a corrupt timestamp sits near the end of the clock.
+    #[test]
+    fn gaps_without_events_fail_or_are_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("gap.txt");
+        let far = i64::MAX - 7;
+        std::fs::write(&path, format!("% geometry 8x1\n0 1 0 1\n1000 2 0 1\n30000000 3 0 1\n30000100 4 0 0\n{far} 5 0 1\n")).unwrap();
+        let schedule = WindowSchedule::FixedRate { length_us: 50_000, start_us: None, end_us: None };
+        let open = || crate::events::open_with(&path, &crate::events::OpenOptions { max_forward_gap_us: i64::MAX, ..Default::default() }).unwrap();
+        let err = Windows::new(open(), schedule.clone()).collect::<Result<Vec<Window>>>().unwrap_err();
+        assert!(matches!(err, EventError::Gap { from_us: 50_000, to_us: 30_000_000, .. }), "{err}");
+        assert!(err.to_string().contains("gap.txt") && err.to_string().contains("--skip-gaps"), "{err}");
+
+        let mut windows = Windows::new(open(), schedule).with_gap_policy(GapPolicy::Skip { max_empty_us: 1_000_000 });
+        let mut got = Vec::new();
+        while let Some(w) = windows.next_window().unwrap() {
+            got.push((w.index, w.t_start_us, w.events.len()));
+        }
+        // The 30 s stretch and the jump to ~2^63 us are each skipped in one step.
+        assert_eq!(got, vec![(0, 0, 2), (600, 30_000_000, 2), (far as usize / 50_000, far / 50_000 * 50_000, 1)]);
+        assert_eq!(windows.gaps(), &[(50_000, 30_000_000), (30_050_000, far)]);
     }
 }

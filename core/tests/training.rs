@@ -85,10 +85,26 @@ fn check_term(name: &str, vars: &[(String, Var)], eval: &dyn Fn() -> LossTerms) 
                 var.set(&Tensor::from_vec(v, var.dims(), &Device::Cpu).unwrap()).unwrap();
                 scalar(&pick(&eval()))
             };
-            let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+            let (plus, minus) = (at(eps), at(-eps));
             var.set(&Tensor::from_vec(base.clone(), var.dims(), &Device::Cpu).unwrap()).unwrap();
-            let rel = (fd - g[idx]).abs() / fd.abs().max(g[idx].abs());
-            assert!(rel < 1e-3, "{name}: d/d {key}[{idx}]: autograd {} vs finite differences {fd} (rel err {rel:.2e})", g[idx]);
+            let rel_err = |fd: f64| (fd - g[idx]).abs() / fd.abs().max(g[idx].abs());
+            let central = (plus - minus) / (2.0 * eps);
+            if rel_err(central) >= 1e-3 {
+                // The L1 / Huber terms have kinks: when a residual changes sign within eps of
+                // this point, the central difference straddles it and matches neither side.
+                // Autograd then gives the derivative of the side the point is on, which is
+                // one of the one-sided differences; a real gradient bug matches neither.
+                let at_base = scalar(&pick(&eval()));
+                let forward = (plus - at_base) / eps;
+                let backward = (at_base - minus) / eps;
+                let straddles_kink = (forward - backward).abs() / forward.abs().max(backward.abs()) > 1e-3;
+                assert!(
+                    straddles_kink && (rel_err(forward) < 1e-3 || rel_err(backward) < 1e-3),
+                    "{name}: d/d {key}[{idx}]: autograd {} vs finite differences {central} (rel err {:.2e}; one-sided {forward} / {backward})",
+                    g[idx],
+                    rel_err(central)
+                );
+            }
             compared += 1;
         }
     }
@@ -173,6 +189,14 @@ fn pose_geometry_is_zero_on_ground_truth_at_any_scale() {
     }
 }
 
+/// Normal noise (mean 0) in f64 from a seeded generator, so every run checks the same point
+/// (candle's `Tensor::randn` draws from an unseeded one).
+fn seeded_normal(rng: &mut rand_chacha::ChaCha8Rng, std: f64, dims: &[usize]) -> Tensor {
+    let normal = rand_distr::Normal::new(0.0, std).unwrap();
+    let n = dims.iter().product();
+    Tensor::from_vec((0..n).map(|_| rng.sample(normal)).collect::<Vec<f64>>(), dims, &Device::Cpu).unwrap()
+}
+
 /// A frozen teacher (constant tensors) and a student starting from it, both f64.
 fn teacher_and_student() -> (Vggt, TrainableModel) {
     let cfg = tiny_config();
@@ -180,10 +204,13 @@ fn teacher_and_student() -> (Vggt, TrainableModel) {
     let weights = t.weights(DType::F64).unwrap();
     let teacher = Vggt::from_var_builder(&cfg, VarBuilder::from_tensors(weights.clone(), DType::F64, &Device::Cpu), &Device::Cpu).unwrap();
     let student = TrainableModel::from_weights(&cfg, &weights, DType::F64, &Device::Cpu).unwrap();
-    // Move the student off the teacher so feature and depth differences are not zero.
-    for (_, v) in student.named_vars() {
-        let noise = (Tensor::randn(0.0, 0.01, v.dims(), &Device::Cpu).unwrap()).to_dtype(DType::F64).unwrap();
-        v.set(&(v.as_tensor() + noise).unwrap()).unwrap();
+    // Move the student off the teacher so feature and depth differences are not zero. The
+    // noise is seeded, so every run checks the same point.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let mut vars = student.named_vars();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    for (_, v) in vars {
+        v.set(&(v.as_tensor() + seeded_normal(&mut rng, 0.01, v.dims())).unwrap()).unwrap();
     }
     (teacher, student)
 }
@@ -214,9 +241,10 @@ fn lora_distillation_gradients_match_finite_differences() {
     let lora = LoraTrainer::attach(&mut student, 4, 8.0, 1).unwrap();
     assert_eq!(lora.vars.len(), (1 + 2 + 2) * 4 * 2, "A and B for 4 Linears of every DINO / frame / global block");
     // B starts at zero (the adapter is the identity): give it values so A has a gradient.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
     for (k, v) in &lora.vars {
         if k.ends_with("lora_B.weight") {
-            v.set(&Tensor::randn(0.0, 0.5, v.dims(), &Device::Cpu).unwrap().to_dtype(DType::F64).unwrap()).unwrap();
+            v.set(&seeded_normal(&mut rng, 0.5, v.dims())).unwrap();
         }
     }
     let batch = SequenceBatch::new(&recording(3), 0, 3, DType::F64, &Device::Cpu).unwrap();

@@ -16,7 +16,7 @@ use evrecon_core::calib::{CameraModel, Distortion};
 use evrecon_core::frame_store::FrameSequence;
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::tensor_file::safetensors_prefix;
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
 use crate::{ExportError, write_atomic};
@@ -171,7 +171,8 @@ pub fn read_predictions(path: &Path) -> Result<(Vec<FrameGeometry>, String), Exp
                 }
                 UnitQuaternion::new_unchecked(q)
             }
-            None => UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r)),
+            None => evrecon_core::geometry::rotation_from_matrix(&r, 1e-4)
+                .ok_or_else(|| err(format!("`extrinsic` of frame {i} is not a rotation (determinant {:.6})", r.determinant())))?,
         };
         let k = &intr[i * 9..(i + 1) * 9];
         let camera = CameraModel { width: w as u32, height: h as u32, fx: k[0], fy: k[4], cx: k[2], cy: k[5], distortion: Distortion::None };
@@ -261,10 +262,8 @@ pub fn read_vggt_npz(path: &Path, frame_times: Option<&[i64]>) -> Result<(Vec<Fr
     for i in 0..n {
         let e: Vec<f64> = ext[i * 12..(i + 1) * 12].iter().map(|v| *v as f64).collect();
         let r = Matrix3::new(e[0], e[1], e[2], e[4], e[5], e[6], e[8], e[9], e[10]);
-        if !r.iter().all(|v| v.is_finite()) || (r.determinant() - 1.0).abs() > 1e-2 {
-            return Err(err(format!("`extrinsic` of frame {i} is not a rotation (determinant {:.4})", r.determinant())));
-        }
-        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
+        let rot = evrecon_core::geometry::rotation_from_matrix(&r, 1e-2)
+            .ok_or_else(|| err(format!("`extrinsic` of frame {i} is not a rotation (determinant {:.4}, or not orthonormal to 1e-2)", r.determinant())))?;
         let k = &intr[i * 9..(i + 1) * 9];
         let camera =
             CameraModel { width: w as u32, height: h as u32, fx: k[0] as f64, fy: k[4] as f64, cx: k[2] as f64, cy: k[5] as f64, distortion: Distortion::None };

@@ -299,7 +299,7 @@ pub enum EventError {
     /// high bit reads as ~2^63 us), which would otherwise make every later stage run for as
     /// long as the jump, not as long as the data.
     #[error(
-        "{path}: event {index} jumps forward in time by {:.1} s (t = {t_us} us after {previous_us} us; at most {:.0} s are accepted): the timestamp is corrupt; cut the file before it (--t-end) or repair it",
+        "{path}: event {index} jumps forward in time by {:.1} s (t = {t_us} us after {previous_us} us; at most {:.0} s are accepted): the timestamp is corrupt; cut the file before it (--t-end), repair it, or pass --skip-gaps to skip the jump",
         (*t_us as f64 - *previous_us as f64) / 1e6,
         *max_gap_us as f64 / 1e6
     )]
@@ -314,6 +314,22 @@ pub enum EventError {
         previous_us: i64,
         /// The largest forward step accepted.
         max_gap_us: i64,
+    },
+    /// A stretch without events longer than the windows accept ([`crate::repr::GapPolicy`]).
+    #[error(
+        "{path}: no events for {:.1} s (from t = {from_us} us to {to_us} us; at most {:.1} s are cut into empty windows): a paused recording or a corrupt timestamp; pass --skip-gaps to skip such stretches, --max-gap-s to allow longer ones, or --t-end to stop before it",
+        (*to_us as f64 - *from_us as f64) / 1e6,
+        *max_empty_us as f64 / 1e6
+    )]
+    Gap {
+        /// The file.
+        path: PathBuf,
+        /// Start of the first window without events.
+        from_us: i64,
+        /// Time of the next event.
+        to_us: i64,
+        /// The longest stretch without events accepted.
+        max_empty_us: i64,
     },
     /// The HDF5 layer refused the file.
     #[error("{path}: HDF5 {dataset}: {why}")]

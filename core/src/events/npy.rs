@@ -31,7 +31,9 @@ impl Scalar {
             _ => (false, code),
         };
         let kind = rest.chars().next()?;
-        let size: usize = rest[1..].parse().ok()?;
+        // A mangled header may hold a multi-byte character here: slice after it, not after
+        // its first byte.
+        let size: usize = rest[kind.len_utf8()..].parse().ok()?;
         Some(match (kind, size) {
             ('b', 1) | ('?', 1) => Scalar::Bool,
             ('i', 1 | 2 | 4 | 8) => Scalar::Int { size, signed: true, big_endian: order },
@@ -430,7 +432,8 @@ fn record_columns(h: &NpyHeader, path: &Path, format: Format, what: &str) -> Res
         let n = h.shape.iter().product();
         return Ok((cols, n));
     }
-    let s = h.scalar.expect("plain array has a scalar");
+    // A structured dtype whose fields are all padding has neither fields nor a scalar.
+    let Some(s) = h.scalar else { return Err(bad(path, format, format!("{what}: the record type has no named fields"))) };
     match h.shape.as_slice() {
         [n, 4] => {
             // RPG/DENSE `*_events.npy` order: t, x, y, p.

@@ -1,0 +1,4 @@
+#![no_main]
+//! libFuzzer runner of the `windows` target (the body is in ../fuzzing).
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| evrecon_fuzzing::run(evrecon_fuzzing::target("windows").unwrap(), data));
