@@ -202,38 +202,21 @@ gltf = {
 put("mesh_gltf", "triangle.gltf", json.dumps(gltf, indent=1).encode())
 
 
-# A PyTorch state dict (.pt: a zip of data.pkl and raw storages) without torch: the pickle is
-# written opcode by opcode as torch.save writes it (an OrderedDict of
-# torch._utils._rebuild_tensor_v2(storage, offset, size, stride, requires_grad, hooks) calls,
-# the storages as persistent ids).
-def torch_pt(tensors):
-    def string(s):
-        b = s.encode()
-        return b"X" + struct.pack("<I", len(b)) + b
-
-    def int_tuple(values):
-        return b"(" + b"".join(b"J" + struct.pack("<i", v) for v in values) + b"t"
-
-    body = bytearray(b"\x80\x02ccollections\nOrderedDict\n)R(")
-    storages = []
-    for i, (name, arr) in enumerate(tensors.items()):
-        key = str(i)
-        strides = [int(np.prod(arr.shape[k + 1:])) for k in range(arr.ndim)]
-        body += string(name)
-        body += b"ctorch._utils\n_rebuild_tensor_v2\n("
-        body += b"(" + string("storage") + b"ctorch\nFloatStorage\n" + string(key) + string("cpu") + b"J" + struct.pack("<i", arr.size) + b"tQ"
-        body += b"K\x00" + int_tuple(arr.shape) + int_tuple(strides)
-        body += b"\x89ccollections\nOrderedDict\n)RtR"
-        storages.append((key, arr.astype("<f4").tobytes()))
-    body += b"u."
-    z = io.BytesIO()
-    with zipfile.ZipFile(z, "w", zipfile.ZIP_STORED) as zf:
-        zf.writestr("archive/data.pkl", bytes(body))
-        for key, raw in storages:
-            zf.writestr(f"archive/data/{key}", raw)
-        zf.writestr("archive/version", b"3\n")
-    return z.getvalue()
+# A PyTorch state dict and a training checkpoint (.pt) without torch, by the writer the .pt
+# loader's tests use.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "core", "tests", "support"))
+from safetensors_to_pt import write_pt  # noqa: E402
 
 
-put("weights_pt", "two-tensors.pt", torch_pt({"camera_head.token": np.arange(6, dtype="f4").reshape(2, 3), "aggregator.camera_token": np.ones(4, "f4")}))
+def torch_pt(tensors, **kw):
+    out = os.path.join(CORPUS, ".pt-scratch")
+    write_pt(out, [(name, a.shape, a.astype("<f4").tobytes()) for name, a in tensors.items()], **kw)
+    data = open(out, "rb").read()
+    os.remove(out)
+    return data
+
+
+two = {"camera_head.token": np.arange(6, dtype="f4").reshape(2, 3), "aggregator.camera_token": np.ones(4, "f4")}
+put("weights_pt", "two-tensors.pt", torch_pt(two))
+put("weights_pt", "checkpoint-ddp.pt", torch_pt(two, wrap="model", prefix="module."))
 print("seeds written under", CORPUS)

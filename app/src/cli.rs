@@ -263,7 +263,7 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub sensor: Option<String>,
     #[command(flatten)]
-    pub gaps: GapArgs,
+    pub read_policy: ReadPolicyArgs,
     /// Window length in milliseconds [50].
     #[arg(long)]
     pub window_ms: Option<f64>,
@@ -468,13 +468,18 @@ pub struct InputArgs {
     #[arg(long, default_value = "auto")]
     pub time_unit: String,
     #[command(flatten)]
-    pub gaps: GapArgs,
+    pub read_policy: ReadPolicyArgs,
 }
 
-/// What to do with stretches of a recording without events (a paused recording, a corrupt
-/// timestamp), so that the work is bounded by the events and not by their timestamps.
+/// How a damaged recording is read: stretches without events (a paused recording, a corrupt
+/// timestamp; the work stays bounded by the events, not by their timestamps) and a file cut
+/// off mid-write.
 #[derive(Debug, Args, Clone)]
-pub struct GapArgs {
+pub struct ReadPolicyArgs {
+    /// A recording cut off mid-write (ending inside a record or packet) is an error; without
+    /// it, the complete events before the cut are read and the cut is reported.
+    #[arg(long)]
+    pub strict: bool,
     /// Skip stretches without events longer than --max-gap-s (and forward jumps of any size)
     /// instead of stopping with an error; the skipped gaps are reported.
     #[arg(long)]
@@ -484,7 +489,7 @@ pub struct GapArgs {
     pub max_gap_s: f64,
 }
 
-impl GapArgs {
+impl ReadPolicyArgs {
     /// The windows' gap policy.
     pub fn policy(&self) -> anyhow::Result<evrecon_core::repr::GapPolicy> {
         use evrecon_core::repr::GapPolicy;
@@ -574,7 +579,8 @@ impl InputArgs {
             format,
             geometry,
             text: TextOptions { columns, time_unit },
-            max_forward_gap_us: self.gaps.max_forward_gap_us(),
+            max_forward_gap_us: self.read_policy.max_forward_gap_us(),
+            strict: self.read_policy.strict,
             ..OpenOptions::default()
         })
     }

@@ -83,7 +83,7 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
         writer.set_metadata("intrinsics", &serde_json::to_string(&out_cam)?);
     }
     let bar = progress::counter(quiet, "frames");
-    let mut windows = Windows::new(stream, schedule).with_gap_policy(args.input.gaps.policy()?);
+    let mut windows = Windows::new(stream, schedule).with_gap_policy(args.input.read_policy.policy()?);
     let mut count = 0usize;
     while let Some(window) = windows.next_window()? {
         let frame = builder.build(&window.events, window.t_start_us, window.t_end_us);
@@ -99,6 +99,9 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
     let stats = windows.stream().stats();
     if let Some(w) = crate::reconstruct::gap_warning(windows.gaps()) {
         warn!("{w}");
+    }
+    if let Some(t) = windows.stream().truncation() {
+        warn!("{}: the recording is cut off ({t}); the events before the cut were used (--strict: an error)", args.input.file.display());
     }
     writer.finish()?;
     let out = staged.commit()?;

@@ -23,6 +23,8 @@ struct Summary {
     x_range: Option<[u16; 2]>,
     y_range: Option<[u16; 2]>,
     dropped: DecodeStats,
+    /// Where the file is cut off (a recording that ends inside a record or packet), if it is.
+    truncated: Option<String>,
     metadata: Vec<(String, String)>,
 }
 
@@ -65,6 +67,7 @@ pub fn inspect(args: InspectArgs, quiet: bool) -> anyhow::Result<()> {
         x_range: (n > 0).then_some(xr),
         y_range: (n > 0).then_some(yr),
         dropped: stream.stats(),
+        truncated: stream.truncation().map(str::to_string),
         metadata: info.metadata,
     };
     if args.json {
@@ -98,6 +101,9 @@ pub fn inspect(args: InspectArgs, quiet: bool) -> anyhow::Result<()> {
         "skipped     {} outside sensor, {} corrupt words, {} before first time, {} out of order (kept), {} other records",
         d.outside_sensor, d.corrupt_words, d.before_first_time, d.out_of_order, d.other_records
     );
+    if let Some(t) = &summary.truncated {
+        println!("cut off     {t} (the events before the cut are counted; --strict makes it an error)");
+    }
     for (k, v) in &summary.metadata {
         println!("header      {k}: {v}");
     }

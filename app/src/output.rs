@@ -43,18 +43,26 @@ fn process_alive(pid: u32) -> bool {
     if cfg!(target_os = "linux") { Path::new("/proc").join(pid.to_string()).exists() } else { true }
 }
 
-/// Removes `.NAME.partial-PID` folders in `parent` whose process is gone.
-fn remove_stale_staging(parent: &Path, name: &str) {
+/// Removes `.NAME.partial-PID` folders in `parent` whose process is gone, saying so; returns
+/// the PIDs of other live processes staging the same output.
+fn remove_stale_staging(parent: &Path, name: &str) -> Vec<u32> {
     let prefix = format!(".{name}.partial-");
-    let Ok(entries) = std::fs::read_dir(parent) else { return };
+    let mut live = Vec::new();
+    let Ok(entries) = std::fs::read_dir(parent) else { return live };
     for e in entries.flatten() {
         let file_name = e.file_name();
         let Some(pid) = file_name.to_str().and_then(|n| n.strip_prefix(&prefix)).and_then(|p| p.parse::<u32>().ok()) else { continue };
-        if pid != std::process::id() && !process_alive(pid) {
-            tracing::info!(folder = %e.path().display(), "removing the staging folder of a run that no longer runs");
+        if pid == std::process::id() {
+            continue;
+        }
+        if process_alive(pid) {
+            live.push(pid);
+        } else {
+            tracing::warn!("removing {}, left by a run (pid {pid}) that no longer runs", e.path().display());
             let _ = std::fs::remove_dir_all(e.path());
         }
     }
+    live
 }
 
 /// A staging folder for an output folder.
@@ -76,7 +84,6 @@ impl StagedDir {
             _ => PathBuf::from("."),
         };
         std::fs::create_dir_all(&parent).with_context(|| format!("creating {}", parent.display()))?;
-        remove_stale_staging(&parent, &name.to_string_lossy());
         let staging = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
         if staging.exists() {
             std::fs::remove_dir_all(&staging).ok();
@@ -85,7 +92,17 @@ impl StagedDir {
             live.push(staging.clone());
         }
         std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
-        Ok(Self { target: target.to_path_buf(), staging, committed: false })
+        let staged = Self { target: target.to_path_buf(), staging, committed: false };
+        // The staging folders are the lock: looked at after ours exists, two runs started at
+        // once both see the other and both refuse, and a later one sees the earlier one; never
+        // do two runs write one output.
+        if let Some(pid) = remove_stale_staging(&parent, &name.to_string_lossy()).first() {
+            return Err(user_error(format!(
+                "another evrecon run (pid {pid}) is writing {}; wait for it to finish, or stop it, then run again",
+                target.display()
+            )));
+        }
+        Ok(staged)
     }
 
     /// Where to write the files.

@@ -663,7 +663,7 @@ fn run_network(
         geometry: sensor_size,
         columns: "auto".into(),
         time_unit: "auto".into(),
-        gaps: args.gaps.clone(),
+        read_policy: args.read_policy.clone(),
     };
     let mut stream = input.open()?;
     let g =
@@ -693,7 +693,7 @@ fn run_network(
     let window_us = (s.window_ms * 1000.0).round() as i64;
     let schedule = WindowSchedule::FixedRate { length_us: window_us, start_us: s.t_start, end_us: s.t_end };
     let mut builder = FrameBuilder::new(representation, map);
-    let mut windows = Windows::new(stream, schedule).with_gap_policy(args.gaps.policy()?);
+    let mut windows = Windows::new(stream, schedule).with_gap_policy(args.read_policy.policy()?);
     let mut chainer = ChunkChainer::new(s.align.clone());
     let mut pose_reports = Vec::new();
     let mut pose_source = s.poses;
@@ -762,6 +762,9 @@ fn run_network(
     let cropped = builder.dropped_outside as u64;
     if let Some(w) = gap_warning(windows.gaps()) {
         warnings.push(w);
+    }
+    if let Some(t) = windows.stream().truncation() {
+        warnings.push(format!("{}: the recording is cut off ({t}); the events before the cut were used (--strict: an error)", file.display()));
     }
     Ok(NetworkRun { links, poses: pose_reports, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height] })
 }

@@ -142,6 +142,13 @@ fn a_stopped_run_leaves_no_partial_output_and_stale_staging_is_cleared() {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     std::thread::sleep(std::time::Duration::from_millis(300));
+    // A second run writing the same output refuses while the first runs (the staging folders
+    // are the lock), and leaves the first's folder alone.
+    let second = bin().args(["simulate", "-q", "--scene", "orbit", "--duration", "0.2", "--out"]).arg(&out_dir).output().unwrap();
+    let said = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(2), "{said}");
+    assert!(said.contains(&format!("pid {}", child.id())) && said.contains("sim"), "{said}");
+    assert_eq!(staging_folders(tmp.path()), vec![format!(".sim.partial-{}", child.id())]);
     // SAFETY: kill(2) on the pid of a child this test spawned and has not waited for yet, so
     // the pid cannot have been reused.
     let killed = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
@@ -153,8 +160,10 @@ fn a_stopped_run_leaves_no_partial_output_and_stale_staging_is_cleared() {
     // A staging folder of a process that is gone (SIGKILL, a crash) goes with the next run.
     let stale = tmp.path().join(".sim.partial-4000000000");
     std::fs::create_dir_all(stale.join("frames")).unwrap();
-    let out = bin().args(["simulate", "-q", "--scene", "orbit", "--duration", "0.2", "--resolution", "64x48", "--out"]).arg(&out_dir).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = bin().args(["simulate", "--scene", "orbit", "--duration", "0.2", "--resolution", "64x48", "--out"]).arg(&out_dir).output().unwrap();
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{said}");
     assert!(!stale.exists(), "the stale staging folder is still there");
+    assert!(said.contains(".sim.partial-4000000000") && said.contains("no longer runs"), "the removal is not said: {said}");
     assert!(out_dir.join("scene.toml").is_file());
 }

@@ -108,8 +108,39 @@ fn truncated_files_name_the_offset() {
         let bytes = std::fs::read(data.join(rel)).unwrap();
         let name = rel.rsplit('/').next().unwrap();
         let p = write(dir.path(), name, &bytes[..cut]);
-        let e = err_text(decode(&p));
+        let strict = events::open_with(&p, &OpenOptions { strict: true, ..Default::default() }).and_then(|mut s| s.read_all());
+        let e = err_text(strict);
         assert!(e.contains(name) && e.contains("truncated") && e.contains(needle), "{rel}: {e}");
+    }
+}
+
+/// A recording cut off mid-write (the camera unplugged): without --strict the complete events
+/// before the cut are read, exactly the whole file's first events, and the cut is reported
+/// with its byte offset.
+#[test]
+fn cut_off_recordings_keep_the_events_before_the_cut() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = shared().join("data");
+    let cases = [
+        ("expelliarmus/evt3_sample.raw", 166 + 100_001),
+        ("faery/evt2.raw", 166 + 400_003),
+        ("tonic/sample_ncars.dat", 95 + 8 * 1000 + 3),
+        ("tonic/sample.aedat4", 500_000),
+    ];
+    for (rel, cut) in cases {
+        let whole = decode(&data.join(rel)).unwrap();
+        let bytes = std::fs::read(data.join(rel)).unwrap();
+        let name = rel.rsplit('/').next().unwrap();
+        let p = write(dir.path(), name, &bytes[..cut]);
+        let mut stream = events::open(&p).unwrap();
+        let got = stream.read_all().unwrap_or_else(|e| panic!("{rel} cut at {cut}: {e}"));
+        let cut_note = stream.truncation().unwrap_or_else(|| panic!("{rel}: the cut is not reported"));
+        assert!(cut_note.contains("byte"), "{rel}: {cut_note}");
+        assert!(got.len() > 100 && got.len() < whole.len(), "{rel}: {} of {} events", got.len(), whole.len());
+        assert_eq!(got.t[..], whole.t[..got.len()], "{rel}: not the whole file's first events");
+        assert_eq!(got.x[..], whole.x[..got.len()], "{rel}");
+        assert_eq!(got.y[..], whole.y[..got.len()], "{rel}");
+        assert_eq!(got.p[..], whole.p[..got.len()], "{rel}");
     }
 }
 

@@ -193,6 +193,93 @@ mod lora_and_errors {
         let a = values(&from(&fixture().join("weights.safetensors")));
         let b = values(&from(&pt));
         assert_eq!(a, b, ".pt and safetensors weights must give the same depth");
+        assert!(Checkpoint::open(&pt).unwrap().unwrapped().is_none());
+    }
+
+    /// Every adapter_config.json option that changes the arithmetic is honoured (rsLoRA,
+    /// per-module rank and alpha patterns; fan_in_fan_out is what PEFT turns off for
+    /// nn.Linear), and those not implemented are refused with their name.
+    #[test]
+    fn peft_adapter_config_options() {
+        let dir = tempfile::tempdir().unwrap();
+        let dev = Device::Cpu;
+        let mut t = HashMap::new();
+        for (m, r, (out, inp)) in [("aggregator.frame_blocks.0.attn.qkv", 4, (192, 64)), ("aggregator.frame_blocks.1.attn.proj", 2, (64, 64))] {
+            t.insert(format!("base_model.model.{m}.lora_A.weight"), Tensor::zeros((r, inp), DType::F32, &dev).unwrap());
+            t.insert(format!("base_model.model.{m}.lora_B.weight"), Tensor::zeros((out, r), DType::F32, &dev).unwrap());
+        }
+        let path = dir.path().join("adapter_model.safetensors");
+        candle_core::safetensors::save(&t, &path).unwrap();
+        let load = |config: &str| {
+            std::fs::write(dir.path().join("adapter_config.json"), config).unwrap();
+            LoraAdapter::load(&path, &dev)
+        };
+        let scales = |a: &LoraAdapter| {
+            let s = |m: &str| a.pairs[&format!("aggregator.frame_blocks.{m}.weight")].scale;
+            (s("0.attn.qkv"), s("1.attn.proj"))
+        };
+        let patterns = r#""rank_pattern": {"attn.proj": 2}, "alpha_pattern": {"frame_blocks\\.0\\.attn\\.qkv": 16}"#;
+        // Plain: alpha / r with the per-module rank and alpha.
+        let a = load(&format!(r#"{{"peft_type": "LORA", "r": 4, "lora_alpha": 8, {patterns}}}"#)).unwrap();
+        assert_eq!(scales(&a), (16.0 / 4.0, 8.0 / 2.0));
+        // rsLoRA: alpha / sqrt(r).
+        let a = load(&format!(r#"{{"r": 4, "lora_alpha": 8, "use_rslora": true, {patterns}}}"#)).unwrap();
+        assert_eq!(scales(&a), (16.0 / 2.0, 8.0 / 2f64.sqrt()));
+        // fan_in_fan_out: PEFT sets it to False for nn.Linear, so nothing changes.
+        let a = load(&format!(r#"{{"r": 4, "lora_alpha": 8, "fan_in_fan_out": true, {patterns}}}"#)).unwrap();
+        assert_eq!(scales(&a), (4.0, 4.0));
+        // Without the rank pattern the 2-rank pair does not match r.
+        let e = load(r#"{"r": 4, "lora_alpha": 8}"#).err().unwrap().to_string();
+        assert!(e.contains("frame_blocks.1.attn.proj") && e.contains("r = 4"), "{e}");
+        for (config, needle) in [
+            (r#"{"r": 4, "lora_alpha": 8, "use_dora": true}"#, "use_dora"),
+            (r#"{"peft_type": "IA3"}"#, "IA3"),
+            (r#"{"r": 4, "lora_alpha": 8, "lora_bias": true}"#, "lora_bias"),
+            (r#"{"r": 4, "lora_alpha": 8, "layer_replication": [[0, 4]]}"#, "layer_replication"),
+            (r#"{"r": 0, "lora_alpha": 8}"#, "r = 0"),
+            (r#"{"r": 4, "rank_pattern": {"attn\\.proj": 2, "frame_blocks\\.1\\..*": 3}}"#, "matches"),
+        ] {
+            let e = load(config).err().unwrap_or_else(|| panic!("{config}: accepted")).to_string();
+            assert!(e.contains("adapter_config.json") && e.contains(needle), "{config}: {e}");
+        }
+    }
+
+    /// Checkpoints as training code saves them (`torch.save({"model": state_dict, "epoch":
+    /// ...})`, a `state_dict` key, DDP's `module.` prefix) are unwrapped, say so, and give the
+    /// same predictions as the plain state dict.
+    #[test]
+    fn training_checkpoints_are_unwrapped() {
+        let dir = tempfile::tempdir().unwrap();
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/support/safetensors_to_pt.py");
+        let images = &load("input.safetensors")["images"];
+        let want = values(
+            &Vggt::new(config(), &Checkpoint::open(&fixture().join("weights.safetensors")).unwrap(), &Device::Cpu)
+                .unwrap()
+                .forward(images, false)
+                .unwrap()
+                .depth,
+        );
+        for (name, extra, note) in [
+            ("wrapped.pt", vec!["--wrap", "model"], "the state dict under `model`"),
+            ("state-dict.pt", vec!["--wrap", "state_dict"], "the state dict under `state_dict`"),
+            ("ddp.pt", vec!["--wrap", "model", "--prefix", "module."], "without DDP's `module.` prefix"),
+            ("ddp-plain.pt", vec!["--prefix", "module."], "without DDP's `module.` prefix"),
+        ] {
+            let pt = dir.path().join(name);
+            let out = std::process::Command::new("python3")
+                .arg(&script)
+                .arg(fixture().join("weights.safetensors"))
+                .arg(&pt)
+                .args(&extra)
+                .output()
+                .expect("python3 is needed for this test");
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+            let ck = Checkpoint::open(&pt).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let said = ck.unwrapped().unwrap_or_else(|| panic!("{name}: nothing said about the unwrapping")).to_string();
+            assert!(said.contains(note), "{name}: {said}");
+            let got = values(&Vggt::new(config(), &ck, &Device::Cpu).unwrap().forward(images, false).unwrap().depth);
+            assert_eq!(got, want, "{name}: not the same weights");
+        }
     }
 
     #[test]

@@ -84,9 +84,8 @@ fn scratch_path(file_name: &str) -> PathBuf {
         let mut s = s.borrow_mut();
         // /dev/shm where there is one: libFuzzer runs millions of inputs through this file.
         let dir = s.get_or_insert_with(|| {
-            let shm = Path::new("/dev/shm");
-            let builder = tempfile::Builder::new().prefix("evrecon-fuzz-").tempdir_in(if shm.is_dir() { shm } else { Path::new(".") });
-            builder.or_else(|_| tempfile::tempdir()).expect("a scratch directory for fuzz inputs")
+            let builder = tempfile::Builder::new().prefix("evrecon-fuzz-").tempdir_in("/dev/shm");
+            builder.or_else(|_| tempfile::Builder::new().prefix("evrecon-fuzz-").tempdir()).expect("a scratch directory for fuzz inputs")
         });
         dir.path().join(file_name)
     })

@@ -10,6 +10,7 @@ pub mod glb;
 pub mod ply;
 pub mod predictions;
 pub mod preview;
+#[cfg(feature = "rrd")]
 pub mod rrd;
 
 pub use atomic::{ExportError, write_atomic};

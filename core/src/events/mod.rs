@@ -391,6 +391,10 @@ pub struct OpenOptions {
     /// Forward steps in time larger than this (microseconds) between consecutive events are an
     /// error ([`EventError::TimeJump`]): no recording pauses for days, a corrupt timestamp does.
     pub max_forward_gap_us: i64,
+    /// A file that ends inside a record or packet (a recording cut off mid-write) is an
+    /// [`EventError::Truncated`]; otherwise the complete events before the cut are read and
+    /// the cut is reported by [`EventStream::truncation`].
+    pub strict: bool,
 }
 
 /// The default [`OpenOptions::max_forward_gap_us`]: 24 hours.
@@ -405,6 +409,7 @@ impl Default for OpenOptions {
             batch_events: DEFAULT_BATCH_EVENTS,
             time_jitter_tolerance_us: 1000,
             max_forward_gap_us: DEFAULT_MAX_FORWARD_GAP_US,
+            strict: false,
         }
     }
 }
@@ -437,6 +442,8 @@ pub struct EventStream {
     outside_sensor: u64,
     out_of_order: u64,
     seek_to: Option<i64>,
+    strict: bool,
+    truncation: Option<String>,
 }
 
 impl fmt::Debug for EventStream {
@@ -474,12 +481,31 @@ impl EventStream {
         Ok(indexed)
     }
 
+    /// Where the file was cut off (a recording that ends inside a record or packet, as when
+    /// the camera is unplugged mid-write), once the stream has reached the cut; `None` for a
+    /// whole file. Only without [`OpenOptions::strict`]: with it, the cut is an error.
+    pub fn truncation(&self) -> Option<&str> {
+        self.truncation.as_deref()
+    }
+
     /// Fills `out` (cleared first) with the next batch; returns `Ok(false)` at the end.
     pub fn next_batch(&mut self, out: &mut EventBatch) -> Result<bool> {
         out.clear();
+        if self.truncation.is_some() {
+            return Ok(false);
+        }
         loop {
-            if !self.decoder.decode(out, self.batch_events)? {
-                return Ok(false);
+            match self.decoder.decode(out, self.batch_events) {
+                Ok(true) => {}
+                Ok(false) => return Ok(false),
+                // The complete events before the cut (already in `out`) are the recording.
+                Err(EventError::Truncated { why, .. }) if !self.strict => {
+                    tracing::debug!(file = %self.info.path.display(), "the recording is cut off: {why}");
+                    self.truncation = Some(why);
+                    self.check_in_place(out)?;
+                    return Ok(!out.is_empty());
+                }
+                Err(e) => return Err(e),
             }
             self.check_in_place(out)?;
             if !out.is_empty() {
@@ -625,6 +651,8 @@ pub fn open_with(path: impl AsRef<Path>, options: &OpenOptions) -> Result<EventS
         outside_sensor: 0,
         out_of_order: 0,
         seek_to: None,
+        strict: options.strict,
+        truncation: None,
     })
 }
 

@@ -68,22 +68,21 @@ pub struct LoraAdapter {
 }
 
 impl LoraAdapter {
-    /// Reads `adapter_model.safetensors` (+ `adapter_config.json` beside it for r and alpha;
-    /// default r = 16, alpha = 32 as in the paper).
+    /// Reads `adapter_model.safetensors` (+ `adapter_config.json` beside it; without one,
+    /// r = 16 and alpha = 32 as in the paper). Every option of PEFT's LoRA config that changes
+    /// the arithmetic is honoured: `r`, `lora_alpha`, `use_rslora` (scale alpha / sqrt(r)),
+    /// `rank_pattern` / `alpha_pattern` (per-module r and alpha, keys matched as PEFT matches
+    /// them) and `fan_in_fan_out` (which PEFT itself turns off for `nn.Linear`, the only layers
+    /// adapted here). Options this loader does not implement (`use_dora`, `lora_bias`,
+    /// `layer_replication`, another `peft_type`) are refused, never silently ignored.
     pub fn load(path: &Path, device: &Device) -> Result<Self, WeightError> {
         let err = |why: String| WeightError::File { path: path.to_path_buf(), why };
-        let (mut r, mut alpha) = (16usize, 32f64);
         let cfg_path = path.with_file_name("adapter_config.json");
-        if let Ok(text) = std::fs::read_to_string(&cfg_path) {
-            let v: serde_json::Value =
-                serde_json::from_str(&text).map_err(|e| WeightError::File { path: cfg_path.clone(), why: format!("not valid JSON: {e}") })?;
-            if let Some(x) = v.get("r").and_then(|x| x.as_u64()) {
-                r = x as usize;
-            }
-            if let Some(x) = v.get("lora_alpha").and_then(|x| x.as_f64()) {
-                alpha = x;
-            }
-        }
+        let config = match std::fs::read_to_string(&cfg_path) {
+            Ok(text) => PeftLoraConfig::parse(&text).map_err(|why| WeightError::File { path: cfg_path.clone(), why })?,
+            Err(_) => PeftLoraConfig::default(),
+        };
+        let (r, alpha) = (config.r, config.alpha);
         let tensors = candle_core::safetensors::load(path, device).map_err(|e| err(format!("not a readable safetensors file: {e}")))?;
         let mut a_of = HashMap::new();
         let mut b_of = HashMap::new();
@@ -102,15 +101,92 @@ impl LoraAdapter {
             let b = b_of.remove(&m).ok_or_else(|| err(format!("{m}: lora_A without lora_B")))?;
             let (ra, _) = a.dims2().map_err(|e| err(format!("{m}.lora_A: {e}")))?;
             let (_, rb) = b.dims2().map_err(|e| err(format!("{m}.lora_B: {e}")))?;
-            if ra != r || rb != r {
-                return Err(err(format!("{m}: rank {ra}/{rb} does not match r = {r} of the adapter config")));
+            let (rank, scale) = config.rank_and_scale(&m).map_err(|why| WeightError::File { path: cfg_path.clone(), why })?;
+            if ra != rank || rb != rank {
+                return Err(err(format!("{m}: rank {ra}/{rb} does not match r = {rank} of the adapter config")));
             }
-            pairs.insert(format!("{m}.weight"), LoraPair { a, b, scale: alpha / r as f64 });
+            pairs.insert(format!("{m}.weight"), LoraPair { a, b, scale });
         }
         if let Some(m) = b_of.keys().next() {
             return Err(err(format!("{m}: lora_B without lora_A")));
         }
         Ok(LoraAdapter { pairs, r, alpha })
+    }
+}
+
+/// The parts of PEFT's `adapter_config.json` (LoRA) that decide the arithmetic.
+#[derive(Debug)]
+struct PeftLoraConfig {
+    r: usize,
+    alpha: f64,
+    use_rslora: bool,
+    /// `(pattern, r)` and `(pattern, alpha)`; a module two patterns give different values is
+    /// refused (PEFT takes the first in the file's order, which a JSON object does not keep).
+    rank_pattern: Vec<(regex::Regex, usize)>,
+    alpha_pattern: Vec<(regex::Regex, f64)>,
+}
+
+impl Default for PeftLoraConfig {
+    fn default() -> Self {
+        PeftLoraConfig { r: 16, alpha: 32.0, use_rslora: false, rank_pattern: Vec::new(), alpha_pattern: Vec::new() }
+    }
+}
+
+impl PeftLoraConfig {
+    fn parse(text: &str) -> Result<Self, String> {
+        let v: serde_json::Value = serde_json::from_str(text).map_err(|e| format!("not valid JSON: {e}"))?;
+        let mut c = PeftLoraConfig::default();
+        if let Some(t) = v.get("peft_type").and_then(|t| t.as_str()).filter(|t| !t.eq_ignore_ascii_case("LORA")) {
+            return Err(format!("peft_type {t:?}: only LoRA adapters are supported"));
+        }
+        for (key, what) in [("use_dora", "DoRA (use_dora)"), ("lora_bias", "LoRA biases (lora_bias)")] {
+            if v.get(key).and_then(|x| x.as_bool()) == Some(true) {
+                return Err(format!("{what} is not supported; merge the adapter with peft (merge_and_unload) and pass the merged weights"));
+            }
+        }
+        if v.get("layer_replication").is_some_and(|x| !x.is_null()) {
+            return Err("layer_replication is not supported; merge the adapter with peft (merge_and_unload) and pass the merged weights".into());
+        }
+        let positive = |key: &str, x: &serde_json::Value| -> Result<f64, String> {
+            x.as_f64().filter(|v| *v > 0.0 && v.is_finite()).ok_or_else(|| format!("{key} = {x}: must be a positive number"))
+        };
+        if let Some(x) = v.get("r") {
+            c.r = positive("r", x)? as usize;
+        }
+        if let Some(x) = v.get("lora_alpha") {
+            c.alpha = positive("lora_alpha", x)?;
+        }
+        c.use_rslora = v.get("use_rslora").and_then(|x| x.as_bool()).unwrap_or(false);
+        // PEFT matches a pattern against a module's full name as `(.*\.)?(pattern)$`.
+        let pattern =
+            |key: &str| -> Result<regex::Regex, String> { regex::Regex::new(&format!(r"^(.*\.)?(?:{key})$")).map_err(|e| format!("pattern {key:?}: {e}")) };
+        for (table, what) in [("rank_pattern", true), ("alpha_pattern", false)] {
+            let Some(map) = v.get(table).and_then(|x| x.as_object()) else { continue };
+            for (key, x) in map {
+                let value = positive(&format!("{table}[{key:?}]"), x)?;
+                if what {
+                    c.rank_pattern.push((pattern(key)?, value as usize));
+                } else {
+                    c.alpha_pattern.push((pattern(key)?, value));
+                }
+            }
+        }
+        Ok(c)
+    }
+
+    /// The rank and the scale (alpha / r, or alpha / sqrt(r) with rsLoRA) of one module.
+    fn rank_and_scale(&self, module: &str) -> Result<(usize, f64), String> {
+        fn pick<T: Copy + PartialEq + std::fmt::Display>(table: &str, patterns: &[(regex::Regex, T)], module: &str, default: T) -> Result<T, String> {
+            let mut hits = patterns.iter().filter(|(p, _)| p.is_match(module));
+            let Some((first, value)) = hits.next() else { return Ok(default) };
+            match hits.find(|(_, v)| v != value) {
+                Some((other, v)) => Err(format!("{table}: {module} matches {:?} ({value}) and {:?} ({v})", first.as_str(), other.as_str())),
+                None => Ok(*value),
+            }
+        }
+        let r = pick("rank_pattern", &self.rank_pattern, module, self.r)?;
+        let alpha = pick("alpha_pattern", &self.alpha_pattern, module, self.alpha)?;
+        Ok((r, if self.use_rslora { alpha / (r as f64).sqrt() } else { alpha / r as f64 }))
     }
 }
 
@@ -135,6 +211,8 @@ const MAX_LISTED: usize = 30;
 
 struct RecordingBackend {
     source: Source,
+    /// What the stored keys carry before the network's names (DDP's `module.`), or "".
+    stored_prefix: String,
     path: PathBuf,
     shapes: HashMap<String, Vec<usize>>,
     used: Mutex<BTreeSet<String>>,
@@ -145,6 +223,13 @@ struct RecordingBackend {
 
 impl RecordingBackend {
     fn load_raw(&self, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
+        let stored;
+        let name = if self.stored_prefix.is_empty() {
+            name
+        } else {
+            stored = format!("{}{name}", self.stored_prefix);
+            stored.as_str()
+        };
         match &self.source {
             Source::Safetensors(st) => st.load(name, dev),
             Source::Pth(p) => p.get(name)?.ok_or_else(|| candle_core::Error::Msg(format!("no tensor {name}"))),
@@ -196,6 +281,7 @@ impl SimpleBackend for RecordingBackend {
 pub struct Checkpoint {
     backend: SharedBackend,
     path: PathBuf,
+    unwrapped: Option<String>,
 }
 
 /// Shares the recording backend between the VarBuilder and the final check.
@@ -214,17 +300,35 @@ impl SimpleBackend for SharedBackend {
     }
 }
 
+/// Keys of `torch.save({...})` dicts that training code puts its state dict under.
+const WRAPPER_KEYS: [&str; 4] = ["model", "state_dict", "model_state_dict", "module"];
+
+/// What `torch.nn.parallel.DistributedDataParallel` puts before every key.
+const DDP_PREFIX: &str = "module.";
+
 /// Key prefixes a checkpoint may carry that this network does not use (the track head,
 /// which needs query points and is not ported) and keys unused at inference.
 const IGNORED: &[&str] = &["track_head.", "aggregator.patch_embed.mask_token"];
 
 impl Checkpoint {
-    /// Opens `weights.safetensors` (mmap) or a PyTorch `.pt`/`.pth` state dict.
+    /// Opens `weights.safetensors` (mmap) or a PyTorch `.pt`/`.pth` state dict. A checkpoint
+    /// as training code saves it is unwrapped: the state dict under `model`, `state_dict`,
+    /// `model_state_dict` or `module` of `torch.save({...})`, and keys without DDP's
+    /// `module.` prefix ([`Self::unwrapped`] says what was taken).
     pub fn open(path: &Path) -> Result<Self, WeightError> {
         let err = |why: String| WeightError::File { path: path.to_path_buf(), why };
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-        let (source, shapes) = if ext == "pt" || ext == "pth" || ext == "bin" {
-            let p = candle_core::pickle::PthTensors::new(path, None).map_err(|e| err(format!("not a readable PyTorch state dict: {e}")))?;
+        let mut taken = Vec::new();
+        let (source, mut shapes): (Source, HashMap<String, Vec<usize>>) = if ext == "pt" || ext == "pth" || ext == "bin" {
+            let open = |key: Option<&str>| candle_core::pickle::PthTensors::new(path, key);
+            let mut p = open(None).map_err(|e| err(format!("not a readable PyTorch state dict: {e}")))?;
+            // A dict of a state dict and training state holds no tensors at its top level.
+            if p.tensor_infos().is_empty() {
+                if let Some((key, q)) = WRAPPER_KEYS.iter().find_map(|k| open(Some(k)).ok().filter(|q| !q.tensor_infos().is_empty()).map(|q| (k, q))) {
+                    taken.push(format!("the state dict under `{key}`"));
+                    p = q;
+                }
+            }
             let shapes = p.tensor_infos().iter().map(|(k, i)| (k.clone(), i.layout.shape().dims().to_vec())).collect();
             (Source::Pth(p), shapes)
         } else {
@@ -235,7 +339,26 @@ impl Checkpoint {
             let shapes = st.tensors().into_iter().map(|(k, v)| (k, v.shape().to_vec())).collect();
             (Source::Safetensors(st), shapes)
         };
-        Ok(Self::from_source(source, shapes, path))
+        let mut stored_prefix = String::new();
+        if !shapes.is_empty() && shapes.keys().all(|k| k.starts_with(DDP_PREFIX)) {
+            stored_prefix = DDP_PREFIX.to_string();
+            shapes = shapes.into_iter().map(|(k, v)| (k[DDP_PREFIX.len()..].to_string(), v)).collect();
+            taken.push(format!("keys without DDP's `{DDP_PREFIX}` prefix"));
+        }
+        let mut ckpt = Self::from_source(source, shapes, path);
+        std::sync::Arc::get_mut(&mut ckpt.backend.0).expect("a fresh checkpoint is not shared").stored_prefix = stored_prefix;
+        ckpt.unwrapped = (!taken.is_empty()).then(|| format!("a training checkpoint: took {}", taken.join(", ")));
+        if let Some(note) = &ckpt.unwrapped {
+            // A choice made for the user: say it where they look (the app shows warnings).
+            tracing::warn!("{}: {note}", path.display());
+        }
+        Ok(ckpt)
+    }
+
+    /// What [`Self::open`] unwrapped from a training checkpoint (`None` for a plain state
+    /// dict), for the user to see what was loaded.
+    pub fn unwrapped(&self) -> Option<&str> {
+        self.unwrapped.as_deref()
     }
 
     /// Wraps in-memory tensors (tests, random-weight benchmarks).
@@ -247,6 +370,7 @@ impl Checkpoint {
     fn from_source(source: Source, shapes: HashMap<String, Vec<usize>>, path: &Path) -> Self {
         let backend = RecordingBackend {
             source,
+            stored_prefix: String::new(),
             path: path.to_path_buf(),
             shapes,
             used: Mutex::new(BTreeSet::new()),
@@ -254,7 +378,7 @@ impl Checkpoint {
             lora: None,
             lora_mode: LoraMode::Merge,
         };
-        Checkpoint { backend: SharedBackend(std::sync::Arc::new(backend)), path: path.to_path_buf() }
+        Checkpoint { backend: SharedBackend(std::sync::Arc::new(backend)), path: path.to_path_buf(), unwrapped: None }
     }
 
     /// Random weights (N(0, std^2)) of any architecture, for benchmarks.

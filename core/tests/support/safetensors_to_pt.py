@@ -4,7 +4,7 @@ can be tested without installing torch. The pickle names the same globals torch.
 (collections.OrderedDict, torch._utils._rebuild_tensor_v2, torch.FloatStorage); the modules
 are stand-ins registered for the pickler only.
 
-usage: python3 safetensors_to_pt.py IN.safetensors OUT.pt
+usage: python3 safetensors_to_pt.py IN.safetensors OUT.pt [--wrap KEY] [--prefix module.]
 """
 import collections
 import json
@@ -60,31 +60,52 @@ class Pickler(pickle.Pickler):
         return None
 
 
-def main(src, dst):
-    raw = open(src, "rb").read()
-    (n,) = struct.unpack("<Q", raw[:8])
-    header = json.loads(raw[8 : 8 + n])
-    body = raw[8 + n :]
+def write_pt(dst, tensors, wrap=None, prefix=""):
+    """Writes `tensors` ([(name, shape, little-endian f32 bytes)]) as torch.save writes a state
+    dict; with `wrap`, as training code saves a checkpoint (`torch.save({wrap: state_dict,
+    "epoch": 3})`); `prefix` goes before every key (DDP's `module.`)."""
     state = collections.OrderedDict()
     blobs = {}
-    for i, (name, info) in enumerate(sorted((k, v) for k, v in header.items() if k != "__metadata__")):
-        if info["dtype"] != "F32":
-            raise SystemExit(f"{name}: only F32 tensors are converted, got {info['dtype']}")
-        a, b = info["data_offsets"]
+    for i, (name, shape, data) in enumerate(tensors):
         key = str(i)
-        blobs[key] = body[a:b]
-        numel = (b - a) // 4
-        state[name] = Tensor(Storage(key, numel), info["shape"])
+        blobs[key] = data
+        state[prefix + name] = Tensor(Storage(key, len(data) // 4), list(shape))
+    obj = state if wrap is None else {wrap: state, "epoch": 3}
+    # Fixed member dates: the same tensors give the same bytes.
+    def member(name):
+        return zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
+
     with zipfile.ZipFile(dst, "w", zipfile.ZIP_STORED) as z:
         import io
 
         buf = io.BytesIO()
-        Pickler(buf, protocol=2).dump(state)
-        z.writestr("archive/data.pkl", buf.getvalue())
+        Pickler(buf, protocol=2).dump(obj)
+        z.writestr(member("archive/data.pkl"), buf.getvalue())
         for key, data in blobs.items():
-            z.writestr(f"archive/data/{key}", data)
-        z.writestr("archive/version", "3\n")
+            z.writestr(member(f"archive/data/{key}"), data)
+        z.writestr(member("archive/version"), "3\n")
+
+
+def main(src, dst, wrap=None, prefix=""):
+    raw = open(src, "rb").read()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])
+    body = raw[8 + n :]
+    tensors = []
+    for name, info in sorted((k, v) for k, v in header.items() if k != "__metadata__"):
+        if info["dtype"] != "F32":
+            raise SystemExit(f"{name}: only F32 tensors are converted, got {info['dtype']}")
+        a, b = info["data_offsets"]
+        tensors.append((name, info["shape"], body[a:b]))
+    write_pt(dst, tensors, wrap, prefix)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    args = sys.argv[1:]
+    options = {"--wrap": None, "--prefix": ""}
+    for flag in list(options):
+        if flag in args:
+            i = args.index(flag)
+            options[flag] = args[i + 1]
+            del args[i : i + 2]
+    main(args[0], args[1], options["--wrap"], options["--prefix"])
