@@ -7,8 +7,14 @@
 //! split streams) each prefixed by its i32 compressed size. Every offset and length is checked
 //! against the input before use.
 
-/// Decodes one Blosc1 frame.
-pub(crate) fn decode(src: &[u8]) -> Result<Vec<u8>, String> {
+/// The largest decompressed frame accepted. c-blosc allows 2 GiB, but HDF5 writers cut data
+/// into chunks of a few MiB (DSEC's are well under 1 MiB); a frame claiming more is corrupt,
+/// and must not cost gigabytes of memory before that shows (found by fuzzing).
+const MAX_FRAME_BYTES: usize = 256 << 20;
+
+/// Decodes one Blosc1 frame. `chunk_bytes`: the uncompressed chunk size the dataset's filter
+/// parameters give (HDF5 Blosc filter `cd_values[3]`), when they give one.
+pub(crate) fn decode(src: &[u8], chunk_bytes: Option<usize>) -> Result<Vec<u8>, String> {
     if src.len() < 16 {
         return Err(format!("blosc frame of {} bytes is shorter than its 16-byte header", src.len()));
     }
@@ -27,9 +33,11 @@ pub(crate) fn decode(src: &[u8]) -> Result<Vec<u8>, String> {
     if cbytes > src.len() {
         return Err(format!("blosc frame claims {cbytes} bytes, has {}", src.len()));
     }
-    // c-blosc refuses buffers over 2 GiB; a chunk this large is corrupt.
-    if nbytes > (1 << 31) {
-        return Err(format!("blosc frame claims {nbytes} decompressed bytes"));
+    if nbytes > MAX_FRAME_BYTES {
+        return Err(format!("blosc frame claims {nbytes} decompressed bytes (at most {MAX_FRAME_BYTES} are accepted)"));
+    }
+    if let Some(chunk) = chunk_bytes.filter(|&c| nbytes > c) {
+        return Err(format!("blosc frame claims {nbytes} decompressed bytes, more than the dataset's {chunk}-byte chunks"));
     }
     if flags & 0x02 != 0 {
         return src.get(16..16 + nbytes).map(<[u8]>::to_vec).ok_or_else(|| "truncated memcpy'd blosc frame".to_string());
@@ -104,10 +112,24 @@ mod tests {
         frame.extend_from_slice(&800u32.to_le_bytes());
         frame.extend_from_slice(&40u32.to_le_bytes());
         frame.extend_from_slice(&[0xff; 24]);
-        assert!(decode(&frame).is_err());
-        assert!(decode(&frame[..10]).is_err());
+        assert!(decode(&frame, None).is_err());
+        assert!(decode(&frame[..10], None).is_err());
         for cut in 0..frame.len() {
-            let _ = decode(&frame[..cut]);
+            let _ = decode(&frame[..cut], None);
         }
+    }
+
+    /// A frame that claims more than a chunk can hold is refused before anything that size is
+    /// allocated (the fuzzed DSEC file claimed 2 GiB).
+    #[test]
+    fn oversized_frames_are_refused_before_allocating() {
+        let mut frame = vec![2u8, 1, 0x01, 4];
+        frame.extend_from_slice(&(1u32 << 31).to_le_bytes());
+        frame.extend_from_slice(&(1u32 << 16).to_le_bytes());
+        frame.extend_from_slice(&40u32.to_le_bytes());
+        frame.extend_from_slice(&[0; 24]);
+        assert!(decode(&frame, None).unwrap_err().contains("at most"));
+        frame[4..8].copy_from_slice(&(1u32 << 20).to_le_bytes());
+        assert!(decode(&frame, Some(1 << 16)).unwrap_err().contains("65536-byte chunks"));
     }
 }

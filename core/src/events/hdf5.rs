@@ -16,7 +16,14 @@ const FILTER_BLOSC: u16 = 32001;
 
 fn open_file(path: &Path) -> Result<Hdf5File> {
     let mut registry = hdf5_reader::FilterRegistry::new();
-    registry.register(FILTER_BLOSC, Box::new(|_f, data, _es| super::blosc::decode(data).map_err(hdf5_reader::error::Error::FilterError)));
+    registry.register(
+        FILTER_BLOSC,
+        Box::new(|filter, data, _es| {
+            // hdf5-blosc's parameters: [revision, version, typesize, chunk bytes, ...].
+            let chunk_bytes = filter.client_data.get(3).map(|&c| c as usize).filter(|&c| c > 0);
+            super::blosc::decode(data, chunk_bytes).map_err(hdf5_reader::error::Error::FilterError)
+        }),
+    );
     let options = hdf5_reader::OpenOptions::default().with_filter_registry(registry);
     Hdf5File::open_with_options(path, options).map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: "/".into(), why: e.to_string() })
 }

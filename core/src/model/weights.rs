@@ -300,6 +300,55 @@ impl SimpleBackend for SharedBackend {
     }
 }
 
+/// Checks every string length in a `.pt` file's pickles against the bytes that follow it.
+/// candle's pickle reader (0.11) allocates a `BINUNICODE` string's length as read from the
+/// file before reading it: a crafted 1 KB file asked for 2.6 GB (found by fuzzing). This walks
+/// the opcodes candle knows, with their argument sizes; at one it does not know it stops, and
+/// candle reports the file.
+fn check_pickle_lengths(path: &Path) -> Result<(), String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file)).map_err(|e| format!("not a zip archive: {e}"))?;
+    for i in 0..zip.len() {
+        let mut member = zip.by_index(i).map_err(|e| e.to_string())?;
+        if !member.name().ends_with("data.pkl") {
+            continue;
+        }
+        let mut pickle = Vec::new();
+        // A state dict's pickle holds names and shapes, not data: megabytes at most.
+        member.by_ref().take(1 << 28).read_to_end(&mut pickle).map_err(|e| format!("{}: {e}", member.name()))?;
+        let mut at = 0usize;
+        let arg = |at: usize, n: usize| pickle.get(at + 1..at + 1 + n);
+        while let Some(&op) = pickle.get(at) {
+            let skip = match op {
+                b'.' => break,
+                0x80 | b'q' | b'K' | b'h' => 1,
+                b'M' => 2,
+                b'r' | b'J' | b'j' => 4,
+                b'G' => 8,
+                b')' | b'R' | b'(' | b't' | b'Q' | 0x85..=0x89 | b'N' | b's' | b'u' | b'}' | b'd' | b'b' | 0x81 | b']' | b'a' | b'e' => 0,
+                b'c' => {
+                    // Two newline-terminated names.
+                    let rest = &pickle[at + 1..];
+                    let first = rest.iter().position(|&b| b == b'\n').map_or(rest.len(), |p| p + 1);
+                    first + rest[first..].iter().position(|&b| b == b'\n').map_or(rest.len() - first, |p| p + 1)
+                }
+                b'X' => {
+                    let len = arg(at, 4).map_or(0, |b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize);
+                    if len > pickle.len().saturating_sub(at + 5) {
+                        return Err(format!("{}: a string at byte {at} claims {len} bytes, more than the pickle holds", member.name()));
+                    }
+                    4 + len
+                }
+                0x8a => 1 + arg(at, 1).map_or(0, |b| b[0] as usize),
+                _ => break,
+            };
+            at += 1 + skip;
+        }
+    }
+    Ok(())
+}
+
 /// Keys of `torch.save({...})` dicts that training code puts its state dict under.
 const WRAPPER_KEYS: [&str; 4] = ["model", "state_dict", "model_state_dict", "module"];
 
@@ -320,6 +369,7 @@ impl Checkpoint {
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         let mut taken = Vec::new();
         let (source, mut shapes): (Source, HashMap<String, Vec<usize>>) = if ext == "pt" || ext == "pth" || ext == "bin" {
+            check_pickle_lengths(path).map_err(|why| err(format!("not a readable PyTorch state dict: {why}")))?;
             let open = |key: Option<&str>| candle_core::pickle::PthTensors::new(path, key);
             let mut p = open(None).map_err(|e| err(format!("not a readable PyTorch state dict: {e}")))?;
             // A dict of a state dict and training state holds no tensors at its top level.
