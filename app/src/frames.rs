@@ -33,8 +33,9 @@ fn read_frame_times(path: &std::path::Path) -> anyhow::Result<Vec<i64>> {
 pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
     let representation = Representation::from_name(&args.repr)
         .ok_or_else(|| user_error(format!("--repr {:?}: use tencode, tencode-raw, voxel, histogram or stacked", args.repr)))?;
-    if !(args.window_ms > 0.0 && args.window_ms.is_finite()) {
-        return Err(user_error(format!("--window-ms {} must be a positive number", args.window_ms)));
+    // Windows are whole microseconds: a length that rounds to 0 would never advance.
+    if !((0.001..=3.6e6).contains(&args.window_ms)) {
+        return Err(user_error(format!("--window-ms {}: must be a number of milliseconds in [0.001, 3600000]", args.window_ms)));
     }
     let window_us = (args.window_ms * 1000.0).round() as i64;
     let mut stream = args.input.open()?;

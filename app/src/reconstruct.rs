@@ -182,8 +182,9 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
     if !matches!(s.points.as_str(), "depth" | "point-head") {
         return Err(user_error(format!("--points {:?}: use depth or point-head", s.points)));
     }
-    if !(s.window_ms > 0.0 && s.window_ms.is_finite()) {
-        return Err(user_error(format!("--window-ms {} must be a positive number", s.window_ms)));
+    // Windows are whole microseconds: a length that rounds to 0 would never advance.
+    if !((0.001..=3.6e6).contains(&s.window_ms)) {
+        return Err(user_error(format!("--window-ms {}: must be a number of milliseconds in [0.001, 3600000]", s.window_ms)));
     }
     if s.chunk < 2 || s.overlap == 0 || s.overlap >= s.chunk {
         return Err(user_error(format!("--chunk {} / --overlap {}: need chunk >= 2 and 1 <= overlap < chunk", s.chunk, s.overlap)));

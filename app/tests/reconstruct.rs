@@ -378,6 +378,13 @@ fn settings_out_of_range_name_the_setting_and_write_nothing() {
     let out = run(&["reconstruct", "-q", "--geometry", "gt", "--threads", "0"], &[&samples().join("street"), Path::new("--out"), &tmp.path().join("t")]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--threads 0"));
+    // A window that rounds to 0 us would never advance: refused, in reconstruct and frames.
+    let out = run(&["reconstruct", "-q", "--window-ms", "1e-9"], &[&samples().join("street"), Path::new("--out"), &tmp.path().join("w")]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--window-ms 0.000000001"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = run(&["frames", "-q", "--window-ms", "1e-9"], &[&samples().join("street"), Path::new("--out"), &tmp.path().join("f")]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--window-ms"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 mod random_settings {
@@ -432,6 +439,64 @@ mod random_settings {
             }
             text
         })
+    }
+
+    /// One to three numeric flags of `reconstruct`, each with a value from the edges of what a
+    /// person (or a script) might type.
+    fn flag_values() -> impl Strategy<Value = Vec<String>> {
+        let flag = prop::sample::select(vec![
+            "--window-ms",
+            "--chunk",
+            "--overlap",
+            "--conf-percentile",
+            "--voxel",
+            "--threads",
+            "--max-points",
+            "--scale",
+            "--t-start",
+            "--t-end",
+            "--max-gap-s",
+        ]);
+        let value = prop::sample::select(vec![
+            "0",
+            "-1",
+            "1",
+            "2",
+            "3",
+            "0.5",
+            "1e-12",
+            "1e300",
+            "NaN",
+            "inf",
+            "-inf",
+            "18446744073709551615",
+            "9223372036854775807",
+            "-9223372036854775808",
+            "abc",
+            "",
+        ]);
+        proptest::collection::vec((flag, value), 1..4).prop_map(|v| v.into_iter().map(|(f, x)| format!("{f}={x}")).collect())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 24, failure_persistence: None, ..ProptestConfig::default() })]
+        /// Whatever numeric flags are given, `reconstruct` finishes (exit 0) or refuses them
+        /// (exit 2 with a message) — never a panic, a hang or a crash — and writes nothing on
+        /// refusal.
+        #[test]
+        fn reconstruct_exits_0_or_2_on_any_flag_values(flags in flag_values()) {
+            let tmp = tempfile::tempdir().unwrap();
+            let out_dir = tmp.path().join("out");
+            let mut args: Vec<&str> = vec!["reconstruct", "-q", "--geometry", "gt", "--no-rrd"];
+            args.extend(flags.iter().map(String::as_str));
+            let out = run(&args, &[&samples().join("orbit"), Path::new("--out"), &out_dir]);
+            let code = out.status.code();
+            prop_assert!(code == Some(0) || code == Some(2), "exit {code:?} for {flags:?}\n{}", String::from_utf8_lossy(&out.stderr));
+            if code == Some(2) {
+                prop_assert!(!out_dir.exists());
+                prop_assert!(!String::from_utf8_lossy(&out.stderr).trim().is_empty());
+            }
+        }
     }
 
     proptest! {
