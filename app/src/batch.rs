@@ -12,7 +12,12 @@ use serde_json::json;
 use crate::cli::BatchArgs;
 use crate::user_error;
 
-/// Recordings in `dir`: simulator folders and files whose format is recognised, sorted by name.
+/// File extensions of the recording formats evrecon reads.
+const RECORDING_EXTENSIONS: &[&str] = &["raw", "dat", "aedat4", "aedat", "h5", "hdf5", "txt", "csv", "bin", "npy", "npz"];
+
+/// Recordings in `dir`, sorted by name: simulator folders, files whose name says recording
+/// (listed even when they turn out to be unreadable, so the summary names every file it
+/// could not use, with its error), and other files whose contents are a recognised format.
 fn recordings(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).map_err(|e| user_error(format!("{}: {e}", dir.display())))? {
@@ -21,7 +26,8 @@ fn recordings(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         if hidden {
             continue;
         }
-        if SimFolder::is_sim_folder(&p) || (p.is_file() && evrecon_core::events::detect_format(&p).is_ok()) {
+        let named_like_one = p.extension().and_then(|e| e.to_str()).is_some_and(|e| RECORDING_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()));
+        if SimFolder::is_sim_folder(&p) || (p.is_file() && (named_like_one || evrecon_core::events::detect_format(&p).is_ok())) {
             out.push(p);
         }
     }
@@ -62,9 +68,15 @@ pub fn batch(args: BatchArgs, quiet: bool) -> anyhow::Result<()> {
             .output()
             .with_context(|| format!("starting {}", exe.display()))?;
         let seconds = start.elapsed().as_secs_f64();
-        if out.status.success() {
-            let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-            rows.push(json!({ "recording": stem, "status": "ok", "seconds": seconds, "frames": summary["frames"], "points": summary["points"], "warnings": summary["warnings"].as_array().map_or(0, |w| w.len()) }));
+        let summary: serde_json::Value = if out.status.success() { serde_json::from_slice(&out.stdout).unwrap_or_default() } else { serde_json::Value::Null };
+        let warnings = summary["warnings"].as_array().map_or(0, |w| w.len());
+        if out.status.success() && summary["points"].as_u64().is_some_and(|n| n > 0) {
+            rows.push(json!({ "recording": stem, "status": "ok", "seconds": seconds, "frames": summary["frames"], "points": summary["points"], "warnings": warnings }));
+        } else if out.status.success() {
+            // A run that gives no points has nothing to show: a failure, with its reason.
+            failed += 1;
+            let reason = summary["warnings"].as_array().and_then(|w| w.first()).and_then(|w| w.as_str()).unwrap_or("no frame gave a valid depth");
+            rows.push(json!({ "recording": stem, "status": "failed", "seconds": seconds, "frames": summary["frames"], "points": 0, "warnings": warnings, "error": format!("no points: {reason}") }));
         } else {
             failed += 1;
             let err = String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.contains("error")).last().unwrap_or("failed").trim().to_string();

@@ -213,23 +213,60 @@ fn batch_reports_each_recording_and_a_failure_does_not_stop_the_others() {
     std::fs::create_dir(&sim).unwrap();
     copy_dir(&samples().join("orbit"), &sim);
     std::fs::copy(samples().join("street/events.raw"), inputs.join("a_plain.raw")).unwrap();
+    // A file of garbage named like a recording is listed with its error, not passed over.
+    std::fs::write(inputs.join("bad.raw"), b"\x00\x01garbage, not events").unwrap();
+    std::fs::write(inputs.join("notes.md"), b"not a recording").unwrap();
     let out_dir = tmp.path().join("out");
     let out =
         run(&["batch", "-q"], &[&inputs, Path::new("--out"), &out_dir, Path::new("--"), Path::new("--geometry"), Path::new("gt"), Path::new("--no-mesh")]);
-    assert_eq!(out.status.code(), Some(1), "one failure -> exit 1: {}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(out.status.code(), Some(1), "failures -> exit 1: {}", String::from_utf8_lossy(&out.stderr));
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("summary.json")).unwrap()).unwrap();
     let rows = summary["recordings"].as_array().unwrap();
-    assert_eq!(rows.len(), 2);
-    assert_eq!(rows[0]["recording"], "a_plain");
+    assert_eq!(rows.iter().map(|r| r["recording"].as_str().unwrap()).collect::<Vec<_>>(), ["a_plain", "bad", "orbit"]);
     assert_eq!(rows[0]["status"], "failed");
     assert!(rows[0]["error"].as_str().unwrap().contains("simulator folder"), "{}", rows[0]);
-    assert_eq!(rows[1]["status"], "ok");
+    assert_eq!(rows[1]["status"], "failed");
+    assert!(rows[1]["error"].as_str().unwrap().contains("bad.raw"), "{}", rows[1]);
+    assert_eq!(summary["failed"], 2);
+    assert_eq!(rows[2]["status"], "ok");
     assert!(out_dir.join("orbit/report.json").is_file());
     assert!(std::fs::read_to_string(out_dir.join("summary.md")).unwrap().contains("| orbit | ok |"));
     let out = run(&["batch", "-q", "--resume"], &[&inputs, Path::new("--out"), &out_dir, Path::new("--"), Path::new("--geometry"), Path::new("gt")]);
     assert_eq!(out.status.code(), Some(1));
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["recordings"][1]["status"], "skipped (done)");
+    assert_eq!(summary["recordings"][2]["status"], "skipped (done)");
+}
+
+/// A run that gives no points is a failure of the batch, with the reason.
+#[test]
+fn batch_counts_an_empty_result_as_a_failure() {
+    let tmp = tempfile::tempdir().unwrap();
+    let inputs = tmp.path().join("in");
+    std::fs::create_dir_all(inputs.join("orbit")).unwrap();
+    copy_dir(&samples().join("orbit"), &inputs.join("orbit"));
+    // Every depth outside the kept range: the run finishes with an empty cloud.
+    let cfg = tmp.path().join("far.toml");
+    std::fs::write(&cfg, "[fusion]\ndepth_range = [1000.0, 2000.0]\n").unwrap();
+    let out_dir = tmp.path().join("out");
+    let out = run(
+        &["batch", "-q"],
+        &[
+            &inputs,
+            Path::new("--out"),
+            &out_dir,
+            Path::new("--"),
+            Path::new("--geometry"),
+            Path::new("gt"),
+            Path::new("--no-mesh"),
+            Path::new("--config"),
+            &cfg,
+        ],
+    );
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("summary.json")).unwrap()).unwrap();
+    let row = &summary["recordings"][0];
+    assert_eq!(row["status"], "failed", "{row}");
+    assert!(row["error"].as_str().unwrap().starts_with("no points: "), "{row}");
 }
 
 fn copy_dir(from: &Path, to: &Path) {
