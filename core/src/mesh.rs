@@ -302,7 +302,9 @@ fn read_gltf_unguarded(path: &Path) -> Result<TriangleMesh, String> {
             }
         }
     }
-    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| format!("not a readable glTF: {e}"))?;
+    // Validated without parsing the file again.
+    let document = gltf::Document::from_json(unchecked.document.into_json()).map_err(|e| format!("not a readable glTF: {e}"))?;
+    let gltf = gltf::Gltf { document, blob: unchecked.blob };
     let mut buffers = Vec::new();
     for b in gltf.buffers() {
         let data = match b.source() {
