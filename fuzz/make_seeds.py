@@ -5,11 +5,12 @@ and small files made with numpy / h5py / hdf5plugin. Deterministic. Run by scrip
     python fuzz/make_seeds.py SHARED_DIR
 """
 
+import base64
 import io
+import json
 import os
 import struct
 import sys
-import zipfile
 
 import h5py
 import hdf5plugin
@@ -62,8 +63,7 @@ put("aedat4", "dvxplorer.aedat4", shared("tonic/sample.aedat4", 10682))
 put("nmnist", "nmnist.bin", shared("tonic/sample_nmnist.bin", 500))
 put("text", "ecd.txt", b"".join(shared("tub-rip-ecd-rotation/shapes_rotation/events.txt", 4096).splitlines(True)[:60]))
 put("text", "geometry-header.csv", b"% geometry 32x24\nt,x,y,p\n100,1,2,1\n250,31,23,0\n900,5,5,1\n")
-for name in ["expelliarmus.raw"]:
-    put("sniff", "evt3-" + name, records("expelliarmus/evt3_sample.raw", 2, 600))
+put("sniff", "evt3-expelliarmus.raw", records("expelliarmus/evt3_sample.raw", 2, 600))
 put("sniff", "dat.dat", records("tonic/sample_ncars.dat", 8, 100, extra=2))
 put("sniff", "aedat2.aedat", shared("tonic/sample_aedat_header.aedat"))
 put("sniff", "text.txt", b"0.001 1 2 1\n0.002 3 4 0\n")
@@ -184,7 +184,6 @@ put("calib_yaml", "kalibr-camchain.yaml", b"""cam0:
 """)
 
 # A glTF with its buffer in a data URI (one triangle).
-import base64, json
 positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], "f4").tobytes()
 indices = np.array([0, 1, 2], "u2").tobytes() + b"\0\0"
 buf = positions + indices

@@ -489,6 +489,22 @@ pub struct ReadPolicyArgs {
     pub max_gap_s: f64,
 }
 
+/// What [`ReadPolicyArgs`] let through, once the windows are read: the stretches without
+/// events that `--skip-gaps` skipped and where the recording is cut off.
+pub fn damage_warnings(windows: &evrecon_core::repr::Windows) -> Vec<String> {
+    let mut out = Vec::new();
+    let gaps = windows.gaps();
+    if let Some(&(from, to)) = gaps.first() {
+        let total: f64 = gaps.iter().map(|(a, b)| (*b as f64 - *a as f64) / 1e6).sum();
+        out.push(format!("--skip-gaps skipped {} stretch(es) without events, {total:.1} s in all (the first from t = {from} us to {to} us)", gaps.len()));
+    }
+    if let Some(t) = windows.stream().truncation() {
+        let file = windows.stream().info().path.display();
+        out.push(format!("{file}: the recording is cut off ({t}); the events before the cut were used (--strict: an error)"));
+    }
+    out
+}
+
 impl ReadPolicyArgs {
     /// The windows' gap policy.
     pub fn policy(&self) -> anyhow::Result<evrecon_core::repr::GapPolicy> {

@@ -98,11 +98,8 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     let stats = windows.stream().stats();
-    if let Some(w) = crate::reconstruct::gap_warning(windows.gaps()) {
+    for w in crate::cli::damage_warnings(&windows) {
         warn!("{w}");
-    }
-    if let Some(t) = windows.stream().truncation() {
-        warn!("{}: the recording is cut off ({t}); the events before the cut were used (--strict: an error)", args.input.file.display());
     }
     writer.finish()?;
     let out = staged.commit()?;

@@ -761,20 +761,8 @@ fn run_network(
     let links = std::mem::take(&mut chainer.links);
     emit(chainer.finish(), &mut images)?;
     let cropped = builder.dropped_outside as u64;
-    if let Some(w) = gap_warning(windows.gaps()) {
-        warnings.push(w);
-    }
-    if let Some(t) = windows.stream().truncation() {
-        warnings.push(format!("{}: the recording is cut off ({t}); the events before the cut were used (--strict: an error)", file.display()));
-    }
+    warnings.extend(crate::cli::damage_warnings(&windows));
     Ok(NetworkRun { links, poses: pose_reports, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height] })
-}
-
-/// The warning for the stretches without events that `--skip-gaps` skipped, if any.
-pub fn gap_warning(gaps: &[(i64, i64)]) -> Option<String> {
-    let (from, to) = *gaps.first()?;
-    let total: f64 = gaps.iter().map(|(a, b)| (*b as f64 - *a as f64) / 1e6).sum();
-    Some(format!("--skip-gaps skipped {} stretch(es) without events, {total:.1} s in all (the first from t = {from} us to {to} us)", gaps.len()))
 }
 
 /// One network pass over a chunk of event frames: per frame, depth, confidence and camera

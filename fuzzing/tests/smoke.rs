@@ -38,12 +38,18 @@ fn execute(target: &Target, data: &[u8], what: &str) -> Result<(), String> {
     if !panicked && took < SLOW {
         return Ok(());
     }
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/fuzz-smoke-failures");
-    std::fs::create_dir_all(&dir).unwrap();
-    let saved = dir.join(format!("{}-{:016x}", target.name, fingerprint(data)));
-    std::fs::write(&saved, data).unwrap();
+    let saved = save_failure(&format!("{}-{:016x}", target.name, fingerprint(data)), data);
     let how = if panicked { "panicked".to_string() } else { format!("took {took:?}") };
     Err(format!("fuzz target {} {how} on {what}; input saved as {} (reproduce: cargo fuzz run {} FILE)", target.name, saved.display(), target.name))
+}
+
+/// Keeps a failing input as `target/fuzz-smoke-failures/NAME` for reproduction.
+fn save_failure(name: &str, data: &[u8]) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/fuzz-smoke-failures");
+    std::fs::create_dir_all(&dir).unwrap();
+    let saved = dir.join(name);
+    std::fs::write(&saved, data).unwrap();
+    saved
 }
 
 /// The input being run, for the watchdog.
@@ -58,10 +64,7 @@ fn start_watchdog() {
             std::thread::sleep(Duration::from_secs(1));
             let guard = RUNNING.lock().unwrap();
             if let Some((name, data, since)) = guard.as_ref().filter(|(_, _, since)| since.elapsed() > HANG) {
-                let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/fuzz-smoke-failures");
-                let _ = std::fs::create_dir_all(&dir);
-                let saved = dir.join(format!("{name}-hang-{:016x}", fingerprint(data)));
-                let _ = std::fs::write(&saved, data);
+                let saved = save_failure(&format!("{name}-hang-{:016x}", fingerprint(data)), data);
                 eprintln!("fuzz target {name} has not returned after {:?} on one input; input saved as {}", since.elapsed(), saved.display());
                 std::process::exit(1);
             }
