@@ -203,7 +203,7 @@ put("mesh_gltf", "triangle.gltf", json.dumps(gltf, indent=1).encode())
 
 # A PyTorch state dict and a training checkpoint (.pt) without torch, by the writer the .pt
 # loader's tests use.
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "core", "tests", "support"))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "core", "model", "tests", "support"))
 from safetensors_to_pt import write_pt  # noqa: E402
 
 

@@ -23,7 +23,7 @@ fn main() {
         eprintln!("this bench reads peak RSS through /usr/bin/time (Debian package `time`), which is missing");
         std::process::exit(1);
     }
-    let street = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples/street");
+    let street = evrecon_tests::sample("street");
     let mut source = events::open(&street.join("events.raw")).expect("samples/street/events.raw");
     let geometry = source.info().geometry.expect("EVT3 header has the geometry");
     let all = source.read_all().expect("decode the street sample");

@@ -115,10 +115,21 @@ pub struct TrainRunArgs {
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Where training runs: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: crate::device::ComputeDevice,
     /// Mirror half of the training sequences left-right (images, events, depth and poses), so
     /// that depth cannot be learnt from pixel position alone.
     #[arg(long)]
     pub mirror: bool,
+    /// Turn half of the training sequences upside down (images, events, depth and poses):
+    /// with --mirror, every sequence is seen in four orientations.
+    #[arg(long)]
+    pub flip_vertical: bool,
+    /// Swap the event polarities of half of the training sequences (a scene of inverted
+    /// contrast), so that depth cannot be learnt from one contrast sign.
+    #[arg(long)]
+    pub swap_polarity: bool,
     /// Weight of the camera-geometry losses of the supervised terms (pi3's: world points
     /// composed from the predicted depth and poses, all-pairs relative poses, one fitted scale
     /// shared by points and translations, which ties the translation to the depth); 0 = off.
@@ -302,9 +313,10 @@ pub struct ReconstructArgs {
     /// Worker threads [all cores].
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Compute device: cpu (cuda / metal need a build with those cargo features).
+    /// Where the network runs: cpu, cuda or cuda:N (CUDA needs a build with the `cuda`
+    /// feature: README, "On a GPU").
     #[arg(long, default_value = "cpu")]
-    pub device: String,
+    pub device: crate::device::ComputeDevice,
     /// Write at most this many points into scene.glb (PLY always has all).
     #[arg(long)]
     pub max_points: Option<usize>,
@@ -396,6 +408,8 @@ pub enum ModelCommand {
     Preprocess(ModelPreprocessArgs),
     /// Print a model's config, parameter count and dtype.
     Info(ModelSourceArgs),
+    /// Time the network's forward pass with random weights (any architecture, any device).
+    Bench(ModelBenchArgs),
 }
 
 /// Where the weights come from.
@@ -432,6 +446,33 @@ pub struct ModelRunArgs {
     /// Output safetensors file.
     #[arg(long, short)]
     pub out: PathBuf,
+    /// Where the network runs: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: crate::device::ComputeDevice,
+}
+
+/// `evrecon model bench`.
+#[derive(Debug, Args)]
+pub struct ModelBenchArgs {
+    /// The architecture: a config.json or a preset (`vggt-1b`, `evrecon-small`); the weights
+    /// are random (a timing needs no trained model).
+    #[arg(long, default_value = "vggt-1b")]
+    pub config: String,
+    /// Frames in the sequence.
+    #[arg(long, default_value_t = 2)]
+    pub frames: usize,
+    /// Input height and width (multiples of the patch size, 14).
+    #[arg(long, num_args = 2, value_names = ["H", "W"], default_values_t = [518, 518])]
+    pub size: Vec<usize>,
+    /// Timed forward passes after one warm-up; the best is reported.
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    /// Where the network runs: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: crate::device::ComputeDevice,
+    /// Also write the result as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// `evrecon model preprocess`.
@@ -605,8 +646,8 @@ impl InputArgs {
     pub fn open(&self) -> anyhow::Result<evrecon_core::events::EventStream> {
         // A simulator folder stands for its events file, with its intrinsics' sensor size
         // (a text events file does not store it).
-        if evrecon_core::sim::folder::SimFolder::is_sim_folder(&self.file) {
-            let sim = evrecon_core::sim::folder::SimFolder::open(&self.file)?;
+        if evrecon_core::sim_folder::SimFolder::is_sim_folder(&self.file) {
+            let sim = evrecon_core::sim_folder::SimFolder::open(&self.file)?;
             let inner = InputArgs {
                 file: sim.events_file()?,
                 geometry: self.geometry.clone().or_else(|| Some(format!("{}x{}", sim.camera.width, sim.camera.height))),

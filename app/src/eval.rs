@@ -7,7 +7,7 @@ use anyhow::Context;
 
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
-use evrecon_core::sim::folder::SimFolder;
+use evrecon_core::sim_folder::SimFolder;
 use evrecon_export::predictions::read_predictions;
 use evrecon_recon::baselines::{DEPTH_PRIOR_FILE, DepthPrior, constant_velocity_ate, static_camera_ate};
 use evrecon_recon::metrics::{

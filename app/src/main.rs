@@ -3,6 +3,7 @@
 
 mod batch;
 mod cli;
+mod device;
 mod eval;
 mod frames;
 mod inspect;
@@ -96,10 +97,10 @@ fn exit_code(err: &anyhow::Error) -> u8 {
         if cause.is::<UserError>()
             || cause.is::<evrecon_core::events::EventError>()
             || cause.is::<evrecon_core::calib::CalibError>()
-            || cause.is::<evrecon_core::model::ModelError>()
-            || cause.is::<evrecon_core::model::WeightError>()
-            || cause.is::<evrecon_core::sim::folder::FolderError>()
-            || cause.is::<evrecon_core::model::train::data::DataError>()
+            || cause.is::<evrecon_model::ModelError>()
+            || cause.is::<evrecon_model::WeightError>()
+            || cause.is::<evrecon_core::sim_folder::FolderError>()
+            || cause.is::<evrecon_model::train::data::DataError>()
         {
             return match cause.downcast_ref::<evrecon_core::events::EventError>() {
                 Some(evrecon_core::events::EventError::Io { source, .. })

@@ -1,15 +1,14 @@
-//! `evrecon model run | preprocess | info`: the network on its own.
+//! `evrecon model run | preprocess | info | bench`: the network on its own.
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use anyhow::Context;
 use candle_core::{Device, Tensor};
-use evrecon_core::model::geometry::encoding_to_matrices;
-use evrecon_core::model::preprocess::{Mode, load_and_preprocess};
-use evrecon_core::model::{Checkpoint, LoraAdapter, LoraMode, Vggt, VggtConfig};
+use evrecon_model::geometry::encoding_to_matrices;
+use evrecon_model::preprocess::{Mode, load_and_preprocess};
+use evrecon_model::{Checkpoint, LoraAdapter, LoraMode, Vggt, VggtConfig};
 
-use crate::cli::{ModelCommand, ModelPreprocessArgs, ModelRunArgs, ModelSourceArgs};
+use crate::cli::{ModelBenchArgs, ModelCommand, ModelPreprocessArgs, ModelRunArgs, ModelSourceArgs};
 use crate::user_error;
 
 /// Entry point of `evrecon model`.
@@ -18,6 +17,7 @@ pub fn model(cmd: ModelCommand, quiet: bool) -> anyhow::Result<()> {
         ModelCommand::Run(args) => run(args, quiet),
         ModelCommand::Preprocess(args) => preprocess(args, quiet),
         ModelCommand::Info(args) => info(args),
+        ModelCommand::Bench(args) => bench(args, quiet),
     }
 }
 
@@ -25,8 +25,8 @@ pub fn model(cmd: ModelCommand, quiet: bool) -> anyhow::Result<()> {
 pub fn load_model(src: &ModelSourceArgs, device: &Device) -> anyhow::Result<Vggt> {
     if let Some(dir) = &src.model {
         if src.lora.is_some() {
-            let config = dir.join(evrecon_core::model::CONFIG_FILE).display().to_string();
-            return load_from_parts(&config, &dir.join(evrecon_core::model::WEIGHTS_FILE), src.lora.as_deref(), device);
+            let config = dir.join(evrecon_model::CONFIG_FILE).display().to_string();
+            return load_from_parts(&config, &dir.join(evrecon_model::WEIGHTS_FILE), src.lora.as_deref(), device);
         }
         return Ok(Vggt::load_dir(dir, device)?);
     }
@@ -54,18 +54,11 @@ fn load_from_parts(config: &str, weights: &Path, lora: Option<&Path>, device: &D
 
 /// Writes tensors to `path` through a temporary name.
 pub fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> anyhow::Result<()> {
-    let tmp = path.with_extension("safetensors.partial");
-    let result = candle_core::safetensors::save(tensors, &tmp).with_context(|| format!("writing {}", tmp.display()));
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("moving the output to {}", path.display()))?;
-    Ok(())
+    evrecon_model::weights::write_safetensors_atomic(path, tensors).map_err(anyhow::Error::msg)
 }
 
 fn run(args: ModelRunArgs, quiet: bool) -> anyhow::Result<()> {
-    let device = Device::Cpu;
+    let device = args.device.open()?;
     let inputs = candle_core::safetensors::load(&args.input, &device)
         .map_err(|e| user_error(format!("{}: not a readable safetensors file: {e}", args.input.display())))?;
     let images = inputs.get(&args.key).ok_or_else(|| {
@@ -118,7 +111,7 @@ fn preprocess(args: ModelPreprocessArgs, quiet: bool) -> anyhow::Result<()> {
 fn info(args: ModelSourceArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let weights = match (&args.model, &args.weights) {
-        (Some(dir), _) => dir.join(evrecon_core::model::WEIGHTS_FILE),
+        (Some(dir), _) => dir.join(evrecon_model::WEIGHTS_FILE),
         (None, Some(w)) => w.clone(),
         _ => unreachable!("clap requires --model or --weights"),
     };
@@ -131,5 +124,45 @@ fn info(args: ModelSourceArgs) -> anyhow::Result<()> {
     println!("parameters  {params}");
     println!("stored as   {:?}; runs in f32 on {:?}", ckpt.stored_dtype(), device);
     println!("track head  not included (needs query points; not used for reconstruction)");
+    Ok(())
+}
+
+/// `evrecon model bench`: the forward pass of an architecture with random weights, timed on
+/// the chosen device after one warm-up (the best of `--repeat`; GPU work is synchronised
+/// before the clock stops).
+fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
+    let device = args.device.open()?;
+    let config = read_config(&args.config)?;
+    let (h, w) = (args.size[0], args.size[1]);
+    let patch = config.patch_size;
+    if args.frames == 0 || h == 0 || w == 0 || h % patch != 0 || w % patch != 0 {
+        return Err(user_error(format!("--frames {} --size {h} {w}: need at least one frame and sizes that are positive multiples of {patch}", args.frames)));
+    }
+    if args.repeat == 0 {
+        return Err(user_error("--repeat 0: time at least one pass"));
+    }
+    let t = std::time::Instant::now();
+    let model = Vggt::new(config, &Checkpoint::random(0.02), &device)?;
+    let build_s = t.elapsed().as_secs_f64();
+    let images = Tensor::rand(0f32, 1.0, (args.frames, 3, h, w), &device)?;
+    let mut times = Vec::with_capacity(args.repeat + 1);
+    for _ in 0..=args.repeat {
+        let t = std::time::Instant::now();
+        let p = model.forward(&images, false)?;
+        device.synchronize()?;
+        drop(p);
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let best = times[1..].iter().copied().fold(f64::INFINITY, f64::min);
+    let result = serde_json::json!({
+        "config": args.config, "device": args.device.to_string(), "frames": args.frames, "size": [h, w],
+        "build_s": build_s, "warm_up_s": times[0], "best_s": best, "runs_s": &times[1..],
+    });
+    if let Some(path) = &args.json {
+        evrecon_core::tensor_file::write_atomic(path, serde_json::to_string(&result)?.as_bytes()).map_err(anyhow::Error::msg)?;
+    }
+    if !quiet {
+        println!("{}", serde_json::to_string_pretty(&result)?);
+    }
     Ok(())
 }

@@ -7,19 +7,19 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use evrecon_core::calib::{CameraModel, InputMapping};
 use evrecon_core::events::Geometry;
 use evrecon_core::frame_store::{FrameHeader, FrameSequence, FrameStore};
 use evrecon_core::geometry::{FrameGeometry, Trajectory, robust_extent};
-use evrecon_core::model::Vggt;
-use evrecon_core::model::geometry::PredictedCamera;
 use evrecon_core::repr::{EventFrame, FrameBuilder, PixelMap, Representation, WindowSchedule, Windows};
-use evrecon_core::sim::folder::SimFolder;
+use evrecon_core::sim_folder::SimFolder;
 use evrecon_export::colmap::{ColmapFormat, build_model, write_model};
 use evrecon_export::glb::{GlbContent, write_glb};
 use evrecon_export::ply::{PlyEncoding, write_mesh, write_point_cloud};
 use evrecon_export::predictions::{PointMapData, read_predictions, read_vggt_npz, write_predictions};
+use evrecon_model::Vggt;
+use evrecon_model::geometry::PredictedCamera;
 use evrecon_recon::align::{AlignOptions, ChunkChainer, LinkReport};
 use evrecon_recon::fusion::{Fusion, FusionOptions, FusionReport, extent_sample};
 use evrecon_recon::loops::{CorrectedFrames, LoopOptions, LoopReport, chunk_of_frames, close_loops};
@@ -277,7 +277,7 @@ pub const SHIPPED_MODEL: &str = "samples/models/eventvggt-small";
 pub fn default_model_dir() -> Option<PathBuf> {
     if let Some(p) = std::env::var_os("EVRECON_MODEL") {
         let p = PathBuf::from(p);
-        return p.join(evrecon_core::model::CONFIG_FILE).is_file().then_some(p);
+        return p.join(evrecon_model::CONFIG_FILE).is_file().then_some(p);
     }
     let mut candidates = Vec::new();
     if let Ok(exe) = std::env::current_exe() {
@@ -286,15 +286,13 @@ pub fn default_model_dir() -> Option<PathBuf> {
         }
     }
     candidates.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(SHIPPED_MODEL));
-    candidates.into_iter().find(|d| d.join(evrecon_core::model::CONFIG_FILE).is_file())
+    candidates.into_iter().find(|d| d.join(evrecon_model::CONFIG_FILE).is_file())
 }
 
 /// Entry point of `evrecon reconstruct`.
 pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let (s, model_dir) = settings(&args)?;
-    if args.device != "cpu" {
-        return Err(user_error(format!("--device {}: this build has only cpu (cuda / metal are cargo features not enabled here)", args.device)));
-    }
+    let device = args.device.open()?;
     if let Some(n) = s.threads {
         // Fails only if the pool was already built, which nothing before this does.
         let _ = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global();
@@ -372,7 +370,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     } else {
         let src = model_src.as_ref().expect("checked");
         let t = Instant::now();
-        let model = crate::model_cmd::load_model(src, &Device::Cpu)?;
+        let model = crate::model_cmd::load_model(src, &device)?;
         info!(seconds = t.elapsed().as_secs_f64(), "model loaded");
         report_model = Some(serde_json::json!({
             "source": src.model.as_ref().or(src.weights.as_ref()).map(|p| p.display().to_string()),
@@ -789,7 +787,7 @@ fn predict_chunk(
             InputAblation::Shuffle => evrecon_recon::baselines::shuffle_pixels(&mut data[start..], w * h, (first + k) as u64),
         }
     }
-    let images = Tensor::from_vec(data, (frames.len(), 3, h, w), &Device::Cpu)?;
+    let images = Tensor::from_vec(data, (frames.len(), 3, h, w), model.device())?;
     let p = model.forward(&images, false)?;
     let s = frames.len();
     let depth: Vec<f32> = p.depth.flatten_all()?.to_vec1()?;

@@ -1,8 +1,8 @@
 //! `evrecon simulate`: a synthetic recording with ground truth.
 
 use evrecon_core::events::Geometry;
-use evrecon_core::sim::motion::Motion;
-use evrecon_core::sim::{self, EventsFormat, SceneKind, SimConfig};
+use evrecon_sim::motion::Motion;
+use evrecon_sim::{self as sim, EventsFormat, SceneKind, SimConfig};
 
 use crate::cli::SimulateArgs;
 use crate::output::StagedDir;

@@ -6,14 +6,14 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor, Var};
-use evrecon_core::model::geometry::PredictedCamera;
-use evrecon_core::model::train::data::TrainingRecording;
-use evrecon_core::model::train::optim::AdamWConfig;
-use evrecon_core::model::train::{self, DistillLossConfig, LoraTrainer, Task, TeacherLossConfig, TrainOptions, TrainableModel, Trainer};
-use evrecon_core::model::{CONFIG_FILE, Vggt, VggtConfig, WEIGHTS_FILE};
+use candle_core::{DType, Tensor, Var};
 use evrecon_core::repr::Representation;
-use evrecon_core::sim::folder::SimFolder;
+use evrecon_core::sim_folder::SimFolder;
+use evrecon_model::geometry::PredictedCamera;
+use evrecon_model::train::data::TrainingRecording;
+use evrecon_model::train::optim::AdamWConfig;
+use evrecon_model::train::{self, DistillLossConfig, LoraTrainer, Task, TeacherLossConfig, TrainOptions, TrainableModel, Trainer};
+use evrecon_model::{CONFIG_FILE, Vggt, VggtConfig, WEIGHTS_FILE};
 use evrecon_recon::baselines::{DEPTH_PRIOR_FILE, DepthPrior, constant_velocity_ate, static_camera_ate};
 use evrecon_recon::metrics::{DepthMetrics, DepthProtocol, ScaleAlign, depth_metrics, mean_metrics, scale_factors, trajectory_metrics};
 
@@ -70,6 +70,8 @@ fn options(run: &TrainRunArgs) -> TrainOptions {
         warmup: run.warmup,
         seed: run.seed,
         mirror: run.mirror,
+        flip_vertical: run.flip_vertical,
+        swap_polarity: run.swap_polarity,
     }
 }
 
@@ -176,7 +178,7 @@ fn write_plot(csv: &Path, png: &Path) -> anyhow::Result<()> {
 fn write_model_dir(dir: &Path, config: &VggtConfig, weights: &std::collections::HashMap<String, Tensor>) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     evrecon_core::tensor_file::write_atomic(&dir.join(CONFIG_FILE), serde_json::to_string_pretty(config)?.as_bytes()).map_err(anyhow::Error::msg)?;
-    evrecon_core::tensor_file::write_safetensors_atomic(&dir.join(WEIGHTS_FILE), weights).map_err(anyhow::Error::msg)
+    evrecon_model::weights::write_safetensors_atomic(&dir.join(WEIGHTS_FILE), weights).map_err(anyhow::Error::msg)
 }
 
 /// Which input a model is evaluated on.
@@ -269,7 +271,7 @@ fn evaluate_on(model: &Vggt, recordings: &[TrainingRecording], frames: usize, in
     let mut sequences = 0;
     for rec in recordings {
         for start in rec.sequence_starts(frames, frames) {
-            let batch = evrecon_core::model::train::data::SequenceBatch::new(rec, start, frames, DType::F32, &Device::Cpu)?;
+            let batch = evrecon_model::train::data::SequenceBatch::new(rec, start, frames, DType::F32, model.device())?;
             let images = if input == Input::Rgb { &batch.rgb } else { &batch.events };
             let (w, h) = (rec.camera.width as usize, rec.camera.height as usize);
             let ablated;
@@ -370,15 +372,16 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
         return Err(user_error(format!("--camera-delta {}: must be a positive number", args.camera_delta)));
     }
     check_geometry(run)?;
+    let device = run.device.open()?;
     prepare_out(run)?;
     let data = load_recordings(&run.data, &config, run)?;
     let model = match &args.init {
         Some(dir) => {
             let path = dir.join(WEIGHTS_FILE);
-            let weights = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| user_error(format!("{}: {e}", path.display())))?;
-            TrainableModel::from_weights(&config, &weights, DType::F32, &Device::Cpu).map_err(|e| user_error(format!("{}: {e}", path.display())))?
+            let weights = candle_core::safetensors::load(&path, &device).map_err(|e| user_error(format!("{}: {e}", path.display())))?;
+            TrainableModel::from_weights(&config, &weights, DType::F32, &device).map_err(|e| user_error(format!("{}: {e}", path.display())))?
         }
-        None => TrainableModel::init(&config, run.seed, DType::F32, &Device::Cpu)?,
+        None => TrainableModel::init(&config, run.seed, DType::F32, &device)?,
     };
     let vars = model.named_vars();
     let params: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
@@ -468,17 +471,18 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
             return Err(user_error(format!("{name} {v}: must be a number >= 0")));
         }
     }
+    let device = run.device.open()?;
     prepare_out(run)?;
-    let teacher = Vggt::load_dir(&args.teacher, &Device::Cpu)?;
+    let teacher = Vggt::load_dir(&args.teacher, &device)?;
     let config = teacher.config.clone();
     let data = load_recordings(&run.data, &config, run)?;
     let weights_path = args.teacher.join(WEIGHTS_FILE);
     // The student: a trainable copy of the teacher (full) or the teacher plus LoRA variables.
     let (student_full, student_lora) = if args.full {
-        let base = candle_core::safetensors::load(&weights_path, &Device::Cpu).with_context(|| format!("reading {}", weights_path.display()))?;
-        (Some(TrainableModel::from_weights(&config, &base, DType::F32, &Device::Cpu)?), None)
+        let base = candle_core::safetensors::load(&weights_path, &device).with_context(|| format!("reading {}", weights_path.display()))?;
+        (Some(TrainableModel::from_weights(&config, &base, DType::F32, &device)?), None)
     } else {
-        let mut m = Vggt::load_dir(&args.teacher, &Device::Cpu)?;
+        let mut m = Vggt::load_dir(&args.teacher, &device)?;
         let lora = LoraTrainer::attach(&mut m, args.rank, args.alpha, run.seed)?;
         (None, Some((m, lora)))
     };
@@ -517,7 +521,7 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
             std::fs::create_dir_all(&dir)?;
             lora.save(&dir, dtype).map_err(anyhow::Error::msg)?;
             if args.merged {
-                let base = candle_core::safetensors::load(&weights_path, &Device::Cpu).with_context(|| format!("reading {}", weights_path.display()))?;
+                let base = candle_core::safetensors::load(&weights_path, &device).with_context(|| format!("reading {}", weights_path.display()))?;
                 let merged: std::collections::HashMap<String, Tensor> =
                     lora.merged(&base)?.into_iter().map(|(k, v)| Ok((k, v.to_dtype(dtype)?))).collect::<candle_core::Result<_>>()?;
                 write_model_dir(&run.out.join("merged"), &config, &merged)?;

@@ -9,13 +9,11 @@ fn bin() -> Command {
 }
 
 fn shared() -> PathBuf {
-    let dir = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    assert!(dir.join("data").is_dir(), "the shared test data is missing: expected {}", dir.display());
-    dir
+    evrecon_tests::shared_root("data")
 }
 
 fn samples() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+    evrecon_tests::samples_dir()
 }
 
 #[test]

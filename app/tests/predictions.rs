@@ -7,7 +7,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use evrecon_core::sim::folder::SimFolder;
+use evrecon_core::sim_folder::SimFolder;
 use nalgebra::{Similarity3, Translation3, UnitQuaternion, Vector3};
 
 fn bin() -> Command {
@@ -15,7 +15,7 @@ fn bin() -> Command {
 }
 
 fn samples() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+    evrecon_tests::samples_dir()
 }
 
 fn run(args: &[&str], paths: &[&Path]) -> std::process::Output {

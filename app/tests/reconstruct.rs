@@ -8,13 +8,11 @@ fn bin() -> Command {
 }
 
 fn samples() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+    evrecon_tests::samples_dir()
 }
 
 fn shared() -> PathBuf {
-    let dir = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    assert!(dir.join("fixtures/vggt-tiny-a").is_dir(), "the shared fixtures are missing: expected {}", dir.display());
-    dir
+    evrecon_tests::shared_root("fixtures/vggt-tiny-a")
 }
 
 fn run(args: &[&str], extra: &[&Path]) -> std::process::Output {

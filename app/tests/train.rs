@@ -5,10 +5,10 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use evrecon_core::model::VggtConfig;
+use evrecon_model::VggtConfig;
 
 fn samples() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+    evrecon_tests::samples_dir()
 }
 
 fn evrecon(args: &[&str]) -> std::process::Output {

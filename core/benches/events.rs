@@ -11,17 +11,7 @@ use evrecon_core::events::{self, EventBatch, Evt3Writer};
 use evrecon_core::repr::{FrameBuilder, PixelMap, Representation, WindowSchedule, Windows};
 
 fn shared() -> PathBuf {
-    std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-}
-
-fn peak_rss_mb() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
+    evrecon_tests::shared_dir()
 }
 
 /// Decodes `path` `reps` times; returns (events, best seconds).
@@ -121,11 +111,11 @@ fn main() {
     let written = make_evt3(&big, (gb * 1e9) as u64);
     let size = std::fs::metadata(&big).unwrap().len();
     eprintln!("generated {:.2} GB EVT3 with {written} events in {:.1} s", size as f64 / 1e9, t.elapsed().as_secs_f64());
-    let rss_before = peak_rss_mb();
+    let rss_before = evrecon_tests::peak_rss_mib();
     let (n, s) = time_decode(&big, 1);
     println!("| generated {:.2} GB | evt3 | {n} | {s:.3} | {:.1} |", size as f64 / 1e9, n as f64 / s / 1e6);
     println!();
-    println!("peak RSS after generating: {rss_before:.0} MB; after streaming the whole file: {:.0} MB", peak_rss_mb());
+    println!("peak RSS after generating: {rss_before:.0} MB; after streaming the whole file: {:.0} MB", evrecon_tests::peak_rss_mib());
 
     // Frame building: windows of 50 ms binned into the default representation and a voxel grid.
     println!();
@@ -165,5 +155,5 @@ fn main() {
         }
     }
     println!();
-    println!("final peak RSS: {:.0} MB", peak_rss_mb());
+    println!("final peak RSS: {:.0} MB", evrecon_tests::peak_rss_mib());
 }

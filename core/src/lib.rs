@@ -1,12 +1,17 @@
-//! evrecon-core: event formats, streaming windows, event frames, calibration and camera
-//! models — the parts of evrecon every other crate builds on. No CLI, no terminal.
+//! evrecon-core: the data layer every other evrecon crate builds on — atomic file writes
+//! (`atomic`), event formats and
+//! streaming windows (`events`, `repr`), calibration and camera models (`calib`), typed
+//! geometry and frame poses (`geometry`), the frame store the fusion reads (`frame_store`),
+//! mesh files (`mesh`), tensor files (`tensor_file`) and the simulator folder layout
+//! (`sim_folder`). No network, no renderer, no CLI, no terminal: the network is
+//! `evrecon-model`, the simulator `evrecon-sim` (see ARCHITECTURE.md).
 
+pub mod atomic;
 pub mod calib;
 pub mod events;
 pub mod frame_store;
 pub mod geometry;
 pub mod mesh;
-pub mod model;
 pub mod repr;
-pub mod sim;
+pub mod sim_folder;
 pub mod tensor_file;

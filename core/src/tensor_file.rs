@@ -84,27 +84,20 @@ impl FrameTensorWriter {
         let mut layout: Vec<(&str, &str, Vec<usize>)> = vec![(&self.name, "F32", shape)];
         layout.extend(self.per_frame_i64.iter().map(|(k, v)| (k.as_str(), "I64", vec![v.len()])));
         let prefix = safetensors_prefix(&self.metadata, &layout)?;
-        let tmp = self.path.with_extension("safetensors.partial");
-        let mut out = BufWriter::with_capacity(1 << 20, File::create(&tmp)?);
-        out.write_all(&prefix)?;
-        spool.seek(SeekFrom::Start(0))?;
-        let copied = std::io::copy(&mut (&mut spool).take(main_bytes as u64), &mut out)?;
-        if copied != main_bytes as u64 {
-            return Err(std::io::Error::other("frame spool is shorter than the frames written"));
-        }
-        for v in self.per_frame_i64.values() {
-            for x in v {
-                out.write_all(&x.to_le_bytes())?;
+        crate::atomic::write_with(&self.path, |out| {
+            out.write_all(&prefix)?;
+            spool.seek(SeekFrom::Start(0))?;
+            let copied = std::io::copy(&mut (&mut spool).take(main_bytes as u64), out)?;
+            if copied != main_bytes as u64 {
+                return Err(std::io::Error::other("frame spool is shorter than the frames written"));
             }
-        }
-        let result = (|| {
-            out.into_inner().map_err(|e| e.into_error())?.sync_all()?;
-            std::fs::rename(&tmp, &self.path)
-        })();
-        if result.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        result?;
+            for v in self.per_frame_i64.values() {
+                for x in v {
+                    out.write_all(&x.to_le_bytes())?;
+                }
+            }
+            Ok(())
+        })?;
         drop(spool);
         Ok(self.path.clone())
     }
@@ -179,19 +172,5 @@ pub fn safetensors_prefix(metadata: &BTreeMap<String, String>, tensors: &[(&str,
 /// Writes `bytes` to `path` through a temporary name beside it, so a crash never leaves a
 /// half-written file under the final name. The error names the file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    let tmp = path.with_extension(format!("{}.partial", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
-    std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path)).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        format!("{}: {e}", path.display())
-    })
-}
-
-/// Saves named tensors as safetensors (candle's writer: entries in a fixed order, so the
-/// same tensors give the same bytes), atomically like [`write_atomic`].
-pub fn write_safetensors_atomic(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>) -> Result<(), String> {
-    let tmp = path.with_extension("safetensors.partial");
-    candle_core::safetensors::save(tensors, &tmp).and_then(|_| std::fs::rename(&tmp, path).map_err(candle_core::Error::from)).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        format!("{}: {e}", path.display())
-    })
+    crate::atomic::write_bytes(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
 }

@@ -8,9 +8,7 @@ use evrecon_core::events::{self, EventBatch, EventError, Evt3Writer, Format, Ope
 use proptest::prelude::*;
 
 fn shared() -> PathBuf {
-    let dir = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    assert!(dir.join("data").is_dir(), "the shared test data is missing: expected {}/data", dir.display());
-    dir
+    evrecon_tests::shared_root("data")
 }
 
 fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {

@@ -10,13 +10,7 @@ use evrecon_core::events::{self, EventBatch, Format, Geometry, OpenOptions};
 use serde_json::Value;
 
 fn shared() -> PathBuf {
-    let dir = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    assert!(
-        dir.join("data/ground_truth.json").is_file(),
-        "the shared test data is missing: expected {}/data/ground_truth.json (set EVRECON_SHARED to its folder)",
-        dir.display()
-    );
-    dir
+    evrecon_tests::shared_root("data/ground_truth.json")
 }
 
 fn truth(file: &str) -> Value {

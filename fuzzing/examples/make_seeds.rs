@@ -12,8 +12,8 @@ use evrecon_core::calib::{CameraModel, Distortion};
 use evrecon_core::events::{EventBatch, Evt3Writer};
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
-use evrecon_core::model::train::{LoraTrainer, TrainableModel};
-use evrecon_core::model::{Vggt, VggtConfig};
+use evrecon_model::train::{LoraTrainer, TrainableModel};
+use evrecon_model::{Vggt, VggtConfig};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 fn corpus(target: &str) -> PathBuf {

@@ -112,12 +112,12 @@ fn mesh(path: &Path) {
 
 /// Opens a checkpoint and loads the tiny network from it (shapes checked against the config).
 fn weights(path: &Path) {
-    let Ok(ckpt) = evrecon_core::model::weights::Checkpoint::open(path) else { return };
-    let _ = evrecon_core::model::Vggt::new(evrecon_core::model::VggtConfig::tiny(), &ckpt, &candle_core::Device::Cpu);
+    let Ok(ckpt) = evrecon_model::weights::Checkpoint::open(path) else { return };
+    let _ = evrecon_model::Vggt::new(evrecon_model::VggtConfig::tiny(), &ckpt, &candle_core::Device::Cpu);
 }
 
 fn lora(path: &Path) {
-    let _ = evrecon_core::model::weights::LoraAdapter::load(path, &candle_core::Device::Cpu);
+    let _ = evrecon_model::weights::LoraAdapter::load(path, &candle_core::Device::Cpu);
 }
 
 fn tum(path: &Path) {

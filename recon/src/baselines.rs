@@ -115,7 +115,7 @@ impl DepthPrior {
     /// Writes the mean map as an `[H, W]` float32 `.npy` (numpy reads it), atomically.
     pub fn write(&self, path: &Path) -> Result<(), String> {
         let mut bytes = Vec::new();
-        evrecon_core::sim::write_npy_f32(&mut bytes, &self.mean_map(), self.height, self.width).map_err(|e| e.to_string())?;
+        evrecon_core::sim_folder::write_npy_f32(&mut bytes, &self.mean_map(), self.height, self.width).map_err(|e| e.to_string())?;
         evrecon_core::tensor_file::write_atomic(path, &bytes)
     }
 
@@ -131,7 +131,7 @@ impl DepthPrior {
             .filter(|s| s.len() == 2 && s[0] > 0 && s[1] > 0 && s[0].checked_mul(s[1]).is_some_and(|n| n <= 1 << 24))
             .ok_or_else(|| format!("{}: not a 2-D float32 .npy depth prior", path.display()))?;
         let (h, w) = (shape[0], shape[1]);
-        let map = evrecon_core::sim::folder::read_npy_f32(path, h, w).map_err(|e| e.to_string())?;
+        let map = evrecon_core::sim_folder::read_npy_f32(path, h, w).map_err(|e| e.to_string())?;
         if map.iter().any(|v| !v.is_finite() || *v < 0.0) {
             return Err(format!("{}: a depth prior holds negative or non-finite values", path.display()));
         }

@@ -1,10 +1,8 @@
 //! Alignment, fusion and meshing against the simulator's ground truth (the shipped samples).
 
-use std::path::PathBuf;
-
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
-use evrecon_core::sim::folder::SimFolder;
+use evrecon_core::sim_folder::SimFolder;
 use evrecon_recon::align::{AlignOptions, ChunkChainer, Estimator, plan_chunks, robust_similarity, transform_frame, weighted_similarity};
 use evrecon_recon::fusion::{ConsistencyOptions, Fusion, FusionOptions, fuse, sample_extent};
 use evrecon_recon::metrics::{geometry_metrics, temporal_alignment_error, visible_samples};
@@ -15,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 fn sample(name: &str) -> (Vec<FrameGeometry>, TriangleMesh) {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples").join(name);
+    let dir = evrecon_tests::sample(name);
     let folder = SimFolder::open(&dir).unwrap_or_else(|e| panic!("the shipped sample is missing or broken: {e}"));
     let frames = (0..folder.frames.len()).map(|i| folder.load_frame(i).unwrap()).collect();
     let mesh = TriangleMesh::read(&dir.join("mesh.ply")).unwrap();

@@ -3,10 +3,10 @@
 
 use std::path::{Path, PathBuf};
 
-use evrecon_core::sim::{self, SceneKind, SimConfig};
+use evrecon_sim::{self as sim, SceneKind, SimConfig};
 
 fn samples() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples")
+    evrecon_tests::samples_dir()
 }
 
 fn regenerate(scene: SceneKind, seed: u64, out: &Path) {

@@ -3,9 +3,9 @@
 //! and `random`, 0.15 for the randomised street and orbit), while the v1 street, which the
 //! first shipped model learnt as a prior, stays predictable (the check can fail).
 
-use evrecon_core::sim::{self, SceneKind, SimConfig, render};
 use evrecon_recon::baselines::DepthPrior;
 use evrecon_recon::metrics::{DepthProtocol, ScaleAlign, depth_metrics, mean_metrics, scale_factors};
+use evrecon_sim::{self as sim, SceneKind, SimConfig, render};
 
 /// Ground-truth depth maps at 20 Hz for 2 s, at half the default sensor size (a prior is a
 /// per-pixel layout, so the size does not matter; half keeps the test quick).

@@ -28,13 +28,16 @@ pub fn write_rrd<S: FrameSequence + ?Sized>(
     mesh: Option<&TriangleMesh>,
     point_radius: f32,
 ) -> Result<(), ExportError> {
-    let name = path.file_name().ok_or_else(|| ExportError::new(path, "no file name"))?;
-    let tmp = path.with_file_name(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
-    let result = log_all(&tmp, frames, cloud, mesh, point_radius).and_then(|_| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        ExportError::new(path, e)
-    })
+    evrecon_core::atomic::create_with(path, |tmp| log_all(tmp, frames, cloud, mesh, point_radius).map_err(RrdFailure)).map_err(|e| ExportError::new(path, e.0))
+}
+
+/// What went wrong in rerun's writer (or in the rename after it).
+struct RrdFailure(String);
+
+impl From<std::io::Error> for RrdFailure {
+    fn from(e: std::io::Error) -> Self {
+        RrdFailure(e.to_string())
+    }
 }
 
 fn log_all<S: FrameSequence + ?Sized>(

@@ -9,7 +9,7 @@ use std::process::Command;
 use evrecon_core::frame_store::FrameHeader;
 use evrecon_core::geometry::{FrameGeometry, PointCloud};
 use evrecon_core::mesh::TriangleMesh;
-use evrecon_core::sim::folder::SimFolder;
+use evrecon_core::sim_folder::SimFolder;
 use evrecon_export::colmap::{ColmapFormat, build_model, write_model};
 use evrecon_export::glb::{GlbContent, write_glb};
 use evrecon_export::ply::{PlyEncoding, write_mesh, write_point_cloud};
@@ -33,7 +33,7 @@ fn python(script: &str) -> String {
 
 /// The orbit sample's GT frames, a cloud back-projected from every 3rd pixel, and the GT mesh.
 fn scene() -> (Vec<FrameGeometry>, PointCloud, TriangleMesh) {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../samples/orbit");
+    let dir = evrecon_tests::sample("orbit");
     let folder = SimFolder::open(&dir).expect("shipped sample");
     let frames: Vec<FrameGeometry> = (0..folder.frames.len()).map(|i| folder.load_frame(i).unwrap()).collect();
     let mut cloud = PointCloud::default();

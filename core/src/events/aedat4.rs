@@ -231,7 +231,6 @@ impl Decoder for Aedat4Decoder {
 #[cfg(test)]
 mod zstd_tests {
     use std::io::Read;
-    use std::path::PathBuf;
 
     use super::fb;
 
@@ -240,9 +239,7 @@ mod zstd_tests {
     /// very same events.
     #[test]
     fn a_zstd_copy_decodes_to_the_same_events() {
-        let shared = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-        let src = shared.join("data/tonic/sample.aedat4");
-        assert!(src.is_file(), "the shared test data is missing: expected {}", src.display());
+        let src = evrecon_tests::shared("data/tonic/sample.aedat4");
         let bytes = std::fs::read(&src).unwrap();
         let header_len = u32::from_le_bytes(bytes[14..18].try_into().unwrap()) as usize;
         let header = flatbuffers::size_prefixed_root::<fb::IOHeader>(&bytes[14..18 + header_len]).unwrap();

@@ -3,7 +3,7 @@
 
 use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
 
-use crate::calib::{CameraModel, Distortion};
+use evrecon_core::calib::{CameraModel, Distortion};
 
 /// One frame's predicted camera.
 #[derive(Clone, Copy, Debug, PartialEq)]

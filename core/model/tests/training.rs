@@ -7,10 +7,10 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 use evrecon_core::calib::{CameraModel, Distortion};
-use evrecon_core::model::train::data::{SequenceBatch, TrainingFrame, TrainingRecording};
-use evrecon_core::model::train::optim::{AdamW, AdamWConfig};
-use evrecon_core::model::train::{self, DistillLossConfig, LoraTrainer, LossTerms, TeacherLossConfig, TrainableModel};
-use evrecon_core::model::{Vggt, VggtConfig};
+use evrecon_model::train::data::{SequenceBatch, TrainingFrame, TrainingRecording};
+use evrecon_model::train::optim::{AdamW, AdamWConfig};
+use evrecon_model::train::{self, DistillLossConfig, LoraTrainer, LossTerms, TeacherLossConfig, TrainableModel};
+use evrecon_model::{Vggt, VggtConfig};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 
@@ -144,15 +144,19 @@ fn teacher_losses_match_finite_differences() {
     }
 }
 
-/// The geometry terms are zero on the ground truth itself, at any global scale, mirrored or
-/// not (so the mirrored batch's depth, rays, points and poses agree with each other), and
-/// not zero when the translations are wrong.
+/// The geometry terms are zero on the ground truth itself, at any global scale, under every
+/// augmentation (so a reflected batch's depth, rays, points and poses agree with each other),
+/// and not zero when the translations are wrong.
 #[test]
 fn pose_geometry_is_zero_on_ground_truth_at_any_scale() {
-    use evrecon_core::model::train::losses::pose_geometry;
+    use evrecon_model::train::data::Augmentation;
+    use evrecon_model::train::losses::pose_geometry;
     let rec = recording(4);
-    for mirror in [false, true] {
-        let b = SequenceBatch::augmented(&rec, 0, 3, mirror, DType::F64, &Device::Cpu).unwrap();
+    let augmentations =
+        [(false, false), (true, false), (false, true), (true, true)].map(|(flip_x, flip_y)| Augmentation { flip_x, flip_y, swap_polarity: flip_x });
+    for aug in augmentations {
+        let mirror = format!("{aug:?}");
+        let b = SequenceBatch::augmented(&rec, 0, 3, aug, DType::F64, &Device::Cpu).unwrap();
         let enc = b.pose_enc.squeeze(0).unwrap();
         for scale in [1.0, 2.5] {
             let t = (enc.narrow(1, 0, 3).unwrap() * scale).unwrap();
@@ -171,19 +175,35 @@ fn pose_geometry_is_zero_on_ground_truth_at_any_scale() {
         let g = pose_geometry(&b.depth, &short, &b.rays, &b.points, &enc, &b.mask).unwrap();
         assert!(scalar(&g.points) > 1e-3 && scalar(&g.translation) > 1e-6, "mirror {mirror}: under-moving cameras not penalised");
     }
-    // Mirroring keeps the normalisation and flips x of every point.
+    // Reflections keep the normalisation and flip x (and / or y) of every point; a polarity
+    // swap exchanges the first and third event channels.
     let plain = SequenceBatch::new(&rec, 0, 3, DType::F64, &Device::Cpu).unwrap();
-    let flipped = SequenceBatch::augmented(&rec, 0, 3, true, DType::F64, &Device::Cpu).unwrap();
-    assert!((plain.scale - flipped.scale).abs() < 1e-12);
     let p: Vec<f64> = plain.points.flatten_all().unwrap().to_vec1().unwrap();
-    let f: Vec<f64> = flipped.points.flatten_all().unwrap().to_vec1().unwrap();
+    let pe: Vec<f64> = plain.events.flatten_all().unwrap().to_vec1().unwrap();
     let (h, w) = (H, W);
-    for s in 0..3 {
-        for y in 0..h {
-            for x in 0..w {
-                let a = ((s * h + y) * w + x) * 3;
-                let b = ((s * h + y) * w + (w - 1 - x)) * 3;
-                assert!((p[a] + f[b]).abs() < 1e-9 && (p[a + 1] - f[b + 1]).abs() < 1e-9 && (p[a + 2] - f[b + 2]).abs() < 1e-9);
+    for aug in augmentations {
+        let flipped = SequenceBatch::augmented(&rec, 0, 3, aug, DType::F64, &Device::Cpu).unwrap();
+        assert!((plain.scale - flipped.scale).abs() < 1e-12);
+        let f: Vec<f64> = flipped.points.flatten_all().unwrap().to_vec1().unwrap();
+        let fe: Vec<f64> = flipped.events.flatten_all().unwrap().to_vec1().unwrap();
+        let sign = |flipped: bool| if flipped { -1.0 } else { 1.0 };
+        for s in 0..3 {
+            for y in 0..h {
+                let fy = if aug.flip_y { h - 1 - y } else { y };
+                for x in 0..w {
+                    let fx = if aug.flip_x { w - 1 - x } else { x };
+                    let a = ((s * h + y) * w + x) * 3;
+                    let b = ((s * h + fy) * w + fx) * 3;
+                    assert!(
+                        (p[a] - sign(aug.flip_x) * f[b]).abs() < 1e-9
+                            && (p[a + 1] - sign(aug.flip_y) * f[b + 1]).abs() < 1e-9
+                            && (p[a + 2] - f[b + 2]).abs() < 1e-9
+                    );
+                    for c in 0..3 {
+                        let fc = if aug.swap_polarity { 2 - c } else { c };
+                        assert_eq!(pe[((s * 3 + c) * h + y) * w + x], fe[((s * 3 + fc) * h + fy) * w + fx], "{aug:?}: event channel {c}");
+                    }
+                }
             }
         }
     }
@@ -316,13 +336,13 @@ fn training_forward_equals_inference_forward() {
 #[test]
 fn simulator_folders_become_paired_training_frames() {
     use evrecon_core::repr::Representation;
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../samples/street");
+    let dir = evrecon_tests::sample("street");
     let rec = TrainingRecording::from_sim_folder(&dir, 112, 84, 50_000, Representation::from_name("tencode").unwrap()).unwrap();
     // 13 frames at 10 Hz: every frame but the first ends a 50 ms window.
     assert_eq!(rec.frames.len(), 12);
     assert_eq!((rec.camera.width, rec.camera.height), (112, 84));
     // 168x126 -> 112x84 is a pure 2/3 scale: fx scales, the centre moves with pixel centres.
-    let sim = evrecon_core::sim::folder::SimFolder::open(&dir).unwrap();
+    let sim = evrecon_core::sim_folder::SimFolder::open(&dir).unwrap();
     assert!((rec.camera.fx - sim.camera.fx * 2.0 / 3.0).abs() < 1e-9);
     for f in &rec.frames {
         assert_eq!((f.rgb.len(), f.events.len(), f.depth.len()), (3 * 112 * 84, 3 * 112 * 84, 112 * 84));

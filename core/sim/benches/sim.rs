@@ -4,10 +4,9 @@
 //!
 //! `cargo bench -p evrecon-core --bench sim [-- SECONDS] [-- SEEDS]` (default 2 s, seeds 1 2 3).
 
-use std::path::PathBuf;
 use std::time::Instant;
 
-use evrecon_core::sim::{SceneKind, SimConfig, simulate};
+use evrecon_sim::{SceneKind, SimConfig, simulate};
 
 fn main() {
     let numbers: Vec<f64> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).filter_map(|a| a.parse().ok()).collect();
@@ -44,8 +43,8 @@ fn main() {
     {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let mut b = evrecon_core::sim::scene::SceneBuilder::default();
-        let m = evrecon_core::sim::scene::Material { color: [0.8; 3], pattern: evrecon_core::sim::scene::Pattern::Flat, seed: 0 };
+        let mut b = evrecon_sim::scene::SceneBuilder::default();
+        let m = evrecon_sim::scene::Material { color: [0.8; 3], pattern: evrecon_sim::scene::Pattern::Flat, seed: 0 };
         for _ in 0..800 {
             let (x, y) = (rng.random_range(-10.0..10.0f32), rng.random_range(-10.0..10.0f32));
             let (sx, sy, h) = (rng.random_range(0.1..0.6f32), rng.random_range(0.1..0.6f32), rng.random_range(0.1..2.0f32));
@@ -60,8 +59,7 @@ fn main() {
         row(&format!("mesh, {} triangles", mesh.triangles.len()), 1, &SimConfig::new(SceneKind::Mesh(path), 1, duration));
     }
     // The regression of ../shared/data/sim-regressions (a mesh and a path through it).
-    let shared = std::env::var_os("EVRECON_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    let dir = shared.join("data/sim-regressions");
+    let dir = evrecon_tests::shared_dir().join("data/sim-regressions");
     if dir.join("box-clutter.ply").is_file() {
         let mut config = SimConfig::new(SceneKind::Mesh(dir.join("box-clutter.ply")), 31, 0.5).with_resolution(168, 126);
         config.trajectory_file = Some(dir.join("box-clutter-path.txt"));

@@ -7,19 +7,14 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
-use evrecon_core::model::geometry::{encoding_to_matrices, unproject_depth};
-use evrecon_core::model::preprocess::{Mode, load_and_preprocess};
-use evrecon_core::model::{Predictions, Vggt};
+use evrecon_model::geometry::{encoding_to_matrices, unproject_depth};
+use evrecon_model::preprocess::{Mode, load_and_preprocess};
+use evrecon_model::{Predictions, Vggt};
 
 const TOL: f64 = 1e-4;
 
 fn fixture() -> PathBuf {
-    let dir = std::env::var_os("EVRECON_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-        .join("fixtures/vggt-tiny-a");
-    assert!(dir.join("weights.safetensors").is_file(), "the VGGT parity fixture is missing: expected {}", dir.display());
-    dir
+    evrecon_tests::shared("fixtures/vggt-tiny-a/weights.safetensors").parent().expect("a file in a folder").to_path_buf()
 }
 
 fn load(name: &str) -> HashMap<String, Tensor> {
@@ -146,7 +141,7 @@ fn preprocessing_matches_pil_exactly() {
 
 mod lora_and_errors {
     use super::*;
-    use evrecon_core::model::{Checkpoint, LoraAdapter, LoraMode, ModelError, VggtConfig};
+    use evrecon_model::{Checkpoint, LoraAdapter, LoraMode, ModelError, VggtConfig};
 
     fn config() -> VggtConfig {
         serde_json::from_str(&std::fs::read_to_string(fixture().join("config.json")).unwrap()).unwrap()

@@ -8,17 +8,12 @@ use std::time::Instant;
 
 use candle_core::{DType, Device};
 use evrecon_core::calib::{CameraModel, Distortion};
-use evrecon_core::model::VggtConfig;
-use evrecon_core::model::train::data::{SequenceBatch, TrainingFrame, TrainingRecording};
-use evrecon_core::model::train::optim::{AdamW, AdamWConfig};
-use evrecon_core::model::train::{self, DistillLossConfig, TeacherLossConfig, TrainableModel};
+use evrecon_model::VggtConfig;
+use evrecon_model::train::data::{SequenceBatch, TrainingFrame, TrainingRecording};
+use evrecon_model::train::optim::{AdamW, AdamWConfig};
+use evrecon_model::train::{self, DistillLossConfig, TeacherLossConfig, TrainableModel};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use rand::{Rng, SeedableRng};
-
-fn peak_rss_mb() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status.lines().find(|l| l.starts_with("VmHWM")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN) / 1024.0
-}
 
 fn main() {
     let frames: usize = std::env::args().skip(1).find(|a| !a.starts_with("--")).and_then(|a| a.parse().ok()).unwrap_or(8);
@@ -59,8 +54,8 @@ fn main() {
         let l = train::teacher_loss(&teacher.model, &batch, &loss).expect("loss");
         opt.step(&l.total.backward().expect("backward")).expect("step");
     });
-    println!("| teacher (VGGT losses) | {frames} | {w}x{h} | {params} | {s:.2} | {:.0} |", peak_rss_mb());
-    let frozen = evrecon_core::model::Vggt::from_var_builder(
+    println!("| teacher (VGGT losses) | {frames} | {w}x{h} | {params} | {s:.2} | {:.0} |", evrecon_tests::peak_rss_mib());
+    let frozen = evrecon_model::Vggt::from_var_builder(
         &cfg,
         candle_nn::VarBuilder::from_tensors(teacher.weights(DType::F32).expect("weights"), DType::F32, &Device::Cpu),
         &Device::Cpu,
@@ -74,5 +69,5 @@ fn main() {
         let l = train::distill_loss(&student.model, &frozen, &batch, &dl, &mixed).expect("loss");
         opt.step(&l.total.backward().expect("backward")).expect("step");
     });
-    println!("| distill (full, CMFM+STFD+TCD+camera) | {frames} | {w}x{h} | {params} | {s:.2} | {:.0} |", peak_rss_mb());
+    println!("| distill (full, CMFM+STFD+TCD+camera) | {frames} | {w}x{h} | {params} | {s:.2} | {:.0} |", evrecon_tests::peak_rss_mib());
 }

@@ -7,8 +7,8 @@ use std::path::Path;
 use evrecon_core::calib::CameraModel;
 use evrecon_core::events;
 use evrecon_core::mesh::TriangleMesh;
-use evrecon_core::sim::esim::EventModel;
-use evrecon_core::sim::{self, EventsFormat, SceneKind, SimConfig};
+use evrecon_sim::esim::EventModel;
+use evrecon_sim::{self as sim, EventsFormat, SceneKind, SimConfig};
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use parry3d::query::PointQuery;
 
@@ -158,15 +158,7 @@ fn depth_and_poses_land_on_the_mesh_and_events_round_trip() {
 }
 
 fn shared() -> std::path::PathBuf {
-    let dir = std::env::var_os("EVRECON_SHARED")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
-    assert!(
-        dir.join("data/sim-regressions/box-clutter.ply").is_file(),
-        "the shared test data is missing: expected {}/data/sim-regressions (set EVRECON_SHARED to its folder)",
-        dir.display()
-    );
-    dir
+    evrecon_tests::shared_root("data/sim-regressions/box-clutter.ply")
 }
 
 /// The box-clutter path once made the step controller shrink to 1 us after a frame boundary
@@ -189,7 +181,7 @@ fn the_box_clutter_regression_finishes_in_a_bounded_number_of_renders() {
 /// every frame, and `--randomize-sensor` draws one of the presets deterministically.
 #[test]
 fn every_family_and_motion_simulates() {
-    use evrecon_core::sim::motion::Motion;
+    use evrecon_sim::motion::Motion;
     for (scene, motion) in [
         (SceneKind::Street, Motion::Turning),
         (SceneKind::Orbit, Motion::Handheld),

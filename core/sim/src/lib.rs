@@ -5,7 +5,6 @@
 
 pub mod bvh;
 pub mod esim;
-pub mod folder;
 pub mod motion;
 pub mod render;
 pub mod scene;
@@ -18,10 +17,10 @@ use std::path::{Path, PathBuf};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
-use crate::calib::{CameraModel, Distortion};
-use crate::events::{EventBatch, Evt3Writer};
-use crate::mesh::TriangleMesh;
 use esim::{EventModel, EventSimulator};
+use evrecon_core::calib::{CameraModel, Distortion};
+use evrecon_core::events::{EventBatch, Evt3Writer};
+use evrecon_core::mesh::TriangleMesh;
 use motion::Motion;
 use scene::{Material, Pattern, SceneBuilder};
 use trajectory::{Shake, Trajectory};
@@ -292,23 +291,6 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError>
     Ok((scene, given.unwrap_or(default_path)))
 }
 
-/// Writes a little-endian f32 `.npy` of shape (h, w).
-pub fn write_npy_f32(out: &mut impl Write, data: &[f32], h: usize, w: usize) -> std::io::Result<()> {
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({h}, {w}), }}");
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
-    }
-    header.push('\n');
-    out.write_all(b"\x93NUMPY\x01\x00")?;
-    out.write_all(&(header.len() as u16).to_le_bytes())?;
-    out.write_all(header.as_bytes())?;
-    let mut bytes = Vec::with_capacity(data.len() * 4);
-    for v in data {
-        bytes.extend_from_slice(&v.to_le_bytes());
-    }
-    out.write_all(&bytes)
-}
-
 fn srgb8(c: f32) -> u8 {
     let c = c.clamp(0.0, 1.0);
     let s = if c <= 0.003_130_8 { 12.92 * c } else { 1.055 * c.powf(1.0 / 2.4) - 0.055 };
@@ -348,7 +330,7 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
         Raw(Evt3Writer<std::io::BufWriter<std::fs::File>>),
         Txt(std::io::BufWriter<std::fs::File>),
         #[cfg(feature = "hdf5-write")]
-        H5(crate::events::DsecWriter),
+        H5(evrecon_core::events::DsecWriter),
     }
     let open_file = || -> Result<std::io::BufWriter<std::fs::File>, SimError> {
         Ok(std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&events_path).map_err(io(&events_path))?))
@@ -357,7 +339,7 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
         EventsFormat::Raw => Sink::Raw(Evt3Writer::new(open_file()?, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
         EventsFormat::Txt => Sink::Txt(open_file()?),
         #[cfg(feature = "hdf5-write")]
-        EventsFormat::H5 => Sink::H5(crate::events::DsecWriter::create(&events_path, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
+        EventsFormat::H5 => Sink::H5(evrecon_core::events::DsecWriter::create(&events_path, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
         #[cfg(not(feature = "hdf5-write"))]
         EventsFormat::H5 => unreachable!("rejected above"),
     };
@@ -389,13 +371,13 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
             .map_err(|e| SimError::Io { path: png.clone(), source: std::io::Error::other(e) })?;
         let npy = out.join("depth").join(format!("{name}.npy"));
         let mut f = std::io::BufWriter::new(std::fs::File::create(&npy).map_err(io(&npy))?);
-        write_npy_f32(&mut f, &view.depth, h, w).map_err(io(&npy))?;
+        evrecon_core::sim_folder::write_npy_f32(&mut f, &view.depth, h, w).map_err(io(&npy))?;
         let mm: Vec<u16> = view.depth.iter().map(|&d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16).collect();
         let dpng = out.join("depth").join(format!("{name}.png"));
         image::save_buffer(&dpng, bytemuck::cast_slice(&mm), w as u32, h as u32, image::ColorType::L16)
             .map_err(|e| SimError::Io { path: dpng.clone(), source: std::io::Error::other(e) })?;
         frames_txt.push_str(&format!("{t_us} frames/{name}.png\n"));
-        poses_txt.push_str(&crate::geometry::tum_line(t_us, pose));
+        poses_txt.push_str(&evrecon_core::geometry::tum_line(t_us, pose));
         *frame_index += 1;
         Ok(())
     };

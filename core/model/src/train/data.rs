@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use nalgebra::{Isometry3, Point3};
 
-use crate::calib::{CameraModel, InputMapping};
-use crate::model::preprocess::{Rgb8, open_rgb, resize_bicubic};
-use crate::repr::{FrameBuilder, Representation, WindowSchedule, Windows};
-use crate::sim::folder::{SimFolder, read_npy_f32};
+use crate::preprocess::{Rgb8, open_rgb, resize_bicubic};
+use evrecon_core::calib::{CameraModel, InputMapping};
+use evrecon_core::repr::{FrameBuilder, Representation, WindowSchedule, Windows};
+use evrecon_core::sim_folder::{SimFolder, read_npy_f32};
 
 /// One frame at network size.
 #[derive(Clone, Debug)]
@@ -94,7 +94,7 @@ impl TrainingRecording {
         let mapping = InputMapping::cover(sw, sh, width, height);
         let camera = mapping.output_camera(&sim.camera, true);
         let events_path = sim.events_file().map_err(|e| data_err(&e.path, e.why))?;
-        let stream = crate::events::open(&events_path).map_err(|e| data_err(&events_path, e))?;
+        let stream = evrecon_core::events::open(&events_path).map_err(|e| data_err(&events_path, e))?;
         let map = mapping.pixel_map(sw, sh, Some(&sim.camera));
         let mut builder = FrameBuilder::new(representation, map);
         let t0 = sim.frames[0].t_us;
@@ -158,31 +158,56 @@ pub struct SequenceBatch {
     pub scale: f64,
 }
 
-/// Frame `f` mirrored left-right, as seen by a mirrored camera in a mirrored world: images
-/// and depth flipped along x, the pose conjugated by the reflection `F = diag(-1, 1, 1)`
+/// How a training sequence is transformed before it reaches the network: augmentations that
+/// keep a network from learning depth from pixel position alone (a street's road is always at
+/// the bottom) or from one contrast sign.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Augmentation {
+    /// Mirrored left-right.
+    pub flip_x: bool,
+    /// Upside down.
+    pub flip_y: bool,
+    /// Event polarities swapped (a scene of inverted contrast; RGB unchanged).
+    pub swap_polarity: bool,
+}
+
+/// Frame `f` reflected along x and / or y, as seen by a reflected camera in a reflected world:
+/// images and depth flipped, the pose conjugated by the reflection `F = diag(+-1, +-1, 1)`
 /// (`R' = F R F`, `t' = F t`, still a rotation), so points, depth and poses stay consistent.
-fn mirrored(f: &TrainingFrame, w: usize, h: usize) -> TrainingFrame {
+/// Both flips together are the rotation by 180 degrees about the optical axis.
+fn reflected(f: &TrainingFrame, w: usize, h: usize, aug: Augmentation) -> TrainingFrame {
     let flip = |data: &[f32], channels: usize| -> Vec<f32> {
         let mut out = vec![0f32; data.len()];
         for c in 0..channels {
             for y in 0..h {
-                let row = (c * h + y) * w;
+                let sy = if aug.flip_y { h - 1 - y } else { y };
+                let (dst, src) = ((c * h + y) * w, (c * h + sy) * w);
                 for x in 0..w {
-                    out[row + x] = data[row + w - 1 - x];
+                    let sx = if aug.flip_x { w - 1 - x } else { x };
+                    out[dst + x] = data[src + sx];
                 }
             }
         }
         out
     };
+    let sign = |flipped: bool| if flipped { -1.0 } else { 1.0 };
+    let reflect = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(sign(aug.flip_x), sign(aug.flip_y), 1.0));
     let r = f.cam_from_world.rotation.to_rotation_matrix().into_inner();
-    let reflect = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(-1.0, 1.0, 1.0));
     let r = nalgebra::Rotation3::from_matrix_unchecked(reflect * r * reflect);
-    let t = f.cam_from_world.translation.vector;
+    let t = reflect * f.cam_from_world.translation.vector;
+    let mut events = flip(&f.events, 3);
+    if aug.swap_polarity {
+        // Tencode and the polarity-split representations keep positive events in the first
+        // channel and negative ones in the third.
+        let n = w * h;
+        let (first, rest) = events.split_at_mut(n);
+        first.swap_with_slice(&mut rest[n..2 * n]);
+    }
     TrainingFrame {
         rgb: flip(&f.rgb, 3),
-        events: flip(&f.events, 3),
+        events,
         depth: flip(&f.depth, 1),
-        cam_from_world: Isometry3::from_parts(nalgebra::Translation3::new(-t.x, t.y, t.z), nalgebra::UnitQuaternion::from_rotation_matrix(&r)),
+        cam_from_world: Isometry3::from_parts(nalgebra::Translation3::from(t), nalgebra::UnitQuaternion::from_rotation_matrix(&r)),
     }
 }
 
@@ -198,22 +223,26 @@ pub fn pose_encoding(cam_from_world: &Isometry3<f64>, camera: &CameraModel) -> [
 impl SequenceBatch {
     /// Frames `[start, start + len)` of a recording, in `dtype`.
     pub fn new(rec: &TrainingRecording, start: usize, len: usize, dtype: DType, device: &Device) -> candle_core::Result<Self> {
-        Self::augmented(rec, start, len, false, dtype, device)
+        Self::augmented(rec, start, len, Augmentation::default(), dtype, device)
     }
 
-    /// As [`SequenceBatch::new`], mirrored left-right when `mirror` (an augmentation that keeps
-    /// a network from learning depth from pixel position alone; see `mirrored`).
-    pub fn augmented(rec: &TrainingRecording, start: usize, len: usize, mirror: bool, dtype: DType, device: &Device) -> candle_core::Result<Self> {
+    /// As [`SequenceBatch::new`], transformed by `aug` (see [`Augmentation`]).
+    pub fn augmented(rec: &TrainingRecording, start: usize, len: usize, aug: Augmentation, dtype: DType, device: &Device) -> candle_core::Result<Self> {
         let mut cam = rec.camera;
         let (w, h) = (cam.width as usize, cam.height as usize);
-        let flipped: Vec<TrainingFrame>;
-        let frames = if mirror {
-            // x' = w - 1 - x maps the principal point to w - 1 - cx.
-            cam.cx = (w - 1) as f64 - cam.cx;
-            flipped = rec.frames[start..start + len].iter().map(|f| mirrored(f, w, h)).collect();
-            &flipped[..]
-        } else {
+        let transformed: Vec<TrainingFrame>;
+        let frames = if aug == Augmentation::default() {
             &rec.frames[start..start + len]
+        } else {
+            // x' = w - 1 - x maps the principal point to w - 1 - cx (and y alike).
+            if aug.flip_x {
+                cam.cx = (w - 1) as f64 - cam.cx;
+            }
+            if aug.flip_y {
+                cam.cy = (h - 1) as f64 - cam.cy;
+            }
+            transformed = rec.frames[start..start + len].iter().map(|f| reflected(f, w, h, aug)).collect();
+            &transformed[..]
         };
         let cam = &cam;
         let first_from_world = frames[0].cam_from_world;

@@ -5,7 +5,7 @@ use nalgebra::{Isometry3, Point2, Vector3};
 use rayon::prelude::*;
 
 use super::scene::Scene;
-use crate::calib::CameraModel;
+use evrecon_core::calib::CameraModel;
 
 /// One rendered view.
 #[derive(Clone, Debug)]

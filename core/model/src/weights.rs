@@ -511,3 +511,9 @@ impl Checkpoint {
         &self.path
     }
 }
+
+/// Saves named tensors as safetensors (candle's writer: entries in a fixed order, so the
+/// same tensors give the same bytes), atomically like [`evrecon_core::tensor_file::write_atomic`].
+pub fn write_safetensors_atomic(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>) -> Result<(), String> {
+    evrecon_core::atomic::create_with(path, |tmp| candle_core::safetensors::save(tensors, tmp)).map_err(|e| format!("{}: {e}", path.display()))
+}

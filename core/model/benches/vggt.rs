@@ -10,17 +10,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use evrecon_core::model::{Checkpoint, Vggt, VggtConfig};
-
-fn peak_rss_gib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / (1024.0 * 1024.0))
-}
+use evrecon_model::{Checkpoint, Vggt, VggtConfig};
 
 /// Matmul FLOPs of the DINO + aggregator transformer blocks for S frames of h x w patches.
 fn aggregator_flops(cfg: &VggtConfig, s: usize, h: usize, w: usize) -> f64 {
@@ -55,17 +45,14 @@ fn main() {
     println!("| config | frames | size | total s | aggregator s | camera head s | depth + point heads s | aggregator GFLOP/s | peak RSS GiB |");
     println!("|---|---|---|---|---|---|---|---|---|");
     if want("tiny") {
-        let fixture = std::env::var_os("EVRECON_SHARED")
-            .map(std::path::PathBuf::from)
-            .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
-            .join("fixtures/vggt-tiny-a");
+        let fixture = evrecon_tests::shared_dir().join("fixtures/vggt-tiny-a");
         if let Ok(model) = Vggt::load_dir(&fixture, &Device::Cpu) {
             let _ = run_case(&model, 3, 70, 126);
             let mut best = f64::INFINITY;
             for _ in 0..10 {
                 best = best.min(run_case(&model, 3, 70, 126).0);
             }
-            println!("| vggt-tiny-a | 3 | 126x70 | {best:.4} | - | - | - | - | {:.2} |", peak_rss_gib());
+            println!("| vggt-tiny-a | 3 | 126x70 | {best:.4} | - | - | - | - | {:.2} |", evrecon_tests::peak_rss_mib() / 1024.0);
         } else {
             println!("| vggt-tiny-a | - | - | fixture missing | | | | | |");
         }
@@ -74,14 +61,17 @@ fn main() {
         // One DPT head of VGGT-1B on 2 frames of 518 x 518 (fake aggregator tokens).
         let cfg = VggtConfig::vggt_1b();
         let ck = Checkpoint::random(0.02);
-        let head =
-            evrecon_core::model::dpt::DptHead::new(&cfg.depth_head, 2048, 14, ck.var_builder(candle_core::DType::F32, &Device::Cpu).pp("depth_head")).unwrap();
+        let head = evrecon_model::dpt::DptHead::new(&cfg.depth_head, 2048, 14, ck.var_builder(candle_core::DType::F32, &Device::Cpu).pp("depth_head")).unwrap();
         let tokens = Tensor::randn(0f32, 1.0, (1, 2, 1374, 2048), &Device::Cpu).unwrap();
         let layers: Vec<Option<Tensor>> = (0..24).map(|_| Some(tokens.clone())).collect();
         let t = Instant::now();
         let o = head.forward(&layers, 5, 518, 518, 0, 2).unwrap();
         assert_eq!(o.conf.dims(), &[2, 518, 518]);
-        println!("| VGGT-1B depth head only | 2 | 518x518 | {:.1} | - | - | - | - | {:.2} |", t.elapsed().as_secs_f64(), peak_rss_gib());
+        println!(
+            "| VGGT-1B depth head only | 2 | 518x518 | {:.1} | - | - | - | - | {:.2} |",
+            t.elapsed().as_secs_f64(),
+            evrecon_tests::peak_rss_mib() / 1024.0
+        );
     }
     let cases = [("2x518", 2, 518, 518), ("4x518", 4, 518, 518), ("8x252x504", 8, 252, 504), ("24x252x504", 24, 252, 504)];
     if cases.iter().any(|c| want(c.0)) {
@@ -95,7 +85,10 @@ fn main() {
             }
             let (total, agg, cam, heads) = run_case(&model, s, h, w);
             let gflops = aggregator_flops(&cfg, s, h / 14, w / 14) / agg / 1e9;
-            println!("| VGGT-1B f32 | {s} | {w}x{h} | {total:.1} | {agg:.1} | {cam:.2} | {heads:.1} | {gflops:.0} | {:.2} |", peak_rss_gib());
+            println!(
+                "| VGGT-1B f32 | {s} | {w}x{h} | {total:.1} | {agg:.1} | {cam:.2} | {heads:.1} | {gflops:.0} | {:.2} |",
+                evrecon_tests::peak_rss_mib() / 1024.0
+            );
         }
     }
 }

@@ -6,7 +6,7 @@ use super::bvh::Bvh;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::mesh::TriangleMesh;
+use evrecon_core::mesh::TriangleMesh;
 
 /// How a surface is textured.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -168,8 +168,8 @@ impl LoraTrainer {
             .map_err(|e| e.to_string())?;
         let targets = ["qkv", "proj", "fc1", "fc2"];
         let cfg = serde_json::json!({"peft_type": "LORA", "r": self.r, "lora_alpha": self.alpha, "target_modules": targets, "bias": "none"});
-        crate::tensor_file::write_safetensors_atomic(&dir.join(super::ADAPTER_FILE), &tensors)?;
-        crate::tensor_file::write_atomic(&dir.join("adapter_config.json"), serde_json::to_string_pretty(&cfg).unwrap().as_bytes())
+        crate::weights::write_safetensors_atomic(&dir.join(super::ADAPTER_FILE), &tensors)?;
+        evrecon_core::tensor_file::write_atomic(&dir.join("adapter_config.json"), serde_json::to_string_pretty(&cfg).unwrap().as_bytes())
     }
 }
 
@@ -476,6 +476,12 @@ pub struct TrainOptions {
     /// Mirror half of the sequences left-right (drawn per step from the seed).
     #[serde(default)]
     pub mirror: bool,
+    /// Turn half of the sequences upside down (drawn per step from the seed).
+    #[serde(default)]
+    pub flip_vertical: bool,
+    /// Swap the event polarities of half of the sequences (drawn per step from the seed).
+    #[serde(default)]
+    pub swap_polarity: bool,
 }
 
 /// One step's numbers.
@@ -544,8 +550,12 @@ impl<'a> Trainer<'a> {
     pub fn loss(&self, step: usize) -> std::result::Result<LossTerms, super::ModelError> {
         let i = rng_for(self.options.seed, step as u64, 1).random_range(0..self.sequences.len());
         let (r, start) = self.sequences[i];
-        let mirror = self.options.mirror && rng_for(self.options.seed, step as u64, 3).random_bool(0.5);
-        let batch = SequenceBatch::augmented(&self.data[r], start, self.options.frames, mirror, self.model.dtype(), self.model.device())?;
+        let aug = data::Augmentation {
+            flip_x: self.options.mirror && rng_for(self.options.seed, step as u64, 3).random_bool(0.5),
+            flip_y: self.options.flip_vertical && rng_for(self.options.seed, step as u64, 4).random_bool(0.5),
+            swap_polarity: self.options.swap_polarity && rng_for(self.options.seed, step as u64, 5).random_bool(0.5),
+        };
+        let batch = SequenceBatch::augmented(&self.data[r], start, self.options.frames, aug, self.model.dtype(), self.model.device())?;
         match &self.task {
             Task::Teacher(cfg) => teacher_loss(self.model, &batch, cfg),
             Task::Distill { teacher, loss } => {
@@ -584,9 +594,9 @@ pub fn save_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &AdamW, extra: s
     for (k, v) in vars {
         tensors.insert(format!("param.{k}"), v.as_tensor().detach());
     }
-    crate::tensor_file::write_safetensors_atomic(&dir.join(CHECKPOINT_TENSORS), &tensors)?;
+    crate::weights::write_safetensors_atomic(&dir.join(CHECKPOINT_TENSORS), &tensors)?;
     let state = serde_json::json!({"step": opt.step, "run": extra});
-    crate::tensor_file::write_atomic(&dir.join(CHECKPOINT_STATE), serde_json::to_string_pretty(&state).unwrap().as_bytes())
+    evrecon_core::tensor_file::write_atomic(&dir.join(CHECKPOINT_STATE), serde_json::to_string_pretty(&state).unwrap().as_bytes())
 }
 
 /// Restores variables and optimizer state saved by [`save_checkpoint`]; returns the step.
