@@ -292,7 +292,6 @@ pub fn default_model_dir() -> Option<PathBuf> {
 /// Entry point of `evrecon reconstruct`.
 pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let (s, model_dir) = settings(&args)?;
-    let device = args.device.open()?;
     if let Some(n) = s.threads {
         // Fails only if the pool was already built, which nothing before this does.
         let _ = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global();
@@ -369,6 +368,9 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         (run.links, 0, 0, run.chunks, None, Some(run.net_size), ImageSource::Stored)
     } else {
         let src = model_src.as_ref().expect("checked");
+        // Opened only here: runs without the network (--geometry gt, --predictions) need no
+        // device, whatever --device says.
+        let device = args.device.open()?;
         let t = Instant::now();
         let model = crate::model_cmd::load_model(src, &device)?;
         info!(seconds = t.elapsed().as_secs_f64(), "model loaded");
@@ -380,6 +382,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
             "img_size": model.config.img_size,
             "patch_size": model.config.patch_size,
             "embed_dim": model.config.embed_dim,
+            "device": args.device.to_string(),
         }));
         clock.lap("load_model");
         let run = run_network(&args, &s, sim.as_ref(), &model, quiet, &mut clock, &mut warnings, &mut |f, image| keep(&mut store, f, Some(image)))?;
