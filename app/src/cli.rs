@@ -231,8 +231,10 @@ pub struct ReconstructArgs {
     /// Geometry from files instead of the network (alignment, checks, fusion, meshing and every
     /// export still run): a previous run's predictions.safetensors, or the official VGGT demo's
     /// predictions.npz (depth, depth_conf, extrinsic, intrinsic [, images, world_points,
-    /// world_points_conf]); several .npz files are chunks, chained as network chunks are
-    /// (consecutive files share frames: those with equal --frame-times, else --overlap).
+    /// world_points_conf]), or a folder of per-frame depth (depth/*.npy in metres or 16-bit
+    /// *.png in millimetres, poses.txt in TUM format, intrinsics.toml or COLMAP cameras.txt);
+    /// several .npz files / folders are chunks, chained as network chunks are (consecutive
+    /// files share frames: those with equal times, else --overlap).
     #[arg(long, num_args = 1..)]
     pub predictions: Vec<PathBuf>,
     /// With --predictions of .npz files: the frames' times, one per line in microseconds, per

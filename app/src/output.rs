@@ -14,26 +14,47 @@ use crate::user_error;
 /// Staging folders of this process that are not committed yet: what a stop signal removes.
 static LIVE_STAGING: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
 
-/// Exit status of a run stopped by a signal (the shell's 128 + SIGINT / SIGTERM convention
-/// is not known here; 130 says "interrupted").
-const EXIT_INTERRUPTED: i32 = 130;
+/// Removes every live staging folder (a stop signal arrived).
+fn remove_live_staging() {
+    let dirs = LIVE_STAGING.lock().map(|d| d.clone()).unwrap_or_default();
+    // Other threads may still be writing into them: retry until they are gone.
+    for d in dirs {
+        for _ in 0..20 {
+            if std::fs::remove_dir_all(&d).is_ok() || !d.exists() {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(25));
+        }
+    }
+}
 
-/// Installs the stop-signal handler (once, at start-up): it removes every live staging folder
-/// and exits, so that a stopped run leaves nothing behind.
+/// Installs the stop-signal handler (once, at start-up): on SIGINT, SIGTERM or SIGHUP a thread
+/// removes every live staging folder and exits with the shell's 128 + signal (130, 143, 129),
+/// so that a stopped run leaves nothing behind and its caller can tell which signal it was.
+#[cfg(unix)]
+pub fn install_stop_handler() {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else {
+        tracing::warn!("could not install the stop-signal handler: a stopped run may leave its .partial folder behind");
+        return;
+    };
+    std::thread::spawn(move || {
+        if let Some(signal) = signals.forever().next() {
+            remove_live_staging();
+            eprintln!("evrecon: stopped; partial output removed");
+            std::process::exit(128 + signal);
+        }
+    });
+}
+
+/// Installs the stop-signal handler (once, at start-up): on Ctrl-C it removes every live
+/// staging folder and exits 130.
+#[cfg(not(unix))]
 pub fn install_stop_handler() {
     let _ = ctrlc::set_handler(|| {
-        let dirs = LIVE_STAGING.lock().map(|d| d.clone()).unwrap_or_default();
-        // Other threads may still be writing into them: retry until they are gone.
-        for d in dirs {
-            for _ in 0..20 {
-                if std::fs::remove_dir_all(&d).is_ok() || !d.exists() {
-                    break;
-                }
-                std::thread::sleep(std::time::Duration::from_millis(25));
-            }
-        }
+        remove_live_staging();
         eprintln!("evrecon: stopped; partial output removed");
-        std::process::exit(EXIT_INTERRUPTED);
+        std::process::exit(130);
     });
 }
 

@@ -15,6 +15,7 @@ use evrecon_core::geometry::{FrameGeometry, Trajectory, robust_extent};
 use evrecon_core::repr::{EventFrame, FrameBuilder, PixelMap, Representation, WindowSchedule, Windows};
 use evrecon_core::sim_folder::SimFolder;
 use evrecon_export::colmap::{ColmapFormat, build_model, write_model};
+use evrecon_export::depth_folder::read_depth_folder;
 use evrecon_export::glb::{GlbContent, write_glb};
 use evrecon_export::ply::{PlyEncoding, write_mesh, write_point_cloud};
 use evrecon_export::predictions::{PointMapData, read_predictions, read_vggt_npz, write_predictions};
@@ -23,7 +24,8 @@ use evrecon_model::geometry::PredictedCamera;
 use evrecon_recon::align::{AlignOptions, ChunkChainer, LinkReport};
 use evrecon_recon::fusion::{Fusion, FusionOptions, FusionReport, extent_sample};
 use evrecon_recon::loops::{CorrectedFrames, LoopOptions, LoopReport, chunk_of_frames, close_loops};
-use evrecon_recon::poses::{PoseSource, TrackReport, apply_point_map_fit, fit_point_map, multiview_agreement, track_frames};
+use evrecon_recon::poses::{PoseSource, apply_point_map_fit, fit_point_map, multiview_agreement};
+use evrecon_recon::tracking::{TrackOptions, TrackReport, track_frames};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
@@ -329,7 +331,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let mut store = FrameStore::create(&staged.path().join(".frames.spill")).map_err(user_error)?;
     // A previous run's predictions.safetensors holds its frames after --scale: applying it again
     // would scale twice.
-    let already_scaled = from_files && !args.predictions.iter().any(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz")));
+    let already_scaled = from_files && !args.predictions.iter().any(|p| p.is_dir() || p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz")));
     if already_scaled && s.scale.is_some() {
         warnings.push("--scale is not applied to a predictions.safetensors: its frames are as the run that wrote it scaled them".into());
     }
@@ -919,7 +921,7 @@ fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: PoseSou
     }
     if matches!(source, PoseSource::Icp | PoseSource::Auto) {
         let mut tracked = head.clone();
-        report.icp = Some(track_frames(&mut tracked, ICP_ITERATIONS, ICP_MIN_INLIERS));
+        report.icp = Some(track_frames(&mut tracked, &TrackOptions::default()));
         report.agreement_icp = multiview_agreement(&tracked, stride, POSE_AGREEMENT_TOLERANCE);
         candidates.push((PoseSource::Icp.name(), tracked, report.agreement_icp));
     }
@@ -962,12 +964,6 @@ fn settle_pose_source(current: PoseSource, report: &ChunkPoses) -> PoseSource {
 /// Finest TSDF voxel relative to the scene extent (8x the default of 512).
 const MAX_TSDF_VOXELS_ACROSS: f64 = 4096.0;
 
-/// ICP iterations per frame of `--poses icp` (Open3D's RGB-D odometry runs 20 / 10 / 5 over
-/// its pyramid; one level of 30 reaches the same fits on these depth sizes).
-const ICP_ITERATIONS: usize = 30;
-/// Inlier ratio below which a frame's ICP fit is not trusted and the head's relative pose stays.
-const ICP_MIN_INLIERS: f64 = 0.3;
-
 /// Reads `--frame-times`: one integer time in microseconds per non-empty line.
 fn read_frame_times(path: &Path) -> anyhow::Result<Vec<i64>> {
     let text = std::fs::read_to_string(path).map_err(|e| user_error(format!("{}: {e}", path.display())))?;
@@ -1009,10 +1005,11 @@ fn from_prediction_files(
     warnings: &mut Vec<String>,
     keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
 ) -> anyhow::Result<FilesRun> {
-    let is_npz = |p: &Path| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz"));
-    if !files.iter().any(|p| is_npz(p)) {
+    // .npz chunks and depth folders chain; a predictions.safetensors is a whole scene.
+    let is_chunk = |p: &Path| p.is_dir() || p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz"));
+    if !files.iter().any(|p| is_chunk(p)) {
         let [file] = files else {
-            return Err(user_error("--predictions: give one predictions.safetensors (a whole scene), or .npz chunks"));
+            return Err(user_error("--predictions: give one predictions.safetensors (a whole scene), or .npz chunks / depth folders"));
         };
         if times.is_some() {
             return Err(user_error("--frame-times: a predictions.safetensors carries its frame times"));
@@ -1025,10 +1022,13 @@ fn from_prediction_files(
         }
         return Ok(FilesRun { links: Vec::new(), poses: Vec::new(), chunks: 1, net_size: first });
     }
-    if let Some(p) = files.iter().find(|p| !is_npz(p)) {
-        return Err(user_error(format!("{}: chunks must all be .npz (a predictions.safetensors is a whole scene: give it alone)", p.display())));
+    if let Some(p) = files.iter().find(|p| !is_chunk(p)) {
+        return Err(user_error(format!(
+            "{}: chunks must all be .npz files or depth folders (a predictions.safetensors is a whole scene: give it alone)",
+            p.display()
+        )));
     }
-    if times.is_none() {
+    if times.is_none() && !files.iter().all(|p| p.is_dir()) {
         warnings.push(format!("--predictions without --frame-times: frames are timed by index x {} ms, which no ground truth matches", s.window_ms));
     }
     let mut chainer = ChunkChainer::new(s.align.clone());
@@ -1040,9 +1040,16 @@ fn from_prediction_files(
     let window_us = (s.window_ms * 1000.0).round() as i64;
     let mut loaded = Vec::new();
     for file in files {
-        let (mut frames, maps) = read_vggt_npz(file, None).map_err(|e| user_error(e.to_string()))?;
+        let (mut frames, maps, file_times) = if file.is_dir() {
+            let frames = read_depth_folder(file).map_err(|e| user_error(e.to_string()))?;
+            let t = frames.iter().map(|f| f.t_us).collect();
+            (frames, None, Some(t))
+        } else {
+            let (frames, maps) = read_vggt_npz(file, None).map_err(|e| user_error(e.to_string()))?;
+            (frames, maps, None)
+        };
         let n = frames.len();
-        // The file's own times: the next n of --frame-times.
+        // The file's own times: the next n of --frame-times, else a depth folder's pose times.
         let own: Option<Vec<i64>> = match times {
             Some(t) => {
                 let slice = t.get(next_time..next_time + n).ok_or_else(|| {
@@ -1051,7 +1058,7 @@ fn from_prediction_files(
                 next_time += n;
                 Some(slice.to_vec())
             }
-            None => None,
+            None => file_times,
         };
         if let Some(t) = &own {
             if let Some(k) = (1..t.len()).find(|&k| t[k] <= t[k - 1]) {
@@ -1103,7 +1110,10 @@ fn from_prediction_files(
             Some(m) => choose_poses(frames, m, pose_source, &s.align),
             None => {
                 if s.poses == PoseSource::PointMap {
-                    return Err(user_error(format!("{}: --poses point-map needs world_points and world_points_conf in the file", file.display())));
+                    return Err(user_error(format!(
+                        "{}: --poses point-map needs world_points and world_points_conf in the file (a depth folder has none)",
+                        file.display()
+                    )));
                 }
                 // Without point maps auto weighs the head against ICP only.
                 choose_poses(frames, &[], pose_source, &s.align)

@@ -151,8 +151,11 @@ fn a_stopped_run_leaves_no_partial_output_and_stale_staging_is_cleared() {
     // the pid cannot have been reused.
     let killed = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
     assert_eq!(killed, 0, "kill failed");
+    let stopped = std::time::Instant::now();
     let status = child.wait().unwrap();
-    assert!(!status.success(), "a stopped run must not exit 0");
+    // The shell's 128 + SIGTERM, within a second.
+    assert_eq!(status.code(), Some(143), "a run stopped by SIGTERM exits 143: {status:?}");
+    assert!(stopped.elapsed().as_secs_f64() < 1.0, "took {:?} to stop", stopped.elapsed());
     assert!(staging_folders(tmp.path()).is_empty(), "left behind: {:?}", staging_folders(tmp.path()));
     assert!(!out_dir.exists());
     // A staging folder of a process that is gone (SIGKILL, a crash) goes with the next run.

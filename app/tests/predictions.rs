@@ -269,9 +269,11 @@ fn tracking_on_the_depth_repairs_corrupted_cameras() {
 }
 
 /// The same with 3 % multiplicative depth noise per pixel and a 5 % scale jitter per frame
-/// (frame 0 exact): the issue asks F >= 0.6 at 10 cm. Not met yet (2026-12-16: icp ATE 0.48 of
-/// a 3.0 m path, F 0.000): rigid frame-to-frame tracking cannot take out a per-frame scale, and
-/// depth-map normals drown in 3 % noise. Run it with `--ignored`.
+/// (frame 0 exact): the issue asks F >= 0.6 at 10 cm. Not met yet (2026-12-17: icp ATE 0.44 of
+/// a 3.0 m path, F 0.05): the orbit's view is mostly one ground plane, along whose normal
+/// moving and scaling look the same, and 3 % per-pixel noise (9 cm at 3 m) outweighs the few
+/// boxes that tell them apart, so the per-frame scale drifts (0.14 by frame 12). Run it with
+/// `--ignored`.
 #[test]
 #[ignore = "issue 15 open: tracking does not survive depth noise with scale jitter yet"]
 fn tracking_survives_noisy_depth_with_scale_jitter() {
@@ -286,4 +288,87 @@ fn tracking_survives_noisy_depth_with_scale_jitter() {
         assert!(*ate <= 0.05 * path_length, "--poses {poses}: ATE {ate:.4} > 5 % of the path {path_length:.3}");
         assert!(*fscore >= 0.6, "--poses {poses}: F-score {fscore:.3} at 10 cm");
     }
+}
+
+/// Writes samples/street's ground truth as a depth folder (16-bit PNG in millimetres, TUM
+/// poses, COLMAP cameras.txt): the layout depth networks and RGB-D datasets leave behind.
+fn street_depth_folder(dir: &Path) -> (SimFolder, PathBuf) {
+    let rec = samples().join("street");
+    let sim = SimFolder::open(&rec).unwrap();
+    std::fs::create_dir_all(dir.join("depth")).unwrap();
+    let mut tum = String::new();
+    for (i, meta) in sim.frames.iter().enumerate() {
+        let f = sim.load_frame(i).unwrap();
+        // Beyond 65.535 m a 16-bit PNG in millimetres holds no depth.
+        let mm: Vec<u16> = f.depth.iter().map(|d| if d.is_finite() && *d > 0.0 && *d < 65.5 { (d * 1000.0).round() as u16 } else { 0 }).collect();
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(f.camera.width, f.camera.height, mm)
+            .unwrap()
+            .save(dir.join("depth").join(format!("{i}.png")))
+            .unwrap();
+        tum.push_str(&evrecon_core::geometry::tum_line(meta.t_us, &meta.cam_from_world.inverse()));
+    }
+    std::fs::write(dir.join("poses.txt"), tum).unwrap();
+    let c = sim.camera;
+    std::fs::write(dir.join("cameras.txt"), format!("1 PINHOLE {} {} {} {} {} {}\n", c.width, c.height, c.fx, c.fy, c.cx + 0.5, c.cy + 0.5)).unwrap();
+    (sim, rec)
+}
+
+/// A depth folder fuses to the ground-truth scene, its times from the pose file; a folder
+/// with a missing pose names the file.
+#[test]
+fn a_depth_folder_fuses_to_the_ground_truth_scene() {
+    let tmp = tempfile::tempdir().unwrap();
+    let folder = tmp.path().join("run");
+    let (sim, rec) = street_depth_folder(&folder);
+    let out_dir = tmp.path().join("out");
+    // Without the multi-view check (three agreeing views of a pixel) every pixel counts.
+    let cfg = tmp.path().join("run.toml");
+    std::fs::write(&cfg, "[fusion.consistency]\nmin_views = 0\n").unwrap();
+    ok(&run(
+        &["reconstruct", "-q", "--no-rrd", "--conf-percentile", "0", "--poses", "head", "--config"],
+        &[&cfg, Path::new("--predictions"), &folder, Path::new("--out"), &out_dir],
+    ));
+    let eval = run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &rec]);
+    ok(&eval);
+    let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    assert_eq!(eval["frames_matched"], sim.frames.len());
+    assert!(eval["trajectory"]["ate"].as_f64().unwrap() < 1e-3, "{}", eval["trajectory"]);
+    // Millimetre steps of depths of metres.
+    assert!(eval["depth"]["absrel"].as_f64().unwrap() < 1e-3, "{}", eval["depth"]);
+    assert!(eval["geometry"]["fscore"].as_f64().unwrap() > 0.95, "{}", eval["geometry"]);
+
+    let text = std::fs::read_to_string(folder.join("poses.txt")).unwrap();
+    std::fs::write(folder.join("poses.txt"), text.lines().skip(1).collect::<Vec<_>>().join("\n")).unwrap();
+    let bad_out = tmp.path().join("bad");
+    let out = run(&["reconstruct", "-q", "--predictions"], &[&folder, Path::new("--out"), &bad_out]);
+    assert_eq!(out.status.code(), Some(2));
+    let msg = String::from_utf8_lossy(&out.stderr);
+    assert!(msg.contains("poses.txt") && msg.contains("poses for"), "{msg}");
+    assert!(!bad_out.exists());
+}
+
+/// Tracking the street from exact cameras leaves them where they are (no slide along the
+/// street) and reports every frame as tracked or kept, degenerate ones counted. The simulator's
+/// street has enough structure along it (facade blocks of different setbacks, parked boxes)
+/// that no frame is degenerate: the corridor and single-plane unit tests of
+/// `evrecon_recon::tracking` are where degenerate frames are detected and left unslid.
+#[test]
+fn tracking_the_street_keeps_exact_cameras_in_place() {
+    let tmp = tempfile::tempdir().unwrap();
+    let folder = tmp.path().join("run");
+    let (sim, rec) = street_depth_folder(&folder);
+    let out_dir = tmp.path().join("out");
+    ok(&run(&["reconstruct", "-q", "--no-rrd", "--conf-percentile", "0", "--poses", "icp", "--predictions"], &[&folder, Path::new("--out"), &out_dir]));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    let icp = &report["poses"][0]["icp"];
+    println!("{icp}");
+    assert_eq!(icp["tracked"].as_u64().unwrap() + icp["kept_head"].as_u64().unwrap(), sim.frames.len() as u64 - 1, "{icp}");
+    assert!(icp["degenerate"].as_u64().is_some(), "{icp}");
+    let eval = run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &rec]);
+    ok(&eval);
+    let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let path: f64 =
+        sim.frames.windows(2).map(|w| (w[1].cam_from_world.inverse().translation.vector - w[0].cam_from_world.inverse().translation.vector).norm()).sum();
+    let ate = eval["trajectory"]["ate"].as_f64().unwrap();
+    assert!(ate < 0.002 * path, "ATE {ate:.4} of a {path:.2} m street: tracking moved the exact cameras");
 }

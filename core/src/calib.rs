@@ -204,7 +204,8 @@ impl CameraModel {
 
     /// Reads a calibration file: ECD `calib.txt` (`fx fy cx cy k1 k2 p1 p2 k3`, needs the
     /// sensor size), DSEC `cam_to_cam.yaml` (the left event camera, `cam0`), Kalibr / MVSEC
-    /// camchain yaml (`cam0`), or our TOML (`width height fx fy cx cy` + `[distortion]`).
+    /// camchain yaml (`cam0`), COLMAP `cameras.txt` (its one camera, or several that agree),
+    /// or our TOML (`width height fx fy cx cy` + `[distortion]`).
     pub fn from_file(path: &Path, sensor: Option<(u32, u32)>) -> Result<CameraModel, CalibError> {
         let bad = |why: String| CalibError { path: path.to_path_buf(), why };
         let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
@@ -212,6 +213,14 @@ impl CameraModel {
         let model = match ext.as_str() {
             "toml" => toml::from_str::<CameraModel>(&text).map_err(|e| bad(format!("not an evrecon intrinsics TOML: {e}")))?,
             "yaml" | "yml" => parse_yaml(&text).map_err(bad)?,
+            _ if looks_like_colmap(&text) => {
+                let cameras = parse_colmap_cameras(&text).map_err(bad)?;
+                let first = cameras[0];
+                if let Some(other) = cameras.iter().find(|c| **c != first) {
+                    return Err(bad(format!("holds {} cameras that differ ({first:?} and {other:?}); one camera is supported", cameras.len())));
+                }
+                first
+            }
             _ => {
                 let values: Vec<f64> = text
                     .split_whitespace()
@@ -235,6 +244,69 @@ impl CameraModel {
         model.validate(path, sensor)?;
         Ok(model)
     }
+}
+
+/// Whether a text file is a COLMAP `cameras.txt`: its first data line is
+/// `CAMERA_ID MODEL WIDTH HEIGHT PARAMS...` with a model name (ECD calib.txt is all numbers).
+fn looks_like_colmap(text: &str) -> bool {
+    let line = text.lines().map(str::trim).find(|l| !l.is_empty() && !l.starts_with('#'));
+    line.and_then(|l| l.split_whitespace().nth(1)).is_some_and(|model| model.chars().next().is_some_and(|c| c.is_ascii_alphabetic()))
+}
+
+/// The cameras of a COLMAP `cameras.txt` (models SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL,
+/// RADIAL, OPENCV, OPENCV_FISHEYE), in file order.
+fn parse_colmap_cameras(text: &str) -> Result<Vec<CameraModel>, String> {
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let at = |why: String| format!("line {}: {why}", n + 1);
+        let tokens: Vec<&str> = line.split_whitespace().collect();
+        let [_, model, width, height, params @ ..] = tokens.as_slice() else {
+            return Err(at("expected `CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`".into()));
+        };
+        let size = |v: &str, what: &str| v.parse::<u32>().map_err(|e| at(format!("{what} `{v}`: {e}")));
+        let (width, height) = (size(width, "WIDTH")?, size(height, "HEIGHT")?);
+        let p: Vec<f64> = params.iter().map(|v| v.parse::<f64>().map_err(|e| at(format!("parameter `{v}`: {e}")))).collect::<Result<_, _>>()?;
+        let want = |k: usize| if p.len() == k { Ok(()) } else { Err(at(format!("{model} has {k} parameters, the line {}", p.len()))) };
+        let (fx, fy, cx, cy, distortion) = match *model {
+            "SIMPLE_PINHOLE" => {
+                want(3)?;
+                (p[0], p[0], p[1], p[2], Distortion::None)
+            }
+            "PINHOLE" => {
+                want(4)?;
+                (p[0], p[1], p[2], p[3], Distortion::None)
+            }
+            "SIMPLE_RADIAL" => {
+                want(4)?;
+                (p[0], p[0], p[1], p[2], Distortion::RadTan { k1: p[3], k2: 0.0, p1: 0.0, p2: 0.0, k3: 0.0 })
+            }
+            "RADIAL" => {
+                want(5)?;
+                (p[0], p[0], p[1], p[2], Distortion::RadTan { k1: p[3], k2: p[4], p1: 0.0, p2: 0.0, k3: 0.0 })
+            }
+            "OPENCV" => {
+                want(8)?;
+                (p[0], p[1], p[2], p[3], Distortion::RadTan { k1: p[4], k2: p[5], p1: p[6], p2: p[7], k3: 0.0 })
+            }
+            "OPENCV_FISHEYE" => {
+                want(8)?;
+                (p[0], p[1], p[2], p[3], Distortion::Equidistant { k1: p[4], k2: p[5], k3: p[6], k4: p[7] })
+            }
+            other => {
+                return Err(at(format!("camera model {other} is not supported (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, OPENCV_FISHEYE)")));
+            }
+        };
+        // COLMAP's pixel centres are at +0.5 (the image's corner is 0,0); ours at integers.
+        out.push(CameraModel { width, height, fx, fy, cx: cx - 0.5, cy: cy - 0.5, distortion });
+    }
+    if out.is_empty() {
+        return Err("no camera line (COLMAP cameras.txt: `CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`)".into());
+    }
+    Ok(out)
 }
 
 fn parse_yaml(text: &str) -> Result<CameraModel, String> {
@@ -409,5 +481,28 @@ mod yaml_tests {
         let m = CameraModel::from_file(&ecd, Some((240, 180))).unwrap();
         assert_eq!((m.width, m.fx), (240, 199.0924));
         assert!(CameraModel::from_file(&ecd, None).unwrap_err().to_string().contains("sensor size"));
+    }
+
+    #[test]
+    fn reads_colmap_cameras_txt_with_its_half_pixel_shift() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cameras.txt");
+        std::fs::write(&path, "# Camera list\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n1 PINHOLE 504 252 250 251 252 126\n").unwrap();
+        let m = CameraModel::from_file(&path, None).unwrap();
+        assert_eq!((m.width, m.height, m.fx, m.fy, m.cx, m.cy, m.distortion), (504, 252, 250.0, 251.0, 251.5, 125.5, Distortion::None));
+        std::fs::write(&path, "1 SIMPLE_RADIAL 640 480 500 320 240 -0.1\n").unwrap();
+        let m = CameraModel::from_file(&path, None).unwrap();
+        assert_eq!(m.fy, 500.0);
+        assert!(matches!(m.distortion, Distortion::RadTan { k1, .. } if k1 == -0.1));
+        for (text, expect) in [
+            ("1 PINHOLE 504 252 250 251 252\n", "PINHOLE has 4 parameters"),
+            ("1 FOV 504 252 250 251 252 126 0.1\n", "FOV is not supported"),
+            ("1 PINHOLE 504 252 250 251 252 126\n2 PINHOLE 640 480 250 251 252 126\n", "cameras that differ"),
+            ("1 PINHOLE wide 252 250 251 252 126\n", "WIDTH `wide`"),
+        ] {
+            std::fs::write(&path, text).unwrap();
+            let err = CameraModel::from_file(&path, None).unwrap_err().to_string();
+            assert!(err.contains(expect) && err.contains("cameras.txt"), "{text}: {err}");
+        }
     }
 }

@@ -2,7 +2,10 @@
 //! analytic 4 m x 3 m corridor, so no simulator time is measured). Stages timed separately,
 //! as the Open3D anchor was (2 threads, this machine): back-projection + 2 cm voxel
 //! down-sampling 3.9 s; TSDF integration (2 cm voxels, 8 cm truncation) + mesh extraction
-//! 4.1 s. Then the multi-view consistency check on top.
+//! 4.1 s. Then the multi-view consistency check on top, and the pose stages of
+//! `reconstruct --poses` (issue 15: `icp` under 10 s, `point-map` under 1 s): tracking on the
+//! depth from head poses that are off (translations x 0.9, 1 deg rotation noise), and each
+//! frame's pose fitted onto its point map.
 //!
 //! `cargo bench -p evrecon-recon --bench fusion` (RAYON_NUM_THREADS sets the threads).
 
@@ -10,7 +13,10 @@ use std::time::Instant;
 
 use evrecon_core::calib::{CameraModel, Distortion};
 use evrecon_core::geometry::FrameGeometry;
+use evrecon_recon::align::AlignOptions;
 use evrecon_recon::fusion::{ConsistencyOptions, FusionOptions, fuse};
+use evrecon_recon::poses::fit_point_map;
+use evrecon_recon::tracking::{TrackOptions, track_frames};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
@@ -86,6 +92,51 @@ fn main() {
             pixels as f64 / s / 1e6,
             mesh.triangles.len(),
             vol.block_count()
+        );
+    }
+    if run("icp") {
+        let mut head = frames.clone();
+        for (i, f) in head.iter_mut().enumerate().skip(1) {
+            let mut wfc = f.world_from_cam();
+            wfc.translation.vector *= 0.9;
+            let wobble = Vector3::new((i as f64 * 1.3).sin(), (i as f64 * 2.1).cos(), (i as f64 * 0.7).sin()).normalize();
+            wfc.rotation = UnitQuaternion::from_scaled_axis(wobble * 1f64.to_radians()) * wfc.rotation;
+            f.cam_from_world = wfc.inverse();
+        }
+        let t = Instant::now();
+        let report = track_frames(&mut head, &TrackOptions::default());
+        let s = t.elapsed().as_secs_f64();
+        let worst = head.iter().zip(&frames).map(|(a, b)| (a.center() - b.center()).norm()).fold(0.0, f64::max);
+        println!(
+            "| --poses icp (tracking on the depth) | {s:.2} | {:.1} M | {} tracked, {} degenerate, {} kept the head; worst centre error {worst:.3} m | goal < 10 |",
+            pixels as f64 / s / 1e6,
+            report.tracked,
+            report.degenerate,
+            report.kept_head
+        );
+    }
+    if run("point-map") {
+        let maps: Vec<Vec<[f32; 3]>> = frames
+            .iter()
+            .map(|f| {
+                let (w, wfc) = (f.width(), f.world_from_cam());
+                (0..f.depth.len())
+                    .map(|i| {
+                        let p = wfc * f.unproject_cam((i % w) as f64, (i / w) as f64, f.depth[i] as f64);
+                        [p.x as f32, p.y as f32, p.z as f32]
+                    })
+                    .collect()
+            })
+            .collect();
+        let confidence = vec![1f32; frames[0].depth.len()];
+        let opts = AlignOptions::default();
+        let t = Instant::now();
+        let fitted = frames.iter().zip(&maps).filter(|(f, m)| fit_point_map(f, m, &confidence, &opts).is_some()).count();
+        let s = t.elapsed().as_secs_f64();
+        println!(
+            "| --poses point-map (Procrustes per frame) | {s:.2} | {:.1} M | {fitted} of {} frames fitted | goal < 1 |",
+            pixels as f64 / s / 1e6,
+            frames.len()
         );
     }
     let checked = FusionOptions { consistency: Some(ConsistencyOptions::default()), ..plain.clone() };

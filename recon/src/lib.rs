@@ -9,4 +9,5 @@ pub mod loops;
 pub mod metrics;
 pub mod poses;
 pub mod settings;
+pub mod tracking;
 pub mod tsdf;

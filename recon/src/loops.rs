@@ -178,12 +178,6 @@ pub struct IcpFit {
 /// and, with a free scale, shrink every round (regression dilution); along the normal they
 /// converge from several degrees off. `None` when fewer than 100 pairs meet.
 pub fn icp_similarity(a: &FrameGeometry, b: &FrameGeometry, iterations: usize) -> Option<IcpFit> {
-    icp_fit(a, b, iterations, false)
-}
-
-/// [`icp_similarity`], or with `rigid` the same fit with the scale held at 1 (SE(3)): for
-/// frames of one network pass, whose depths share a scale, a free scale only adds drift.
-pub fn icp_fit(a: &FrameGeometry, b: &FrameGeometry, iterations: usize, rigid: bool) -> Option<IcpFit> {
     let wfc_b = b.world_from_cam();
     let source: Vec<(Point3<f64>, f64)> = (0..b.height())
         .step_by(4)
@@ -251,15 +245,6 @@ pub fn icp_fit(a: &FrameGeometry, b: &FrameGeometry, iterations: usize, rigid: b
         last = Some(IcpFit { transform: estimate, inlier_ratio: inliers as f64 / residuals.len() as f64, median_residual: median, pairs: residuals.len() });
         for i in 0..7 {
             h[(i, i)] += 1e-9 * (1.0 + h[(i, i)]);
-        }
-        if rigid {
-            // The scale row decouples and its step is 0.
-            for i in 0..7 {
-                h[(6, i)] = 0.0;
-                h[(i, 6)] = 0.0;
-            }
-            h[(6, 6)] = 1.0;
-            g[6] = 0.0;
         }
         let Some(step) = h.cholesky().map(|c| c.solve(&(-g))) else { return last };
         // x' = c + (1 + ds) R(dw) (x - c) + dt, as a Sim(3) applied after the estimate.

@@ -7,8 +7,7 @@
 use evrecon_core::geometry::FrameGeometry;
 use nalgebra::{Point3, Similarity3};
 
-use crate::align::{AlignOptions, RobustFit, robust_similarity, transform_frame};
-use crate::loops::icp_fit;
+use crate::align::{AlignOptions, RobustFit, robust_similarity};
 
 /// Where `reconstruct` takes each frame's camera from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -18,9 +17,9 @@ pub enum PoseSource {
     Head,
     /// Each frame's pose fitted from its own depth onto its point map.
     PointMap,
-    /// Frame-to-frame tracking on the depth: each frame's surface fitted onto the previous
-    /// (already tracked) frame's by projective point-to-plane ICP (see [`track_frames`]);
-    /// frames whose fit fails keep the head's relative pose.
+    /// Frame-to-model tracking on the depth: each frame's surface fitted onto the chunk's
+    /// already tracked frames by projective point-to-plane ICP (see
+    /// [`crate::tracking::track_frames`]); frames whose fit fails keep the head's relative pose.
     Icp,
     /// Whichever of head, point-map and icp agrees best with the depth across frames
     /// (`reconstruct` decides on the first chunk and keeps it; see [`multiview_agreement`]).
@@ -29,7 +28,7 @@ pub enum PoseSource {
 }
 
 impl PoseSource {
-    /// Parses `head | point-map | auto`.
+    /// Parses `head | point-map | icp | auto`.
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "head" => Some(PoseSource::Head),
@@ -112,66 +111,6 @@ pub fn apply_point_map_fit(frame: &mut FrameGeometry, world_from_cam: &Similarit
     for d in &mut frame.depth {
         *d *= s;
     }
-}
-
-/// What frame-to-frame tracking made of a chunk.
-#[derive(Clone, Debug, Default, serde::Serialize)]
-pub struct TrackReport {
-    /// Frames whose fit was kept.
-    pub tracked: usize,
-    /// Frames that kept the head's relative pose (fewer than 100 pairs met, or fewer than
-    /// `min_inlier_ratio` of them within 2 % of their depth).
-    pub kept_head: usize,
-    /// Median over tracked frames of the fit's median point-to-plane residual / depth.
-    pub median_residual: Option<f64>,
-}
-
-/// Tracks a chunk's frames on their depth: frame k is fitted onto frame k - 1's surface by
-/// rigid point-to-plane ICP ([`icp_fit`]; the frames of one network pass share a depth scale,
-/// and a free scale per frame would drift) from three starting points — the head's pose relative to
-/// k - 1, the last tracked step repeated, standing still — and the fit with the most inliers
-/// wins. Frame 0 keeps its pose: it anchors the chunk.
-pub fn track_frames(frames: &mut [FrameGeometry], iterations: usize, min_inlier_ratio: f64) -> TrackReport {
-    let mut report = TrackReport::default();
-    let mut residuals = Vec::new();
-    // The head's relative poses, taken before any frame moves.
-    let relative: Vec<nalgebra::Isometry3<f64>> = frames.windows(2).map(|w| w[1].cam_from_world * w[0].world_from_cam()).collect();
-    let mut last_motion: Option<nalgebra::Isometry3<f64>> = None;
-    for k in 1..frames.len() {
-        // Starting points, best fit wins: the head's relative pose, the motion of the last
-        // tracked step (constant velocity: the head may under-move), and standing still.
-        let prev = frames[k - 1].cam_from_world;
-        let mut starts = vec![relative[k - 1] * prev];
-        if let Some(m) = last_motion {
-            starts.push(m * prev);
-        }
-        starts.push(prev);
-        let mut best: Option<(FrameGeometry, f64, f64)> = None;
-        for start in starts {
-            let mut candidate = frames[k].clone();
-            candidate.cam_from_world = start;
-            let Some(fit) = icp_fit(&frames[k - 1], &candidate, iterations, true).filter(|f| f.inlier_ratio >= min_inlier_ratio) else { continue };
-            if best.as_ref().is_none_or(|b| fit.inlier_ratio > b.1) {
-                transform_frame(&mut candidate, &fit.transform);
-                best = Some((candidate, fit.inlier_ratio, fit.median_residual));
-            }
-        }
-        match best {
-            Some((tracked, _, residual)) => {
-                frames[k] = tracked;
-                residuals.push(residual);
-                report.tracked += 1;
-            }
-            None => {
-                frames[k].cam_from_world = relative[k - 1] * prev;
-                report.kept_head += 1;
-            }
-        }
-        last_motion = Some(frames[k].cam_from_world * frames[k - 1].world_from_cam());
-    }
-    residuals.sort_by(f64::total_cmp);
-    report.median_residual = residuals.get(residuals.len() / 2).copied();
-    report
 }
 
 /// How well a chunk's frames agree with each other under the fusion's multi-view check:
@@ -269,18 +208,6 @@ mod tests {
         assert!(f.depth.iter().zip(&truth.depth).all(|(a, b)| (a - b).abs() < 1e-5));
         // Mismatched sizes are no fit.
         assert!(fit_point_map(&f, &points[1..], &f.confidence.clone(), &opts).is_none());
-    }
-
-    #[test]
-    fn tracking_on_the_depth_repairs_cameras_that_do_not_move() {
-        let truth: Vec<FrameGeometry> = (0..4).map(|i| frame(i, pose(i)).0).collect();
-        // A camera head that says the camera stands still.
-        let mut frames: Vec<FrameGeometry> = truth.iter().map(|f| FrameGeometry { cam_from_world: pose(0), ..f.clone() }).collect();
-        let report = track_frames(&mut frames, 30, 0.3);
-        assert_eq!(report.tracked + report.kept_head, 3);
-        let before = multiview_agreement(&truth.iter().map(|f| FrameGeometry { cam_from_world: pose(0), ..f.clone() }).collect::<Vec<_>>(), 3, 0.01).unwrap();
-        let after = multiview_agreement(&frames, 3, 0.01).unwrap();
-        assert!(report.tracked >= 2 && after > before + 0.2, "tracked {} frames; agreement {before:.3} -> {after:.3}", report.tracked);
     }
 
     #[test]

@@ -6,6 +6,7 @@
 
 pub mod atomic;
 pub mod colmap;
+pub mod depth_folder;
 pub mod glb;
 pub mod ply;
 pub mod predictions;
