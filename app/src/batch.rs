@@ -35,6 +35,18 @@ fn recordings(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// "killed by signal N" for a child stopped by a signal (SIGKILL, the OOM killer).
+#[cfg(unix)]
+fn killed_by(status: &std::process::ExitStatus) -> Option<String> {
+    use std::os::unix::process::ExitStatusExt;
+    status.signal().map(|s| format!("killed by signal {s}{}", if s == 9 { " (SIGKILL: out of memory, or killed)" } else { "" }))
+}
+
+#[cfg(not(unix))]
+fn killed_by(_: &std::process::ExitStatus) -> Option<String> {
+    None
+}
+
 /// Entry point of `evrecon batch`.
 pub fn batch(args: BatchArgs, quiet: bool) -> anyhow::Result<()> {
     let inputs = recordings(&args.input)?;
@@ -79,7 +91,8 @@ pub fn batch(args: BatchArgs, quiet: bool) -> anyhow::Result<()> {
             rows.push(json!({ "recording": stem, "status": "failed", "seconds": seconds, "frames": summary["frames"], "points": 0, "warnings": warnings, "error": format!("no points: {reason}") }));
         } else {
             failed += 1;
-            let err = String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.contains("error")).last().unwrap_or("failed").trim().to_string();
+            let said = String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.contains("error")).last().map(|l| l.trim().to_string());
+            let err = said.unwrap_or_else(|| killed_by(&out.status).unwrap_or_else(|| "failed".into()));
             rows.push(json!({ "recording": stem, "status": "failed", "exit_code": out.status.code(), "seconds": seconds, "error": err }));
         }
     }

@@ -27,6 +27,7 @@ use evrecon_recon::loops::{CorrectedFrames, LoopOptions, LoopReport, chunk_of_fr
 use evrecon_recon::poses::{PoseSource, apply_point_map_fit, fit_point_map, multiview_agreement};
 use evrecon_recon::tracking::{TrackOptions, TrackReport, track_frames};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
 
@@ -898,8 +899,10 @@ fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: PoseSou
     if matches!(source, PoseSource::PointMap | PoseSource::Auto) && maps.len() == head.len() {
         let mut fitted = head.clone();
         let (mut scales, mut residuals) = (Vec::new(), Vec::new());
-        for (f, m) in fitted.iter_mut().zip(maps) {
-            match fit_point_map(f, &m.points, &m.confidence, align) {
+        // Frames fit independently: in parallel, applied in order.
+        let fits: Vec<_> = fitted.par_iter().zip(maps).map(|(f, m)| fit_point_map(f, &m.points, &m.confidence, align)).collect();
+        for (f, fit) in fitted.iter_mut().zip(fits) {
+            match fit {
                 Some(fit) => {
                     scales.push(fit.scale);
                     residuals.push(fit.fit.median_residual);

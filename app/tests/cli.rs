@@ -191,3 +191,44 @@ fn cuda_without_the_cuda_build_refuses_only_where_the_network_runs() {
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("expected cpu, cuda or cuda:N"));
 }
+
+/// Out of disk space at every stage of a run (the frame spill file, the cloud, the mesh): exit
+/// 1 naming the file and the cause, nothing left on the full file system, the input untouched.
+/// The small file systems are tmpfs mounts in a user + mount namespace (`unshare -rm`, no root
+/// needed where the kernel allows user namespaces); where it does not, the test says so and
+/// checks nothing.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_full_disk_fails_cleanly_at_every_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mount = tmp.path().join("small");
+    std::fs::create_dir_all(&mount).unwrap();
+    let probe = Command::new("unshare")
+        .args(["--user", "--map-root-user", "--mount", "sh", "-c"])
+        .arg(format!("mount -t tmpfs -o size=1m tmpfs '{}'", mount.display()))
+        .output();
+    if !probe.is_ok_and(|o| o.status.success()) {
+        eprintln!("NOTE: unshare -rm cannot mount a tmpfs here (no user namespaces): the out-of-disk test checks nothing");
+        return;
+    }
+    let input = samples().join("orbit");
+    let before: Vec<Vec<u8>> = ["events.raw", "poses.txt", "intrinsics.toml"].iter().map(|f| std::fs::read(input.join(f)).unwrap()).collect();
+    // 1 MB fills in the frame spill file, 3 MB in scene.ply, 12 MB in mesh.ply (measured).
+    for (size, stage) in [("1m", ".frames.spill"), ("3m", "scene.ply"), ("12m", "mesh.ply")] {
+        let script = format!(
+            "mount -t tmpfs -o size={size} tmpfs '{m}' && '{bin}' -q reconstruct '{input}' --geometry gt --out '{m}/out'; echo \"exit=$?\"; ls -A '{m}'",
+            m = mount.display(),
+            bin = env!("CARGO_BIN_EXE_evrecon"),
+            input = input.display()
+        );
+        let out = Command::new("unshare").args(["--user", "--map-root-user", "--mount", "sh", "-c", &script]).output().unwrap();
+        let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        let mut lines = stdout.lines();
+        assert_eq!(lines.next(), Some("exit=1"), "{size}: {stdout}{stderr}");
+        let left: Vec<&str> = lines.collect();
+        assert!(left.is_empty(), "{size}: left on the full disk: {left:?}");
+        assert!(stderr.contains(stage) && stderr.contains("No space left on device"), "{size}: {stderr}");
+    }
+    let after: Vec<Vec<u8>> = ["events.raw", "poses.txt", "intrinsics.toml"].iter().map(|f| std::fs::read(input.join(f)).unwrap()).collect();
+    assert!(before == after, "the input changed");
+}

@@ -235,6 +235,54 @@ fn batch_reports_each_recording_and_a_failure_does_not_stop_the_others() {
     assert_eq!(summary["recordings"][2]["status"], "skipped (done)");
 }
 
+/// A recording whose `reconstruct` is killed (SIGKILL, as the OOM killer does) is reported
+/// failed with the signal, the others go on, and `batch --resume` redoes only that one,
+/// removing the staging folder the killed run left.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[test]
+fn batch_resume_after_a_killed_child_redoes_only_that_recording() {
+    let tmp = tempfile::tempdir().unwrap();
+    let inputs = tmp.path().join("in");
+    for name in ["a", "b"] {
+        std::fs::create_dir_all(inputs.join(name)).unwrap();
+        copy_dir(&samples().join("orbit"), &inputs.join(name));
+    }
+    let out_dir = tmp.path().join("out");
+    let mut batch = bin().args(["batch", "-q"]).arg(&inputs).arg("--out").arg(&out_dir).spawn().unwrap();
+    // b's child, found by its staging folder `.b.partial-PID`.
+    let t0 = std::time::Instant::now();
+    let pid = loop {
+        let found = std::fs::read_dir(&out_dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .find_map(|e| e.file_name().to_str().and_then(|n| n.strip_prefix(".b.partial-")).and_then(|p| p.parse::<i32>().ok()));
+        if let Some(pid) = found {
+            break pid;
+        }
+        assert!(t0.elapsed().as_secs() < 120, "b never started");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    // SAFETY: kill(2) on a pid read from a staging folder that exists: the child of our batch
+    // run, which is waiting for it, so the pid cannot have been reused.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill failed");
+    let status = batch.wait().unwrap();
+    assert_eq!(status.code(), Some(1), "a killed recording fails the batch");
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["recordings"][0]["status"], "ok");
+    assert_eq!(summary["recordings"][1]["status"], "failed");
+    assert!(summary["recordings"][1]["error"].as_str().unwrap().contains("killed by signal 9"), "{}", summary["recordings"][1]);
+    assert!(out_dir.join(format!(".b.partial-{pid}")).exists(), "SIGKILL leaves the staging folder (nothing can remove it)");
+    let a_report = std::fs::read(out_dir.join("a/report.json")).unwrap();
+    let out = run(&["batch", "-q", "--resume"], &[&inputs, Path::new("--out"), &out_dir]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["recordings"][0]["status"], "skipped (done)");
+    assert_eq!(summary["recordings"][1]["status"], "ok");
+    assert_eq!(std::fs::read(out_dir.join("a/report.json")).unwrap(), a_report, "a was redone");
+    assert!(!out_dir.join(format!(".b.partial-{pid}")).exists(), "the killed run's staging folder is still there");
+}
+
 /// A run that gives no points is a failure of the batch, with the reason.
 #[test]
 fn batch_counts_an_empty_result_as_a_failure() {

@@ -19,6 +19,7 @@ use evrecon_recon::poses::fit_point_map;
 use evrecon_recon::tracking::{TrackOptions, track_frames};
 use evrecon_recon::tsdf::{TsdfOptions, TsdfVolume};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rayon::prelude::*;
 
 fn corridor_frames(n: usize, w: u32, h: u32) -> Vec<FrameGeometry> {
     let camera =
@@ -131,10 +132,16 @@ fn main() {
         let confidence = vec![1f32; frames[0].depth.len()];
         let opts = AlignOptions::default();
         let t = Instant::now();
-        let fitted = frames.iter().zip(&maps).filter(|(f, m)| fit_point_map(f, m, &confidence, &opts).is_some()).count();
+        let fits: Vec<_> = frames.par_iter().zip(&maps).map(|(f, m)| fit_point_map(f, m, &confidence, &opts)).collect();
         let s = t.elapsed().as_secs_f64();
+        let worst = fits
+            .iter()
+            .zip(&frames)
+            .filter_map(|(fit, f)| fit.as_ref().map(|fit| (fit.fit.transform.isometry.translation.vector - f.center().coords).norm()))
+            .fold(0.0, f64::max);
+        let fitted = fits.iter().filter(|f| f.is_some()).count();
         println!(
-            "| --poses point-map (Procrustes per frame) | {s:.2} | {:.1} M | {fitted} of {} frames fitted | goal < 1 |",
+            "| --poses point-map (Procrustes per frame) | {s:.2} | {:.1} M | {fitted} of {} frames fitted; worst centre error {worst:.1e} m | goal < 1 |",
             pixels as f64 / s / 1e6,
             frames.len()
         );

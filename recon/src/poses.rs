@@ -76,6 +76,11 @@ fn camera_points(frame: &FrameGeometry, stride: usize) -> Vec<(usize, Point3<f64
         .collect()
 }
 
+/// Pixels per frame a point-map fit uses at most: seven parameters need no more than 20k
+/// (uniformly strided) points, and all 127k of a 504 x 252 map took 3.2 s for 240 frames
+/// (the fusion bench's `point-map` stage, which also reports the fits' worst centre error).
+const POINT_MAP_SAMPLES: usize = 20_000;
+
 /// Fits the frame's `world_from_cam` (with scale) mapping its depth, back-projected in its
 /// camera, onto `world_points` (the point map, row-major `[x, y, z]` per pixel, in the frame
 /// the chunk's poses use), weighted by `confidence` (the point map's). `None` when fewer than
@@ -84,7 +89,7 @@ pub fn fit_point_map(frame: &FrameGeometry, world_points: &[[f32; 3]], confidenc
     if world_points.len() != frame.depth.len() || confidence.len() != frame.depth.len() {
         return None;
     }
-    let stride = frame.depth.len().div_ceil(opts.max_correspondences.max(1));
+    let stride = frame.depth.len().div_ceil(opts.max_correspondences.clamp(1, POINT_MAP_SAMPLES));
     let (mut src, mut dst, mut weight) = (Vec::new(), Vec::new(), Vec::new());
     for (i, p) in camera_points(frame, stride) {
         let q = world_points[i];
