@@ -591,7 +591,7 @@ pub struct FramesArgs {
     /// tencode-raw, voxel (5 bins), histogram, stacked.
     #[arg(long, default_value = "tencode")]
     pub repr: String,
-    /// Calibration file (ECD calib.txt, DSEC cam_to_cam.yaml, Kalibr yaml, evrecon TOML):
+    /// Calibration file (ECD calib.txt, DSEC cam_to_cam.yaml, Kalibr yaml, COLMAP cameras.txt, evrecon TOML):
     /// events are undistorted through a lookup table before binning.
     #[arg(long)]
     pub calib: Option<PathBuf>,
