@@ -503,7 +503,11 @@ pub struct InputArgs {
     pub format: Option<String>,
     /// Sensor size WIDTHxHEIGHT, for files that do not store it (or to override the header).
     #[arg(long)]
-    pub geometry: Option<String>,
+    pub sensor: Option<String>,
+    /// The old name of --sensor here (before `reconstruct --geometry` meant model or gt):
+    /// accepted with a warning, since scripts use it.
+    #[arg(long = "geometry", hide = true)]
+    pub geometry_renamed: Option<String>,
     /// Column order of text files: auto (from a header row, else t x y p), txyp, xytp, xypt.
     #[arg(long, default_value = "auto")]
     pub columns: String,
@@ -512,6 +516,19 @@ pub struct InputArgs {
     pub time_unit: String,
     #[command(flatten)]
     pub read_policy: ReadPolicyArgs,
+}
+
+/// The value of a flag that was renamed: the new spelling, else the old one with a warning
+/// (users have scripts); both at once is an error.
+pub fn renamed<T: Clone>(new: &Option<T>, old: &Option<T>, new_name: &str, old_name: &str) -> anyhow::Result<Option<T>> {
+    match (new, old) {
+        (Some(_), Some(_)) => Err(crate::user_error(format!("{old_name} is the old name of {new_name}: give {new_name} alone"))),
+        (None, Some(v)) => {
+            tracing::warn!("{old_name} is deprecated here: it is now {new_name} (the old spelling will go in a later release)");
+            Ok(Some(v.clone()))
+        }
+        (v, None) => Ok(v.clone()),
+    }
 }
 
 /// How a damaged recording is read: stretches without events (a paused recording, a corrupt
@@ -626,8 +643,8 @@ impl InputArgs {
             Some(f) => Some(Format::from_name(f).ok_or_else(|| crate::user_error(format!("unknown --format {f:?}; use one of {}", names())))?),
             None => None,
         };
-        let geometry = match &self.geometry {
-            Some(g) => Some(Geometry::parse(g).ok_or_else(|| crate::user_error(format!("--geometry {g:?} is not WIDTHxHEIGHT")))?),
+        let geometry = match renamed(&self.sensor, &self.geometry_renamed, "--sensor", "--geometry")? {
+            Some(g) => Some(Geometry::parse(&g).ok_or_else(|| crate::user_error(format!("--sensor {g:?} is not WIDTHxHEIGHT")))?),
             None => None,
         };
         let columns =
@@ -652,7 +669,9 @@ impl InputArgs {
             let sim = evrecon_core::sim_folder::SimFolder::open(&self.file)?;
             let inner = InputArgs {
                 file: sim.events_file()?,
-                geometry: self.geometry.clone().or_else(|| Some(format!("{}x{}", sim.camera.width, sim.camera.height))),
+                sensor: renamed(&self.sensor, &self.geometry_renamed, "--sensor", "--geometry")?
+                    .or_else(|| Some(format!("{}x{}", sim.camera.width, sim.camera.height))),
+                geometry_renamed: None,
                 ..self.clone()
             };
             return inner.open();
@@ -687,10 +706,14 @@ pub struct SimulateArgs {
     /// Sensor size WIDTHxHEIGHT (intrinsics scale with it); default 346x260, or drawn with
     /// --randomize-sensor.
     #[arg(long)]
-    pub resolution: Option<String>,
+    pub sensor: Option<String>,
+    /// The old name of --sensor here (elsewhere --resolution is the network's input size):
+    /// accepted with a warning.
+    #[arg(long = "resolution", hide = true)]
+    pub resolution_renamed: Option<String>,
     /// Draw the sensor from the seed: resolution (240x180, 346x260, 640x480), field of view
     /// (55-100 deg), contrast thresholds (0.1-0.5), threshold spread, refractory period and
-    /// noise rates. --resolution and --contrast, when given, still win.
+    /// noise rates. --sensor and --contrast, when given, still win.
     #[arg(long)]
     pub randomize_sensor: bool,
     /// RGB / depth frame rate.

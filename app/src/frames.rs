@@ -42,7 +42,7 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
     let geometry = stream
         .info()
         .geometry
-        .ok_or_else(|| user_error(format!("{}: the file does not give the sensor size; pass --geometry WIDTHxHEIGHT", args.input.file.display())))?;
+        .ok_or_else(|| user_error(format!("{}: the file does not give the sensor size; pass --sensor WIDTHxHEIGHT", args.input.file.display())))?;
     let sensor = (geometry.width as u32, geometry.height as u32);
     let camera = match &args.calib {
         Some(p) => Some(CameraModel::from_file(p, Some(sensor))?),

@@ -82,7 +82,7 @@ pub fn inspect(args: InspectArgs, quiet: bool) -> anyhow::Result<()> {
     println!("format      {}", summary.format);
     match info.geometry {
         Some(g) => println!("sensor      {} x {}", g.width, g.height),
-        None => println!("sensor      unknown (the file does not say; pass --geometry WxH)"),
+        None => println!("sensor      unknown (the file does not say; pass --sensor WxH)"),
     }
     println!("events      {}", summary.events);
     println!("t_first_us  {}", opt(summary.t_first_us));

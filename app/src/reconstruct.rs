@@ -665,7 +665,8 @@ fn run_network(
     let input = InputArgs {
         file: file.clone(),
         format: args.format.clone(),
-        geometry: sensor_size,
+        sensor: sensor_size,
+        geometry_renamed: None,
         columns: "auto".into(),
         time_unit: "auto".into(),
         read_policy: args.read_policy.clone(),

@@ -35,8 +35,8 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
     if args.randomize_sensor {
         config = config.randomize_sensor();
     }
-    if let Some(r) = &args.resolution {
-        let g = Geometry::parse(r).ok_or_else(|| user_error(format!("--resolution {r:?} is not WIDTHxHEIGHT")))?;
+    if let Some(r) = crate::cli::renamed(&args.sensor, &args.resolution_renamed, "--sensor", "--resolution")? {
+        let g = Geometry::parse(&r).ok_or_else(|| user_error(format!("--sensor {r:?} is not WIDTHxHEIGHT")))?;
         config = config.with_resolution(g.width as u32, g.height as u32);
     }
     if let Some(c) = args.contrast {

@@ -161,7 +161,7 @@ fn a_stopped_run_leaves_no_partial_output_and_stale_staging_is_cleared() {
     // A staging folder of a process that is gone (SIGKILL, a crash) goes with the next run.
     let stale = tmp.path().join(".sim.partial-4000000000");
     std::fs::create_dir_all(stale.join("frames")).unwrap();
-    let out = bin().args(["simulate", "--scene", "orbit", "--duration", "0.2", "--resolution", "64x48", "--out"]).arg(&out_dir).output().unwrap();
+    let out = bin().args(["simulate", "--scene", "orbit", "--duration", "0.2", "--sensor", "64x48", "--out"]).arg(&out_dir).output().unwrap();
     let said = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{said}");
     assert!(!stale.exists(), "the stale staging folder is still there");
@@ -231,4 +231,33 @@ fn a_full_disk_fails_cleanly_at_every_stage() {
     }
     let after: Vec<Vec<u8>> = ["events.raw", "poses.txt", "intrinsics.toml"].iter().map(|f| std::fs::read(input.join(f)).unwrap()).collect();
     assert!(before == after, "the input changed");
+}
+
+/// Renamed flags keep their old spelling with a warning (users have scripts): `--geometry` of
+/// `inspect` / `frames` is now `--sensor` (as in `reconstruct`, where `--geometry` says model
+/// or gt), `--resolution` of `simulate` is now `--sensor` (elsewhere `--resolution` is the
+/// network's input size). Both spellings at once is exit 2.
+#[test]
+fn renamed_flags_keep_their_old_spelling_with_a_warning() {
+    let text = shared().join("data/tub-rip-ecd-rotation/shapes_rotation/events.txt");
+    let new = bin().args(["inspect", "--json", "--sensor", "240x180"]).arg(&text).output().unwrap();
+    assert!(new.status.success(), "{}", String::from_utf8_lossy(&new.stderr));
+    assert!(!String::from_utf8_lossy(&new.stderr).contains("deprecated"));
+    let old = bin().args(["inspect", "--json", "--geometry", "240x180"]).arg(&text).output().unwrap();
+    assert!(old.status.success(), "{}", String::from_utf8_lossy(&old.stderr));
+    assert_eq!(old.stdout, new.stdout, "the old spelling reads the same");
+    let said = String::from_utf8_lossy(&old.stderr);
+    assert!(said.contains("--geometry is deprecated") && said.contains("--sensor"), "{said}");
+    let both = bin().args(["inspect", "--sensor", "240x180", "--geometry", "240x180"]).arg(&text).output().unwrap();
+    assert_eq!(both.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&both.stderr).contains("old name of --sensor"));
+
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("sim");
+    let old = bin().args(["simulate", "--scene", "orbit", "--duration", "0.1", "--resolution", "64x48", "--out"]).arg(&out_dir).output().unwrap();
+    let said = String::from_utf8_lossy(&old.stderr);
+    assert!(old.status.success(), "{said}");
+    assert!(said.contains("--resolution is deprecated") && said.contains("--sensor"), "{said}");
+    let intrinsics = std::fs::read_to_string(out_dir.join("intrinsics.toml")).unwrap();
+    assert!(intrinsics.contains("width = 64") && intrinsics.contains("height = 48"), "{intrinsics}");
 }

@@ -356,7 +356,7 @@ fn hdf5_simulator_output_reconstructs_or_says_how_to_build_it() {
     let tmp = tempfile::tempdir().unwrap();
     let sim = tmp.path().join("sim");
     let out = run(
-        &["simulate", "-q", "--scene", "orbit", "--seed", "3", "--duration", "0.3", "--resolution", "168x126", "--fps", "10", "--events-format", "h5", "--out"],
+        &["simulate", "-q", "--scene", "orbit", "--seed", "3", "--duration", "0.3", "--sensor", "168x126", "--fps", "10", "--events-format", "h5", "--out"],
         &[&sim],
     );
     if cfg!(feature = "hdf5") {
@@ -609,7 +609,7 @@ mod random_settings {
 fn a_simulator_folder_with_text_events_takes_its_sensor_size_from_the_intrinsics() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("txt");
-    let out = run(&["simulate", "-q", "--scene", "orbit", "--duration", "0.4", "--resolution", "112x84", "--events-format", "txt", "--out"], &[&rec]);
+    let out = run(&["simulate", "-q", "--scene", "orbit", "--duration", "0.4", "--sensor", "112x84", "--events-format", "txt", "--out"], &[&rec]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(rec.join("events.txt").is_file());
     let out_dir = tmp.path().join("out");

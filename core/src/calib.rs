@@ -231,7 +231,7 @@ impl CameraModel {
                     return Err(bad(format!("{} numbers; ECD calib.txt has 4, 8 or 9 (fx fy cx cy k1 k2 p1 p2 [k3])", values.len())));
                 }
                 let Some((width, height)) = sensor else {
-                    return Err(bad("calib.txt has no resolution; the recording must give the sensor size (or use --geometry)".into()));
+                    return Err(bad("calib.txt has no resolution; the recording must give the sensor size (or use --sensor)".into()));
                 };
                 let distortion = if values.len() == 4 {
                     Distortion::None
