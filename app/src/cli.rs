@@ -133,10 +133,14 @@ pub struct TrainRunArgs {
     /// Weight of the camera-geometry losses of the supervised terms (pi3's: world points
     /// composed from the predicted depth and poses, all-pairs relative poses, one fitted scale
     /// shared by points and translations, which ties the translation to the depth); 0 = off.
-    /// In `distill` they join the --supervised terms.
-    #[arg(long, default_value_t = 0.0)]
-    pub geometry: f64,
-    /// Weight of the relative-translation term inside --geometry (pi3: 100).
+    /// In `distill` they join the --supervised terms. [0]
+    #[arg(long)]
+    pub geometry_weight: Option<f64>,
+    /// The old name of --geometry-weight (`reconstruct --geometry` says model or gt): accepted
+    /// with a warning.
+    #[arg(long = "geometry", hide = true)]
+    pub geometry_renamed: Option<f64>,
+    /// Weight of the relative-translation term inside --geometry-weight (pi3: 100).
     #[arg(long, default_value_t = 100.0)]
     pub relative_translation: f64,
 }
@@ -426,8 +430,12 @@ pub struct ModelSourceArgs {
     #[arg(long, conflicts_with = "model")]
     pub weights: Option<PathBuf>,
     /// With --weights: a config.json, or the preset name `vggt-1b` (the default).
-    #[arg(long, default_value = "vggt-1b", requires = "weights")]
-    pub config: String,
+    #[arg(long, requires = "weights")]
+    pub model_config: Option<String>,
+    /// The old name of --model-config (`--config` is a settings file in `reconstruct`):
+    /// accepted with a warning.
+    #[arg(long = "config", hide = true, requires = "weights")]
+    pub config_renamed: Option<String>,
     /// A PEFT LoRA adapter (adapter_model.safetensors; r and alpha from adapter_config.json
     /// beside it, default r=16 alpha=32), merged into the weights.
     #[arg(long)]
@@ -456,10 +464,13 @@ pub struct ModelRunArgs {
 /// `evrecon model bench`.
 #[derive(Debug, Args)]
 pub struct ModelBenchArgs {
-    /// The architecture: a config.json or a preset (`vggt-1b`, `evrecon-small`); the weights
-    /// are random (a timing needs no trained model).
-    #[arg(long, default_value = "vggt-1b")]
-    pub config: String,
+    /// The architecture: a config.json or a preset (`vggt-1b`, `evrecon-small`; default
+    /// vggt-1b); the weights are random (a timing needs no trained model).
+    #[arg(long)]
+    pub model_config: Option<String>,
+    /// The old name of --model-config: accepted with a warning.
+    #[arg(long = "config", hide = true)]
+    pub config_renamed: Option<String>,
     /// Frames in the sequence.
     #[arg(long, default_value_t = 2)]
     pub frames: usize,
@@ -632,6 +643,20 @@ pub struct FramesArgs {
     /// Replace the output folder if it exists.
     #[arg(long)]
     pub force: bool,
+}
+
+impl ModelSourceArgs {
+    /// The architecture of --weights: --model-config (or its old name), else `vggt-1b`.
+    pub fn architecture(&self) -> anyhow::Result<String> {
+        Ok(renamed(&self.model_config, &self.config_renamed, "--model-config", "--config")?.unwrap_or_else(|| "vggt-1b".into()))
+    }
+}
+
+impl ModelBenchArgs {
+    /// The architecture timed: --model-config (or its old name), else `vggt-1b`.
+    pub fn architecture(&self) -> anyhow::Result<String> {
+        Ok(renamed(&self.model_config, &self.config_renamed, "--model-config", "--config")?.unwrap_or_else(|| "vggt-1b".into()))
+    }
 }
 
 impl InputArgs {

@@ -31,7 +31,7 @@ pub fn load_model(src: &ModelSourceArgs, device: &Device) -> anyhow::Result<Vggt
         return Ok(Vggt::load_dir(dir, device)?);
     }
     let weights = src.weights.as_ref().expect("clap requires --model or --weights");
-    load_from_parts(&src.config, weights, src.lora.as_deref(), device)
+    load_from_parts(&src.architecture()?, weights, src.lora.as_deref(), device)
 }
 
 /// A network config: a preset name (`vggt-1b`, `evrecon-small`, `evrecon-tiny`) or a config.json.
@@ -132,7 +132,8 @@ fn info(args: ModelSourceArgs) -> anyhow::Result<()> {
 /// before the clock stops).
 fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
     let device = args.device.open()?;
-    let config = read_config(&args.config)?;
+    let architecture = args.architecture()?;
+    let config = read_config(&architecture)?;
     let (h, w) = (args.size[0], args.size[1]);
     let patch = config.patch_size;
     if args.frames == 0 || h == 0 || w == 0 || h % patch != 0 || w % patch != 0 {
@@ -155,7 +156,7 @@ fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
     }
     let best = times[1..].iter().copied().fold(f64::INFINITY, f64::min);
     let result = serde_json::json!({
-        "config": args.config, "device": args.device.to_string(), "frames": args.frames, "size": [h, w],
+        "config": architecture, "device": args.device.to_string(), "frames": args.frames, "size": [h, w],
         "build_s": build_s, "warm_up_s": times[0], "best_s": best, "runs_s": &times[1..],
     });
     if let Some(path) = &args.json {

@@ -313,10 +313,16 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let model_src = match (&args.model, &args.weights) {
         (None, None) if s.geometry == "model" => model_dir.map(|dir| {
             info!(model = %dir.display(), "no --model given: using the shipped model");
-            ModelSourceArgs { model: Some(dir), weights: None, config: args.model_config.clone(), lora: None }
+            ModelSourceArgs { model: Some(dir), weights: None, model_config: Some(args.model_config.clone()), config_renamed: None, lora: None }
         }),
         (None, None) => None,
-        _ => Some(ModelSourceArgs { model: args.model.clone(), weights: args.weights.clone(), config: args.model_config.clone(), lora: args.lora.clone() }),
+        _ => Some(ModelSourceArgs {
+            model: args.model.clone(),
+            weights: args.weights.clone(),
+            model_config: Some(args.model_config.clone()),
+            config_renamed: None,
+            lora: args.lora.clone(),
+        }),
     };
     if s.geometry == "model" && model_src.is_none() && !from_files {
         return Err(user_error(NO_MODEL));
@@ -380,7 +386,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         report_model = Some(serde_json::json!({
             "source": src.model.as_ref().or(src.weights.as_ref()).map(|p| p.display().to_string()),
             "kind": if src.model.is_some() { "directory" } else { "weights" },
-            "config": src.weights.as_ref().map(|_| src.config.clone()),
+            "config": src.weights.as_ref().map(|_| src.architecture()).transpose()?,
             "lora": src.lora.as_ref().map(|p| p.display().to_string()),
             "img_size": model.config.img_size,
             "patch_size": model.config.patch_size,

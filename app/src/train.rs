@@ -75,14 +75,15 @@ fn options(run: &TrainRunArgs) -> TrainOptions {
     }
 }
 
-/// Checks the loss weights every training command shares.
-fn check_geometry(run: &TrainRunArgs) -> anyhow::Result<()> {
-    for (name, v) in [("--geometry", run.geometry), ("--relative-translation", run.relative_translation)] {
+/// Checks the loss weights every training command shares; returns the camera-geometry weight.
+fn check_geometry(run: &TrainRunArgs) -> anyhow::Result<f64> {
+    let geometry = crate::cli::renamed(&run.geometry_weight, &run.geometry_renamed, "--geometry-weight", "--geometry")?.unwrap_or(0.0);
+    for (name, v) in [("--geometry-weight", geometry), ("--relative-translation", run.relative_translation)] {
         if !(v >= 0.0 && v.is_finite()) {
             return Err(user_error(format!("{name} {v}: must be a number >= 0")));
         }
     }
-    Ok(())
+    Ok(geometry)
 }
 
 fn prepare_out(run: &TrainRunArgs) -> anyhow::Result<()> {
@@ -371,7 +372,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
     if !(args.camera_delta > 0.0 && args.camera_delta.is_finite()) {
         return Err(user_error(format!("--camera-delta {}: must be a positive number", args.camera_delta)));
     }
-    check_geometry(run)?;
+    let geometry = check_geometry(run)?;
     let device = run.device.open()?;
     prepare_out(run)?;
     let data = load_recordings(&run.data, &config, run)?;
@@ -391,7 +392,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
         points: args.point_weight,
         alpha: args.conf_alpha,
         camera_delta: args.camera_delta,
-        geometry: run.geometry,
+        geometry,
         relative_translation: run.relative_translation,
         ..Default::default()
     };
@@ -441,6 +442,7 @@ fn plot_legend(csv: &Path) -> serde_json::Value {
 /// `evrecon distill`.
 pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     let run = &args.run;
+    let geometry = check_geometry(run)?;
     let loss = DistillLossConfig {
         mix_rate: args.mix_rate,
         cmfm: args.cmfm,
@@ -450,12 +452,11 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
         camera: args.camera,
         camera_delta: args.camera_delta,
         supervised: args.supervised,
-        geometry: run.geometry,
+        geometry,
         relative_translation: run.relative_translation,
     };
-    check_geometry(run)?;
-    if run.geometry != 0.0 && args.supervised == 0.0 {
-        return Err(user_error("--geometry: the camera-geometry losses are part of the supervised terms; give --supervised W too"));
+    if geometry != 0.0 && args.supervised == 0.0 {
+        return Err(user_error("--geometry-weight: the camera-geometry losses are part of the supervised terms; give --supervised W too"));
     }
     if !loss.uses_teacher() && args.supervised == 0.0 {
         return Err(user_error("every loss weight is 0 (--cmfm, --stfd, --tcd, --camera, --supervised): nothing to train"));

@@ -260,4 +260,31 @@ fn renamed_flags_keep_their_old_spelling_with_a_warning() {
     assert!(said.contains("--resolution is deprecated") && said.contains("--sensor"), "{said}");
     let intrinsics = std::fs::read_to_string(out_dir.join("intrinsics.toml")).unwrap();
     assert!(intrinsics.contains("width = 64") && intrinsics.contains("height = 48"), "{intrinsics}");
+
+    // `model run --config` (a network config) is now --model-config, as in reconstruct and
+    // train-teacher, where --config is a settings file; the tiny fixture's config.json with its
+    // weights runs either way.
+    let fx = shared().join("fixtures/vggt-tiny-a");
+    let outputs: Vec<Vec<u8>> = ["--model-config", "--config"]
+        .iter()
+        .map(|flag| {
+            let out = tmp.path().join(format!("pred{flag}.safetensors"));
+            let r = bin()
+                .args(["model", "run", "--weights"])
+                .arg(fx.join("weights.safetensors"))
+                .arg(flag)
+                .arg(fx.join("config.json"))
+                .arg("--input")
+                .arg(fx.join("input.safetensors"))
+                .arg("--out")
+                .arg(&out)
+                .output()
+                .unwrap();
+            let said = String::from_utf8_lossy(&r.stderr);
+            assert!(r.status.success(), "{flag}: {said}");
+            assert_eq!(said.contains("--config is deprecated"), *flag == "--config", "{flag}: {said}");
+            std::fs::read(&out).unwrap()
+        })
+        .collect();
+    assert!(outputs[0] == outputs[1], "--config and --model-config ran different models");
 }
