@@ -372,3 +372,68 @@ fn tracking_the_street_keeps_exact_cameras_in_place() {
     let ate = eval["trajectory"]["ate"].as_f64().unwrap();
     assert!(ate < 0.002 * path, "ATE {ate:.4} of a {path:.2} m street: tracking moved the exact cameras");
 }
+
+/// A VGGT-demo `predictions.npz` written by numpy itself (`np.savez`, the demo's keys, dtypes
+/// and shapes: depth [S,H,W,1], depth_conf [S,H,W], extrinsic [S,3,4] camera-from-world,
+/// intrinsic [S,3,3], images [S,3,H,W], world_points [S,H,W,3], world_points_conf, pose_enc
+/// [S,9]) from samples/orbit's ground truth loads and fuses to that ground truth.
+#[test]
+fn a_numpy_written_vggt_npz_loads_and_fuses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = samples().join("orbit");
+    let npz = tmp.path().join("predictions.npz");
+    let times = tmp.path().join("times.txt");
+    // The ground truth as numpy reads it: depth/NNNNNN.npy, poses.txt (TUM, world-from-camera),
+    // intrinsics.toml, frames.txt (times).
+    let script = format!(
+        r#"
+import numpy as np, pathlib
+rec = pathlib.Path(r"{rec}")
+k = dict(l.split(" = ") for l in rec.joinpath("intrinsics.toml").read_text().splitlines() if " = " in l and not l.startswith("model"))
+fx, fy, cx, cy = (float(k[n]) for n in ("fx", "fy", "cx", "cy"))
+poses = np.loadtxt(rec / "poses.txt")
+times = [int(l.split()[0]) for l in (rec / "frames.txt").read_text().splitlines()]
+depth, ext, intr, pts = [], [], [], []
+for i, p in enumerate(poses):
+    d = np.load(rec / "depth" / f"{{i:06d}}.npy").astype(np.float32)
+    d[~np.isfinite(d)] = 0
+    x, y, z, w = p[4:8]
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    e = np.concatenate([r.T, -r.T @ p[1:4, None]], axis=1)
+    h, wd = d.shape
+    v, u = np.mgrid[0:h, 0:wd]
+    cam = np.stack([(u - cx) / fx * d, (v - cy) / fy * d, d], -1)
+    pts.append(((cam - e[:, 3]) @ e[:, :3]).astype(np.float32))
+    depth.append(d[..., None]); ext.append(e.astype(np.float32))
+    intr.append(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float32))
+s = len(depth)
+np.savez(r"{npz}", depth=np.stack(depth), depth_conf=np.ones((s, h, wd), np.float32), extrinsic=np.stack(ext),
+         intrinsic=np.stack(intr), images=np.full((s, 3, h, wd), 0.5, np.float32), world_points=np.stack(pts),
+         world_points_conf=np.ones((s, h, wd), np.float32), pose_enc=np.zeros((s, 9), np.float32))
+pathlib.Path(r"{times}").write_text("\n".join(map(str, times[:s])) + "\n")
+print(s)
+"#,
+        rec = rec.display(),
+        npz = npz.display(),
+        times = times.display()
+    );
+    let frames: usize = evrecon_tests::python(&script).trim().parse().unwrap();
+    let cfg = tmp.path().join("run.toml");
+    std::fs::write(&cfg, "[fusion.consistency]\nmin_views = 0\n").unwrap();
+    for poses in ["head", "point-map"] {
+        let out_dir = tmp.path().join(poses);
+        ok(&run(
+            &["reconstruct", "-q", "--no-rrd", "--conf-percentile", "0", "--poses", poses, "--config"],
+            &[&cfg, Path::new("--predictions"), &npz, Path::new("--frame-times"), &times, Path::new("--out"), &out_dir],
+        ));
+        let eval = run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &rec]);
+        ok(&eval);
+        let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+        assert_eq!(eval["frames_matched"], frames, "--poses {poses}");
+        assert!(eval["trajectory"]["ate"].as_f64().unwrap() < 1e-3, "--poses {poses}: {}", eval["trajectory"]);
+        assert!(eval["depth"]["absrel"].as_f64().unwrap() < 1e-4, "--poses {poses}: {}", eval["depth"]);
+        assert!(eval["geometry"]["fscore"].as_f64().unwrap() > 0.95, "--poses {poses}: {}", eval["geometry"]);
+    }
+}

@@ -45,3 +45,23 @@ pub fn peak_rss_mib() -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     status.lines().find(|l| l.starts_with("VmHWM")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN) / 1024.0
 }
+
+/// The independent readers' folder, `target/validators/` (Python venv with plyfile, pycolmap,
+/// numpy, rerun; Node with the glTF validator), panicking with how to install it when absent.
+pub fn validators_dir() -> PathBuf {
+    let dir = workspace_dir().join("target/validators");
+    assert!(
+        dir.join("venv/bin/python").is_file() && dir.join("node/validate.js").is_file(),
+        "the independent readers are not installed in {}: run `scripts/install-validators` (needs PyPI and npm)",
+        dir.display()
+    );
+    dir
+}
+
+/// Runs a Python script with the validators' interpreter; its stdout (panics with its output
+/// when it fails).
+pub fn python(script: &str) -> String {
+    let out = std::process::Command::new(validators_dir().join("venv/bin/python")).arg("-c").arg(script).output().expect("run python");
+    assert!(out.status.success(), "python failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}

@@ -16,19 +16,11 @@ use evrecon_export::ply::{PlyEncoding, write_mesh, write_point_cloud};
 use evrecon_export::predictions::{read_predictions, write_predictions};
 
 fn validators() -> PathBuf {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/validators");
-    assert!(
-        dir.join("venv/bin/python").is_file() && dir.join("node/validate.js").is_file(),
-        "the independent readers are not installed in {}: run `scripts/install-validators` (needs PyPI and npm)",
-        dir.display()
-    );
-    dir
+    evrecon_tests::validators_dir()
 }
 
 fn python(script: &str) -> String {
-    let out = Command::new(validators().join("venv/bin/python")).arg("-c").arg(script).output().expect("run python");
-    assert!(out.status.success(), "python failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    evrecon_tests::python(script)
 }
 
 /// The orbit sample's GT frames, a cloud back-projected from every 3rd pixel, and the GT mesh.
