@@ -8,6 +8,9 @@
 //! frame's pose fitted onto its point map.
 //!
 //! `cargo bench -p evrecon-recon --bench fusion` (RAYON_NUM_THREADS sets the threads).
+//! With `EVRECON_OPEN3D_PYTHON=path/to/python` (a Python with `open3d` and `numpy`) the bench
+//! writes its frames as a depth folder and times Open3D on exactly those frames in the same
+//! run (`open3d_fusion.py`, OMP_NUM_THREADS = the rayon threads): the last column.
 
 use std::time::Instant;
 
@@ -65,6 +68,31 @@ fn corridor_frames(n: usize, w: u32, h: u32) -> Vec<FrameGeometry> {
         .collect()
 }
 
+/// Writes the frames as a depth folder (depth/NNNNNN.npy, poses.txt, intrinsics.toml) and
+/// times Open3D on it with `python` (see the module); the script's JSON line.
+fn open3d_on(frames: &[FrameGeometry], python: &std::path::Path) -> serde_json::Value {
+    let dir = tempfile::tempdir().expect("a temporary folder");
+    std::fs::create_dir_all(dir.path().join("depth")).unwrap();
+    let mut tum = String::new();
+    for (i, f) in frames.iter().enumerate() {
+        let mut file = std::io::BufWriter::new(std::fs::File::create(dir.path().join(format!("depth/{i:06}.npy"))).unwrap());
+        evrecon_core::sim_folder::write_npy_f32(&mut file, &f.depth, f.height(), f.width()).unwrap();
+        tum.push_str(&evrecon_core::geometry::tum_line(f.t_us, &f.world_from_cam()));
+    }
+    std::fs::write(dir.path().join("poses.txt"), tum).unwrap();
+    let c = &frames[0].camera;
+    std::fs::write(dir.path().join("intrinsics.toml"), format!("width = {}\nheight = {}\nfx = {}\nfy = {}\ncx = {}\ncy = {}\n", c.width, c.height, c.fx, c.fy, c.cx, c.cy)).unwrap();
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/open3d_fusion.py");
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .arg(dir.path())
+        .env("OMP_NUM_THREADS", rayon::current_num_threads().to_string())
+        .output()
+        .expect("run the Open3D script");
+    assert!(out.status.success(), "the Open3D script failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("the Open3D script's JSON line")
+}
+
 fn main() {
     // `-- voxel tsdf check outliers` runs only the named stages (for profiling one).
     let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
@@ -72,14 +100,24 @@ fn main() {
     println!("rayon threads: {}", rayon::current_num_threads());
     let frames = corridor_frames(240, 504, 252);
     let pixels: usize = frames.iter().map(|f| f.depth.len()).sum();
-    println!("| stage | seconds | input points/s | output | Open3D anchor s |");
+    let open3d = std::env::var_os("EVRECON_OPEN3D_PYTHON").map(|python| open3d_on(&frames, std::path::Path::new(&python)));
+    let open3d_cell = |key: &str, fallback: &str| -> String {
+        match &open3d {
+            Some(v) => format!("{:.2} (Open3D {}, {} threads, same frames)", v[key].as_f64().unwrap_or(f64::NAN), v["open3d"].as_str().unwrap_or("?"), rayon::current_num_threads()),
+            None => format!("{fallback} (anchor, another scene)"),
+        }
+    };
+    if let Some(v) = &open3d {
+        println!("Open3D output: {} points after voxels, {} triangles", v["points"], v["triangles"]);
+    }
+    println!("| stage | seconds | input points/s | output | Open3D s |");
     println!("|---|---|---|---|---|");
     let plain = FusionOptions { conf_percentile: 0.0, consistency: None, outliers: None, voxel: Some(0.02), ..Default::default() };
     if run("voxel") {
         let t = Instant::now();
         let (cloud, _) = fuse(&frames, &plain, |_| {});
         let s = t.elapsed().as_secs_f64();
-        println!("| back-projection + 2 cm voxel averaging | {s:.2} | {:.1} M | {} points | 3.9 |", pixels as f64 / s / 1e6, cloud.len());
+        println!("| back-projection + 2 cm voxel averaging | {s:.2} | {:.1} M | {} points | {} |", pixels as f64 / s / 1e6, cloud.len(), open3d_cell("voxel_s", "3.9"));
     }
     if run("tsdf") {
         let t = Instant::now();
@@ -89,10 +127,11 @@ fn main() {
         let mesh = vol.extract_mesh();
         let s = t.elapsed().as_secs_f64();
         println!(
-            "| TSDF integration ({ti:.2} s) + marching cubes | {s:.2} | {:.1} M | {} triangles, {} blocks | 4.1 |",
+            "| TSDF integration ({ti:.2} s) + marching cubes | {s:.2} | {:.1} M | {} triangles, {} blocks | {} |",
             pixels as f64 / s / 1e6,
             mesh.triangles.len(),
-            vol.block_count()
+            vol.block_count(),
+            open3d_cell("tsdf_s", "4.1")
         );
     }
     if run("icp") {
