@@ -24,7 +24,7 @@ fn main() {
         std::process::exit(1);
     }
     let street = evrecon_tests::sample("street");
-    let mut source = events::open(&street.join("events.raw")).expect("samples/street/events.raw");
+    let mut source = events::open(street.join("events.raw")).expect("samples/street/events.raw");
     let geometry = source.info().geometry.expect("EVT3 header has the geometry");
     let all = source.read_all().expect("decode the street sample");
     let span = all.t.last().copied().unwrap_or(0) - all.t.first().copied().unwrap_or(0) + 1;

@@ -91,7 +91,7 @@ pub fn batch(args: BatchArgs, quiet: bool) -> anyhow::Result<()> {
             rows.push(json!({ "recording": stem, "status": "failed", "seconds": seconds, "frames": summary["frames"], "points": 0, "warnings": warnings, "error": format!("no points: {reason}") }));
         } else {
             failed += 1;
-            let said = String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.contains("error")).last().map(|l| l.trim().to_string());
+            let said = String::from_utf8_lossy(&out.stderr).lines().rfind(|l| l.contains("error")).map(|l| l.trim().to_string());
             let err = said.unwrap_or_else(|| killed_by(&out.status).unwrap_or_else(|| "failed".into()));
             rows.push(json!({ "recording": stem, "status": "failed", "exit_code": out.status.code(), "seconds": seconds, "error": err }));
         }

@@ -39,7 +39,7 @@ pub enum Command {
     /// The whole job: a recording (or a simulator folder) to event frames, network chunks,
     /// aligned trajectory, fused point cloud and mesh, written as PLY, GLB, rerun .rrd,
     /// COLMAP, predictions.safetensors, poses.txt and report.json.
-    Reconstruct(ReconstructArgs),
+    Reconstruct(Box<ReconstructArgs>),
     /// Reconstruct every recording (and simulator folder) in a folder, one output folder and
     /// report each plus a summary table; a failure in one does not stop the others.
     Batch(BatchArgs),

@@ -143,26 +143,27 @@ fn evaluate_output(
     // Geometry: the fused cloud mapped into GT coordinates by the trajectory alignment.
     let cloud_path = pred_dir.join("scene.ply");
     let mesh_path = sim.dir.join("mesh.ply");
-    if cloud_path.is_file() && mesh_path.is_file() {
-        if let Some(sim3) = traj.as_ref().map(|t| t.alignment) {
-            let cloud = TriangleMesh::read_vertices(&cloud_path).map_err(|e| user_error(e.to_string()))?;
-            let gt_mesh = TriangleMesh::read(&mesh_path).map_err(|e| user_error(e.to_string()))?;
-            let pts: Vec<[f32; 3]> = cloud
-                .vertices
-                .iter()
-                .map(|v| {
-                    let p = sim3 * nalgebra::Point3::new(v[0] as f64, v[1] as f64, v[2] as f64);
-                    [p.x as f32, p.y as f32, p.z as f32]
-                })
-                .collect();
-            let gt_frames: Vec<FrameGeometry> = pairs.iter().map(|(_, g)| g.clone()).collect();
-            let samples = visible_samples(&gt_frames, args.tau / 2.0);
-            if let Some(g) = geometry_metrics(&pts, &gt_mesh, &samples, args.tau) {
-                out.insert(
+    if cloud_path.is_file()
+        && mesh_path.is_file()
+        && let Some(sim3) = traj.as_ref().map(|t| t.alignment)
+    {
+        let cloud = TriangleMesh::read_vertices(&cloud_path).map_err(|e| user_error(e.to_string()))?;
+        let gt_mesh = TriangleMesh::read(&mesh_path).map_err(|e| user_error(e.to_string()))?;
+        let pts: Vec<[f32; 3]> = cloud
+            .vertices
+            .iter()
+            .map(|v| {
+                let p = sim3 * nalgebra::Point3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+                [p.x as f32, p.y as f32, p.z as f32]
+            })
+            .collect();
+        let gt_frames: Vec<FrameGeometry> = pairs.iter().map(|(_, g)| g.clone()).collect();
+        let samples = visible_samples(&gt_frames, args.tau / 2.0);
+        if let Some(g) = geometry_metrics(&pts, &gt_mesh, &samples, args.tau) {
+            out.insert(
                     "geometry".into(),
                     json!({ "accuracy": g.accuracy, "completeness": g.completeness, "chamfer": g.chamfer, "precision": g.precision, "recall": g.recall, "fscore": g.fscore, "tau": g.tau }),
                 );
-            }
         }
     }
     let own: Vec<FrameGeometry> = pairs.iter().map(|(p, _)| p.clone()).collect();

@@ -83,7 +83,7 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Frames(args) => frames::frames(args, quiet),
         Command::Model(cmd) => model_cmd::model(cmd, quiet),
         Command::Simulate(args) => simulate::simulate(args, quiet),
-        Command::Reconstruct(args) => reconstruct::reconstruct(args, quiet),
+        Command::Reconstruct(args) => reconstruct::reconstruct(*args, quiet),
         Command::Eval(args) => eval::eval(args),
         Command::Batch(args) => batch::batch(args, quiet),
         Command::TrainTeacher(args) => train::train_teacher(args, quiet),

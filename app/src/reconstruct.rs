@@ -192,20 +192,20 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
     if s.chunk < 2 || s.overlap == 0 || s.overlap >= s.chunk {
         return Err(user_error(format!("--chunk {} / --overlap {}: need chunk >= 2 and 1 <= overlap < chunk", s.chunk, s.overlap)));
     }
-    if let Some(p) = s.conf_percentile {
-        if !(0.0..100.0).contains(&p) {
-            return Err(user_error(format!("--conf-percentile {p} must be in [0, 100)")));
-        }
+    if let Some(p) = s.conf_percentile
+        && !(0.0..100.0).contains(&p)
+    {
+        return Err(user_error(format!("--conf-percentile {p} must be in [0, 100)")));
     }
-    if let Some(k) = s.scale {
-        if !(k > 0.0 && k.is_finite()) {
-            return Err(user_error(format!("--scale {k} must be a positive number")));
-        }
+    if let Some(k) = s.scale
+        && !(k > 0.0 && k.is_finite())
+    {
+        return Err(user_error(format!("--scale {k} must be a positive number")));
     }
-    if let Some(v) = s.voxel {
-        if !(v >= 0.0 && v.is_finite()) {
-            return Err(user_error(format!("--voxel {v} must be >= 0 (0 = no downsampling)")));
-        }
+    if let Some(v) = s.voxel
+        && !(v >= 0.0 && v.is_finite())
+    {
+        return Err(user_error(format!("--voxel {v} must be >= 0 (0 = no downsampling)")));
     }
     if s.threads == Some(0) {
         return Err(user_error("--threads 0: give at least 1 (leave it out for all cores)"));
@@ -283,10 +283,10 @@ pub fn default_model_dir() -> Option<PathBuf> {
         return p.join(evrecon_model::CONFIG_FILE).is_file().then_some(p);
     }
     let mut candidates = Vec::new();
-    if let Ok(exe) = std::env::current_exe() {
-        if let Some(root) = exe.parent().and_then(Path::parent).and_then(Path::parent) {
-            candidates.push(root.join(SHIPPED_MODEL));
-        }
+    if let Ok(exe) = std::env::current_exe()
+        && let Some(root) = exe.parent().and_then(Path::parent).and_then(Path::parent)
+    {
+        candidates.push(root.join(SHIPPED_MODEL));
     }
     candidates.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(SHIPPED_MODEL));
     candidates.into_iter().find(|d| d.join(evrecon_model::CONFIG_FILE).is_file())
@@ -597,7 +597,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
 /// Every k-th point so that at most `max` remain (COLMAP tracks cost points x frames).
 fn subsample(cloud: &evrecon_core::geometry::PointCloud, max: usize) -> evrecon_core::geometry::PointCloud {
     let step = cloud.len().div_ceil(max.max(1)).max(1);
-    let pick = |i: usize| i % step == 0;
+    let pick = |i: usize| i.is_multiple_of(step);
     let keep: Vec<bool> = (0..cloud.len()).map(pick).collect();
     let mut c = cloud.clone();
     c.retain_mask(&keep);
@@ -771,7 +771,7 @@ fn run_network(
     bar.finish_and_clear();
     let links = std::mem::take(&mut chainer.links);
     emit(chainer.finish(), &mut images)?;
-    let cropped = builder.dropped_outside as u64;
+    let cropped = builder.dropped_outside;
     warnings.extend(crate::cli::damage_warnings(&windows));
     Ok(NetworkRun { links, poses: pose_reports, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height] })
 }
@@ -1070,17 +1070,17 @@ fn from_prediction_files(
             }
             None => file_times,
         };
-        if let Some(t) = &own {
-            if let Some(k) = (1..t.len()).find(|&k| t[k] <= t[k - 1]) {
-                return Err(user_error(format!(
-                    "--frame-times: the times of {} are not increasing ({} then {} at its frames {} and {})",
-                    file.display(),
-                    t[k - 1],
-                    t[k],
-                    k - 1,
-                    k
-                )));
-            }
+        if let Some(t) = &own
+            && let Some(k) = (1..t.len()).find(|&k| t[k] <= t[k - 1])
+        {
+            return Err(user_error(format!(
+                "--frame-times: the times of {} are not increasing ({} then {} at its frames {} and {})",
+                file.display(),
+                t[k - 1],
+                t[k],
+                k - 1,
+                k
+            )));
         }
         // Shared frames: the longest tail of the previous chunk whose times begin this one,
         // else --overlap.
@@ -1107,10 +1107,10 @@ fn from_prediction_files(
         net_size = frames.first().map(|f| [f.camera.width, f.camera.height]).unwrap_or(net_size);
         loaded.push((file.clone(), frames, maps, shared));
     }
-    if let Some(t) = times {
-        if next_time != t.len() {
-            return Err(user_error(format!("--frame-times holds {} times but the files have {next_time} frames", t.len())));
-        }
+    if let Some(t) = times
+        && next_time != t.len()
+    {
+        return Err(user_error(format!("--frame-times holds {} times but the files have {next_time} frames", t.len())));
     }
     let count = loaded.len();
     for k in 0..count {

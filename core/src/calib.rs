@@ -110,7 +110,7 @@ impl Distortion {
                         break;
                     }
                 }
-                if !th.is_finite() || th >= std::f64::consts::FRAC_PI_2 || th < 0.0 {
+                if !th.is_finite() || !(0.0..std::f64::consts::FRAC_PI_2).contains(&th) {
                     return None;
                 }
                 let r = th.tan();
@@ -191,13 +191,13 @@ impl CameraModel {
         if self.width == 0 || self.height == 0 || self.width > 16384 || self.height > 16384 {
             return Err(bad(format!("resolution {}x{} is impossible", self.width, self.height)));
         }
-        if let Some((w, h)) = sensor {
-            if (w, h) != (self.width, self.height) {
-                return Err(bad(format!(
-                    "calibration is for a {}x{} sensor but the recording is {w}x{h}; pass the calibration of this camera",
-                    self.width, self.height
-                )));
-            }
+        if let Some((w, h)) = sensor
+            && (w, h) != (self.width, self.height)
+        {
+            return Err(bad(format!(
+                "calibration is for a {}x{} sensor but the recording is {w}x{h}; pass the calibration of this camera",
+                self.width, self.height
+            )));
         }
         Ok(())
     }

@@ -81,10 +81,10 @@ impl FrameGeometry {
                 self.height()
             ));
         }
-        if let Some(c) = &self.colors {
-            if c.len() != n {
-                return Err(format!("frame {}: {} colours for {n} pixels", self.index, c.len()));
-            }
+        if let Some(c) = &self.colors
+            && c.len() != n
+        {
+            return Err(format!("frame {}: {} colours for {n} pixels", self.index, c.len()));
         }
         if self.confidence.iter().any(|c| c.is_nan() || *c < 0.0) {
             return Err(format!("frame {}: confidence has NaN or negative values", self.index));

@@ -82,10 +82,10 @@ impl TriangleMesh {
         if self.vertices.iter().flatten().any(|v| !v.is_finite()) {
             return Err("a vertex coordinate is not finite".into());
         }
-        if let Some(c) = &self.colors {
-            if c.len() != self.vertices.len() {
-                return Err("colour count differs from vertex count".into());
-            }
+        if let Some(c) = &self.colors
+            && c.len() != self.vertices.len()
+        {
+            return Err("colour count differs from vertex count".into());
         }
         Ok(())
     }
@@ -246,24 +246,6 @@ impl TriangleMesh {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn ply_round_trip() {
-        let mesh = TriangleMesh {
-            vertices: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5]],
-            triangles: vec![[0, 1, 2]],
-            colors: Some(vec![[255, 0, 0], [0, 255, 0], [0, 0, 255]]),
-        };
-        let dir = tempfile::tempdir().unwrap();
-        let p = dir.path().join("m.ply");
-        mesh.write_ply(&mut std::fs::File::create(&p).unwrap()).unwrap();
-        assert_eq!(TriangleMesh::read(&p).unwrap(), mesh);
-    }
-}
-
 /// Every TRIANGLES primitive of a glTF 2.0 / GLB file's default scene, with node transforms
 /// applied and COLOR_0 as vertex colours. Buffers: the GLB's binary chunk or external files
 /// beside a .gltf (embedded base64 data URIs are not read).
@@ -413,4 +395,22 @@ fn transform_point(m: &[[f32; 4]; 4], p: [f32; 3]) -> [f32; 3] {
         *o = m[0][r] * p[0] + m[1][r] * p[1] + m[2][r] * p[2] + m[3][r];
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ply_round_trip() {
+        let mesh = TriangleMesh {
+            vertices: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5]],
+            triangles: vec![[0, 1, 2]],
+            colors: Some(vec![[255, 0, 0], [0, 255, 0], [0, 0, 255]]),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.ply");
+        mesh.write_ply(&mut std::fs::File::create(&p).unwrap()).unwrap();
+        assert_eq!(TriangleMesh::read(&p).unwrap(), mesh);
+    }
 }

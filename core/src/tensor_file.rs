@@ -110,34 +110,6 @@ impl Drop for FrameTensorWriter {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn round_trips_through_the_safetensors_crate() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("f.safetensors");
-        let mut w = FrameTensorWriter::create(&path, "frames", &[3, 2, 2]).unwrap();
-        w.set_metadata("repr", "tencode");
-        for i in 0..5 {
-            let data: Vec<f32> = (0..12).map(|k| (i * 12 + k) as f32).collect();
-            w.push(&data, &[("t_start_us", i as i64 * 10), ("t_end_us", i as i64 * 10 + 10)]).unwrap();
-        }
-        w.finish().unwrap();
-        let bytes = std::fs::read(&path).unwrap();
-        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let f = st.tensor("frames").unwrap();
-        assert_eq!(f.shape(), &[5, 3, 2, 2]);
-        let vals: Vec<f32> = f.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
-        assert_eq!(vals, (0..60).map(|v| v as f32).collect::<Vec<_>>());
-        let t = st.tensor("t_end_us").unwrap();
-        assert_eq!(t.data()[8 * 4..8 * 4 + 8], 50i64.to_le_bytes());
-        let entries: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
-        assert_eq!(entries.len(), 1, "no spool or partial file left: {entries:?}");
-    }
-}
-
 /// The start of a safetensors file (u64 header length, then the JSON header padded with
 /// spaces so the data starts 8-byte aligned, as the reference writer does) for tensors laid
 /// out back to back in `tensors` order: `(name, dtype, shape)`, dtype `U8`, `F32`, `F64` or `I64`.
@@ -173,4 +145,32 @@ pub fn safetensors_prefix(metadata: &BTreeMap<String, String>, tensors: &[(&str,
 /// half-written file under the final name. The error names the file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
     crate::atomic::write_bytes(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_through_the_safetensors_crate() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.safetensors");
+        let mut w = FrameTensorWriter::create(&path, "frames", &[3, 2, 2]).unwrap();
+        w.set_metadata("repr", "tencode");
+        for i in 0..5 {
+            let data: Vec<f32> = (0..12).map(|k| (i * 12 + k) as f32).collect();
+            w.push(&data, &[("t_start_us", i as i64 * 10), ("t_end_us", i as i64 * 10 + 10)]).unwrap();
+        }
+        w.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let f = st.tensor("frames").unwrap();
+        assert_eq!(f.shape(), &[5, 3, 2, 2]);
+        let vals: Vec<f32> = f.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+        assert_eq!(vals, (0..60).map(|v| v as f32).collect::<Vec<_>>());
+        let t = st.tensor("t_end_us").unwrap();
+        assert_eq!(t.data()[8 * 4..8 * 4 + 8], 50i64.to_le_bytes());
+        let entries: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(entries.len(), 1, "no spool or partial file left: {entries:?}");
+    }
 }

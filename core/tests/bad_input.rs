@@ -207,7 +207,7 @@ proptest! {
         let (path, format) = fixtures()[which].clone();
         let mut bytes = std::fs::read(&path).unwrap();
         // Keep files small enough to decode quickly.
-        let keep = ((bytes.len() as f64 * cut) as usize).min(300_000).max(1);
+        let keep = ((bytes.len() as f64 * cut) as usize).clamp(1, 300_000);
         bytes.truncate(if format == Format::Dsec || format == Format::Mvsec || format == Format::Monash { bytes.len() } else { keep });
         for (pos, val) in flips {
             let i = (pos * bytes.len() as f64) as usize % bytes.len();

@@ -81,7 +81,11 @@ fn open3d_on(frames: &[FrameGeometry], python: &std::path::Path) -> serde_json::
     }
     std::fs::write(dir.path().join("poses.txt"), tum).unwrap();
     let c = &frames[0].camera;
-    std::fs::write(dir.path().join("intrinsics.toml"), format!("width = {}\nheight = {}\nfx = {}\nfy = {}\ncx = {}\ncy = {}\n", c.width, c.height, c.fx, c.fy, c.cx, c.cy)).unwrap();
+    std::fs::write(
+        dir.path().join("intrinsics.toml"),
+        format!("width = {}\nheight = {}\nfx = {}\nfy = {}\ncx = {}\ncy = {}\n", c.width, c.height, c.fx, c.fy, c.cx, c.cy),
+    )
+    .unwrap();
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/open3d_fusion.py");
     let out = std::process::Command::new(python)
         .arg(script)
@@ -103,7 +107,12 @@ fn main() {
     let open3d = std::env::var_os("EVRECON_OPEN3D_PYTHON").map(|python| open3d_on(&frames, std::path::Path::new(&python)));
     let open3d_cell = |key: &str, fallback: &str| -> String {
         match &open3d {
-            Some(v) => format!("{:.2} (Open3D {}, {} threads, same frames)", v[key].as_f64().unwrap_or(f64::NAN), v["open3d"].as_str().unwrap_or("?"), rayon::current_num_threads()),
+            Some(v) => format!(
+                "{:.2} (Open3D {}, {} threads, same frames)",
+                v[key].as_f64().unwrap_or(f64::NAN),
+                v["open3d"].as_str().unwrap_or("?"),
+                rayon::current_num_threads()
+            ),
             None => format!("{fallback} (anchor, another scene)"),
         }
     };
@@ -117,7 +126,12 @@ fn main() {
         let t = Instant::now();
         let (cloud, _) = fuse(&frames, &plain, |_| {});
         let s = t.elapsed().as_secs_f64();
-        println!("| back-projection + 2 cm voxel averaging | {s:.2} | {:.1} M | {} points | {} |", pixels as f64 / s / 1e6, cloud.len(), open3d_cell("voxel_s", "3.9"));
+        println!(
+            "| back-projection + 2 cm voxel averaging | {s:.2} | {:.1} M | {} points | {} |",
+            pixels as f64 / s / 1e6,
+            cloud.len(),
+            open3d_cell("voxel_s", "3.9")
+        );
     }
     if run("tsdf") {
         let t = Instant::now();

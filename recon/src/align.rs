@@ -194,7 +194,7 @@ pub fn plan_chunks(n: usize, chunk: usize, overlap: usize) -> Result<Vec<Range<u
         return Err(format!("overlap ({overlap}) must be smaller than the chunk length ({chunk})"));
     }
     if n <= chunk {
-        return Ok(vec![0..n]);
+        return Ok(std::iter::once(0..n).collect());
     }
     let step = chunk - overlap;
     let count = (n - overlap).div_ceil(step);
@@ -372,7 +372,7 @@ impl ChunkChainer {
             for v in 0..a.height() {
                 for u in 0..a.width() {
                     counter += 1;
-                    if counter % stride != 0 {
+                    if !counter.is_multiple_of(stride) {
                         continue;
                     }
                     let i = v * a.width() + u;

@@ -181,7 +181,7 @@ pub fn constant_velocity_ate(gt_world_from_cam: &[Isometry3<f64>]) -> Option<f64
 pub fn shuffle_pixels(channels: &mut [f32], pixels: usize, seed: u64) {
     use rand::SeedableRng;
     use rand::seq::SliceRandom;
-    assert!(pixels > 0 && channels.len() % pixels == 0, "channels x pixels");
+    assert!(pixels > 0 && channels.len().is_multiple_of(pixels), "channels x pixels");
     let mut perm: Vec<usize> = (0..pixels).collect();
     perm.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
     for plane in channels.chunks_mut(pixels) {

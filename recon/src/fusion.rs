@@ -283,11 +283,11 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
                 out.low_confidence += 1;
                 continue;
             }
-            if let Some([lo, hi]) = opts.depth_range {
-                if d < lo || d > hi {
-                    out.out_of_range += 1;
-                    continue;
-                }
+            if let Some([lo, hi]) = opts.depth_range
+                && (d < lo || d > hi)
+            {
+                out.out_of_range += 1;
+                continue;
             }
             let mut depth_sum = d as f64;
             let mut agreeing = 0usize;

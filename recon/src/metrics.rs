@@ -72,10 +72,10 @@ pub fn depth_metrics(gt: &[f32], pred: &[f32], d_max: f32, cutoff: Option<f32>, 
         if !(p > 0.0 && p < m && tv > 0.0 && tv < m) {
             continue;
         }
-        if let Some(c) = cutoff {
-            if !(tv < c as f64) {
-                continue;
-            }
+        if let Some(c) = cutoff
+            && !(tv < c as f64)
+        {
+            continue;
         }
         n += 1;
         let e = (tv - p).abs();

@@ -408,7 +408,6 @@ impl TsdfVolume {
             vertices: Vec::with_capacity(triangles / 2 + 16),
             triangles: Vec::with_capacity(triangles),
             colors: Some(Vec::with_capacity(triangles / 2 + 16)),
-            ..Default::default()
         };
         let mut vertex_of: HashMap<EdgeKey, u32, FixedState> = HashMap::with_capacity_and_hasher(triangles / 2 + 16, FixedState::default());
         for tris in per_block {

@@ -44,7 +44,7 @@ struct Builder {
 
 impl Builder {
     fn view(&mut self, bytes: &[u8], stride: Option<usize>, target: json::buffer::Target) -> json::Index<json::buffer::View> {
-        while self.bin.len() % 4 != 0 {
+        while !self.bin.len().is_multiple_of(4) {
             self.bin.push(0);
         }
         let offset = self.bin.len();
@@ -228,7 +228,7 @@ fn build(content: &GlbContent) -> Result<(Vec<u8>, Vec<u8>), String> {
     }
     let scene = b.root.push(json::Scene { extensions: None, extras: Default::default(), name: Some("evrecon".into()), nodes });
     b.root.scene = Some(scene);
-    while b.bin.len() % 4 != 0 {
+    while !b.bin.len().is_multiple_of(4) {
         b.bin.push(0);
     }
     b.root.push(json::Buffer { byte_length: USize64(b.bin.len() as u64), name: None, uri: None, extensions: None, extras: Default::default() });

@@ -252,10 +252,10 @@ pub fn read_vggt_npz(path: &Path, frame_times: Option<&[i64]>) -> Result<(Vec<Fr
     if let Some((s, _)) = &world_points_conf {
         expect("world_points_conf", s, &[n, h, w])?;
     }
-    if let Some(t) = frame_times {
-        if t.len() != n {
-            return Err(err(format!("holds {n} frames but {} frame times were given", t.len())));
-        }
+    if let Some(t) = frame_times
+        && t.len() != n
+    {
+        return Err(err(format!("holds {n} frames but {} frame times were given", t.len())));
     }
     let px = h * w;
     let mut frames = Vec::with_capacity(n);

@@ -127,7 +127,7 @@ fn glb_passes_the_khronos_validator_and_reads_back() {
     write_glb(&capped, &GlbContent { max_points: Some(1000), ..content }).unwrap();
     let g = gltf::Gltf::from_slice(&std::fs::read(&capped).unwrap()).unwrap();
     let n = g.nodes().next().unwrap().mesh().unwrap().primitives().next().unwrap().get(&gltf::Semantic::Positions).unwrap().count();
-    assert!(n <= 1000 && n >= 900, "{n} points for --max-points 1000");
+    assert!((900..=1000).contains(&n), "{n} points for --max-points 1000");
     // Our mesh reader (the simulator's `--scene FILE.glb`) reads the mesh node back, skipping
     // points and lines; coordinates come back in glTF's y-up frame.
     let back = TriangleMesh::read(&path).unwrap();

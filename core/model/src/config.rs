@@ -313,13 +313,13 @@ impl VggtConfig {
     /// Checks what the architecture requires of the sizes; the error says which.
     pub fn validate(&self) -> Result<(), String> {
         let c = self.embed_dim;
-        if c % self.dino.num_heads != 0 || c % self.aggregator.num_heads != 0 {
+        if !c.is_multiple_of(self.dino.num_heads) || !c.is_multiple_of(self.aggregator.num_heads) {
             return Err(format!("embed_dim {c} is not divisible by the number of heads"));
         }
-        if self.aggregator.rope_freq > 0.0 && (c / self.aggregator.num_heads) % 4 != 0 {
+        if self.aggregator.rope_freq > 0.0 && !(c / self.aggregator.num_heads).is_multiple_of(4) {
             return Err("RoPE needs a head dimension divisible by 4".into());
         }
-        if (2 * c) % self.camera_head.num_heads != 0 {
+        if !(2 * c).is_multiple_of(self.camera_head.num_heads) {
             return Err("2 x embed_dim must be divisible by the camera head's heads".into());
         }
         if self.aggregator.aa_order != ["frame", "global"] || self.aggregator.aa_block_size != 1 {

@@ -254,14 +254,14 @@ impl SimpleBackend for RecordingBackend {
             return placeholder(s, dtype, dev);
         }
         let mut t = self.load_raw(name, dev)?.to_dtype(DType::F32)?;
-        if self.lora_mode == LoraMode::Merge {
-            if let Some(pair) = self.lora.as_ref().and_then(|l| l.pairs.get(name)) {
-                let delta = pair.b.to_dtype(DType::F32)?.matmul(&pair.a.to_dtype(DType::F32)?)?;
-                if delta.dims() != t.dims() {
-                    self.problems.lock().unwrap().push(format!("  LoRA {name}: B A is {:?}, the weight is {:?}", delta.dims(), t.dims()));
-                } else {
-                    t = (t + (delta * pair.scale)?)?;
-                }
+        if self.lora_mode == LoraMode::Merge
+            && let Some(pair) = self.lora.as_ref().and_then(|l| l.pairs.get(name))
+        {
+            let delta = pair.b.to_dtype(DType::F32)?.matmul(&pair.a.to_dtype(DType::F32)?)?;
+            if delta.dims() != t.dims() {
+                self.problems.lock().unwrap().push(format!("  LoRA {name}: B A is {:?}, the weight is {:?}", delta.dims(), t.dims()));
+            } else {
+                t = (t + (delta * pair.scale)?)?;
             }
         }
         t.to_dtype(dtype)
@@ -373,11 +373,11 @@ impl Checkpoint {
             let open = |key: Option<&str>| candle_core::pickle::PthTensors::new(path, key);
             let mut p = open(None).map_err(|e| err(format!("not a readable PyTorch state dict: {e}")))?;
             // A dict of a state dict and training state holds no tensors at its top level.
-            if p.tensor_infos().is_empty() {
-                if let Some((key, q)) = WRAPPER_KEYS.iter().find_map(|k| open(Some(k)).ok().filter(|q| !q.tensor_infos().is_empty()).map(|q| (k, q))) {
-                    taken.push(format!("the state dict under `{key}`"));
-                    p = q;
-                }
+            if p.tensor_infos().is_empty()
+                && let Some((key, q)) = WRAPPER_KEYS.iter().find_map(|k| open(Some(k)).ok().filter(|q| !q.tensor_infos().is_empty()).map(|q| (k, q)))
+            {
+                taken.push(format!("the state dict under `{key}`"));
+                p = q;
             }
             let shapes = p.tensor_infos().iter().map(|(k, i)| (k.clone(), i.layout.shape().dims().to_vec())).collect();
             (Source::Pth(p), shapes)

@@ -186,17 +186,15 @@ impl Bvh {
         let mut stack = [0u32; 64];
         let mut sp = 0usize;
         let mut node = 0u32;
-        if slab(&self.nodes[0].bounds, origin, inv, best.t).is_none() {
-            return None;
-        }
+        slab(&self.nodes[0].bounds, origin, inv, best.t)?;
         loop {
             let n = &self.nodes[node as usize];
             if n.count > 0 {
                 for i in n.first..n.first + n.count {
-                    if let Some(t) = intersect(&self.tris[i as usize], origin, dir) {
-                        if t < best.t {
-                            best = RayHit { t, triangle: self.ids[i as usize] };
-                        }
+                    if let Some(t) = intersect(&self.tris[i as usize], origin, dir)
+                        && t < best.t
+                    {
+                        best = RayHit { t, triangle: self.ids[i as usize] };
                     }
                 }
             } else {
@@ -290,10 +288,10 @@ mod tests {
     fn nearest(vertices: &[[f32; 3]], triangles: &[[u32; 3]], o: [f32; 3], d: [f32; 3]) -> Option<(f32, u32)> {
         let mut best: Option<(f32, u32)> = None;
         for (i, t) in triangles.iter().enumerate() {
-            if let Some(h) = intersect(&t.map(|k| vertices[k as usize]), o, d) {
-                if best.is_none_or(|(b, _)| h < b) {
-                    best = Some((h, i as u32));
-                }
+            if let Some(h) = intersect(&t.map(|k| vertices[k as usize]), o, d)
+                && best.is_none_or(|(b, _)| h < b)
+            {
+                best = Some((h, i as u32));
             }
         }
         best

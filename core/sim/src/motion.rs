@@ -214,7 +214,7 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
             let centre = Point3::from((lo.coords + hi.coords) / 2.0);
             let mut near = 0.0f64;
             for k in 0..2 {
-                let margin = (0.25 * (hi[k] - lo[k])).min(1.5).max(1e-3);
+                let margin = (0.25 * (hi[k] - lo[k])).clamp(1e-3, 1.5);
                 let gap = (p[k] - lo[k]).min(hi[k] - p[k]);
                 near = near.max((1.0 - gap / margin).clamp(0.0, 1.0));
             }

@@ -121,10 +121,11 @@ impl Decoder for Aedat2Decoder {
             for r in bytes.chunks_exact(8).take(n) {
                 let a = u32::from_be_bytes([r[0], r[1], r[2], r[3]]);
                 let raw_t = u32::from_be_bytes([r[4], r[5], r[6], r[7]]);
-                if let Some(last) = self.last_raw {
-                    if raw_t < last && last - raw_t > 1 << 31 {
-                        self.wraps += 1;
-                    }
+                if let Some(last) = self.last_raw
+                    && raw_t < last
+                    && last - raw_t > 1 << 31
+                {
+                    self.wraps += 1;
                 }
                 self.last_raw = Some(raw_t);
                 let t = raw_t as i64 + (self.wraps << 32);

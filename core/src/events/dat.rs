@@ -71,10 +71,11 @@ impl Decoder for DatDecoder {
                 let t = u32::from_le_bytes([r[0], r[1], r[2], r[3]]);
                 let w = u32::from_le_bytes([r[4], r[5], r[6], r[7]]);
                 // The 32-bit clock wraps after ~71.6 min; unwrap it so time keeps increasing.
-                if let Some(last) = self.last_raw {
-                    if t < last && last - t > 1 << 31 {
-                        self.wraps += 1;
-                    }
+                if let Some(last) = self.last_raw
+                    && t < last
+                    && last - t > 1 << 31
+                {
+                    self.wraps += 1;
                 }
                 self.last_raw = Some(t);
                 let t = t as i64 + (self.wraps << 32);

@@ -119,7 +119,7 @@ impl Geometry {
     /// Checks a claimed size against [`MAX_SENSOR_SIDE`].
     pub fn checked(width: u64, height: u64) -> Option<Geometry> {
         let max = MAX_SENSOR_SIDE as u64;
-        (width > 0 && height > 0 && width <= max && height <= max).then(|| Geometry { width: width as u16, height: height as u16 })
+        (width > 0 && height > 0 && width <= max && height <= max).then_some(Geometry { width: width as u16, height: height as u16 })
     }
 
     /// Parses `WxH` (also `W,H` or `W H`).
