@@ -210,6 +210,10 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
     if s.threads == Some(0) {
         return Err(user_error("--threads 0: give at least 1 (leave it out for all cores)"));
     }
+    // rayon starts every thread asked for: 2^64 - 1 of them brought a machine to a load of 6000.
+    if let Some(n) = s.threads.filter(|n| *n > MAX_THREADS) {
+        return Err(user_error(format!("--threads {n}: at most {MAX_THREADS} (leave it out for all cores)")));
+    }
     if s.max_points == Some(0) {
         return Err(user_error("--max-points 0: give at least 1 (leave it out for no cap)"));
     }
@@ -277,6 +281,9 @@ pub const SHIPPED_MODEL: &str = "samples/models/eventvggt-small";
 /// The model `reconstruct` runs when none is given: `EVRECON_MODEL` if set, else the shipped
 /// model of this checkout, looked up beside the binary (`target/<profile>/evrecon`) and at
 /// the path the binary was built from.
+/// The most worker threads a setting may ask for.
+pub const MAX_THREADS: usize = 1024;
+
 pub fn default_model_dir() -> Option<PathBuf> {
     if let Some(p) = std::env::var_os("EVRECON_MODEL") {
         let p = PathBuf::from(p);
