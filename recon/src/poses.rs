@@ -164,7 +164,7 @@ mod tests {
     use evrecon_core::calib::{CameraModel, Distortion};
     use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-    // ICP samples every 4th pixel and needs 100 pairs: 80 x 60 gives it 300.
+    // A small frame: the point-map fit and the agreement check need a few hundred pixels.
     const W: usize = 80;
     const H: usize = 60;
 
