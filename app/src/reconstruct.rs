@@ -210,7 +210,7 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
     if s.threads == Some(0) {
         return Err(user_error("--threads 0: give at least 1 (leave it out for all cores)"));
     }
-    // rayon starts every thread asked for: 2^64 - 1 of them brought a machine to a load of 6000.
+    // rayon starts every thread asked for: 2^64 - 1 of them drove a machine's load to thousands.
     if let Some(n) = s.threads.filter(|n| *n > MAX_THREADS) {
         return Err(user_error(format!("--threads {n}: at most {MAX_THREADS} (leave it out for all cores)")));
     }
@@ -278,12 +278,18 @@ pub const MODEL_SETTINGS: &str = "reconstruct.toml";
 /// Where the shipped model lives in a checkout (committed with its model card).
 pub const SHIPPED_MODEL: &str = "samples/models/eventvggt-small";
 
-/// The model `reconstruct` runs when none is given: `EVRECON_MODEL` if set, else the shipped
-/// model of this checkout, looked up beside the binary (`target/<profile>/evrecon`) and at
-/// the path the binary was built from.
 /// The most worker threads a setting may ask for.
 pub const MAX_THREADS: usize = 1024;
 
+/// A `--predictions` path that is one chunk of a chained run (a VGGT .npz or a depth folder),
+/// not a whole scene (our predictions.safetensors).
+fn is_chunk_input(p: &Path) -> bool {
+    p.is_dir() || p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz"))
+}
+
+/// The model `reconstruct` runs when none is given: `EVRECON_MODEL` if set, else the shipped
+/// model of this checkout, looked up beside the binary (`target/<profile>/evrecon`) and at
+/// the path the binary was built from.
 pub fn default_model_dir() -> Option<PathBuf> {
     if let Some(p) = std::env::var_os("EVRECON_MODEL") {
         let p = PathBuf::from(p);
@@ -345,7 +351,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let mut store = FrameStore::create(&staged.path().join(".frames.spill")).map_err(user_error)?;
     // A previous run's predictions.safetensors holds its frames after --scale: applying it again
     // would scale twice.
-    let already_scaled = from_files && !args.predictions.iter().any(|p| p.is_dir() || p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz")));
+    let already_scaled = from_files && !args.predictions.iter().any(|p| is_chunk_input(p));
     if already_scaled && s.scale.is_some() {
         warnings.push("--scale is not applied to a predictions.safetensors: its frames are as the run that wrote it scaled them".into());
     }
@@ -1022,9 +1028,7 @@ fn from_prediction_files(
     warnings: &mut Vec<String>,
     keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
 ) -> anyhow::Result<FilesRun> {
-    // .npz chunks and depth folders chain; a predictions.safetensors is a whole scene.
-    let is_chunk = |p: &Path| p.is_dir() || p.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz"));
-    if !files.iter().any(|p| is_chunk(p)) {
+    if !files.iter().any(|p| is_chunk_input(p)) {
         let [file] = files else {
             return Err(user_error("--predictions: give one predictions.safetensors (a whole scene), or .npz chunks / depth folders"));
         };
@@ -1039,7 +1043,7 @@ fn from_prediction_files(
         }
         return Ok(FilesRun { links: Vec::new(), poses: Vec::new(), chunks: 1, net_size: first });
     }
-    if let Some(p) = files.iter().find(|p| !is_chunk(p)) {
+    if let Some(p) = files.iter().find(|p| !is_chunk_input(p)) {
         return Err(user_error(format!(
             "{}: chunks must all be .npz files or depth folders (a predictions.safetensors is a whole scene: give it alone)",
             p.display()
