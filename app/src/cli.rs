@@ -323,6 +323,10 @@ pub struct ReconstructArgs {
     /// feature: README, "On a GPU").
     #[arg(long, default_value = "cpu")]
     pub device: crate::device::ComputeDevice,
+    /// Number format of the network's Linear layers: auto (bf16 where the CPU has AMX), f32
+    /// (parity with the reference), bf16.
+    #[arg(long, value_enum, default_value_t = crate::device::DtypeChoice::Auto)]
+    pub dtype: crate::device::DtypeChoice,
     /// Write at most this many points into scene.glb (PLY always has all).
     #[arg(long)]
     pub max_points: Option<usize>,
@@ -459,6 +463,10 @@ pub struct ModelRunArgs {
     /// Where the network runs: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: crate::device::ComputeDevice,
+    /// Number format of the network's Linear layers: auto (bf16 where the CPU has AMX), f32
+    /// (parity with the reference), bf16.
+    #[arg(long, value_enum, default_value_t = crate::device::DtypeChoice::Auto)]
+    pub dtype: crate::device::DtypeChoice,
 }
 
 /// `evrecon model bench`.
@@ -483,9 +491,17 @@ pub struct ModelBenchArgs {
     /// Where the network runs: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: crate::device::ComputeDevice,
+    /// Number format of the network's Linear layers: auto (bf16 where the CPU has AMX), f32
+    /// (parity with the reference), bf16.
+    #[arg(long, value_enum, default_value_t = crate::device::DtypeChoice::Auto)]
+    pub dtype: crate::device::DtypeChoice,
     /// Also write the result as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// With a precision other than f32: run once more in f32 and report the relative L2
+    /// error of depth, world points and pose encoding against it.
+    #[arg(long)]
+    pub against_f32: bool,
 }
 
 /// `evrecon model preprocess`.

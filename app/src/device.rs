@@ -61,6 +61,35 @@ impl ComputeDevice {
     }
 }
 
+/// `--dtype`: the number format of the network's Linear layers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum DtypeChoice {
+    /// bf16 where the CPU multiplies it natively (AMX), else f32.
+    #[default]
+    Auto,
+    /// f32 throughout: parity with the reference implementation.
+    F32,
+    /// bf16 x bf16 -> f32 products in the transformer's Linear layers (PyTorch autocast's
+    /// split: norms, softmax and residuals stay f32). Without AMX it runs, slower than f32.
+    Bf16,
+}
+
+impl DtypeChoice {
+    /// The precision to run with on `device`.
+    pub fn resolve(self, device: ComputeDevice) -> anyhow::Result<evrecon_model::Precision> {
+        use evrecon_model::Precision;
+        match (self, device) {
+            (DtypeChoice::F32, _) => Ok(Precision::F32),
+            (DtypeChoice::Auto, ComputeDevice::Cpu) => Ok(Precision::best_for_this_cpu()),
+            (DtypeChoice::Bf16, ComputeDevice::Cpu) => Ok(Precision::Bf16),
+            (DtypeChoice::Auto, ComputeDevice::Cuda(_)) => Ok(Precision::F32),
+            (DtypeChoice::Bf16, ComputeDevice::Cuda(_)) => Err(user_error(format!(
+                "--dtype bf16 --device {device}: the bf16 kernels are the CPU's (AMX); on CUDA the network runs in f32 (use --dtype f32 or auto)"
+            ))),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

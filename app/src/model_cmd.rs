@@ -66,7 +66,8 @@ fn run(args: ModelRunArgs, quiet: bool) -> anyhow::Result<()> {
         names.sort();
         user_error(format!("{}: no tensor {:?}; it has {names:?} (use --key)", args.input.display(), args.key))
     })?;
-    let model = load_model(&args.source, &device)?;
+    let mut model = load_model(&args.source, &device)?;
+    model.set_precision(args.dtype.resolve(args.device)?)?;
     let start = std::time::Instant::now();
     let p = model.forward(images, false)?;
     let (h, w) = (p.depth.dim(2)?, p.depth.dim(3)?);
@@ -143,21 +144,43 @@ fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
         return Err(user_error("--repeat 0: time at least one pass"));
     }
     let t = std::time::Instant::now();
-    let model = Vggt::new(config, &Checkpoint::random(0.02), &device)?;
+    let mut model = Vggt::new(config, &Checkpoint::random(0.02), &device)?;
+    let precision = args.dtype.resolve(args.device)?;
+    model.set_precision(precision)?;
     let build_s = t.elapsed().as_secs_f64();
     let images = Tensor::rand(0f32, 1.0, (args.frames, 3, h, w), &device)?;
     let mut times = Vec::with_capacity(args.repeat + 1);
+    let mut stages = Vec::with_capacity(args.repeat + 1);
     for _ in 0..=args.repeat {
         let t = std::time::Instant::now();
         let p = model.forward(&images, false)?;
         device.synchronize()?;
-        drop(p);
         times.push(t.elapsed().as_secs_f64());
+        stages.push(p.timings);
     }
-    let best = times[1..].iter().copied().fold(f64::INFINITY, f64::min);
+    let (best_run, best) = times.iter().copied().enumerate().skip(1).fold((0, f64::INFINITY), |b, t| if t.1 < b.1 { t } else { b });
+    // bf16 beside f32 on the same weights and input: relative L2 of what the heads return.
+    let against_f32 = if args.against_f32 && precision != evrecon_model::Precision::F32 {
+        let low = model.forward(&images, false)?;
+        model.set_precision(evrecon_model::Precision::F32)?;
+        let exact = model.forward(&images, false)?;
+        let rel = |a: &Tensor, b: &Tensor| -> anyhow::Result<f64> {
+            let diff = (a - b)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            let norm = b.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            Ok((diff / norm).sqrt())
+        };
+        Some(serde_json::json!({
+            "depth": rel(&low.depth, &exact.depth)?,
+            "world_points": rel(&low.world_points, &exact.world_points)?,
+            "pose_enc": rel(low.pose_enc(), exact.pose_enc())?,
+        }))
+    } else {
+        None
+    };
     let result = serde_json::json!({
-        "config": architecture, "device": args.device.to_string(), "frames": args.frames, "size": [h, w],
+        "config": architecture, "device": args.device.to_string(), "precision": precision, "frames": args.frames, "size": [h, w],
         "build_s": build_s, "warm_up_s": times[0], "best_s": best, "runs_s": &times[1..],
+        "best_stages_s": stages[best_run], "relative_l2_vs_f32": against_f32,
     });
     if let Some(path) = &args.json {
         evrecon_core::tensor_file::write_atomic(path, serde_json::to_string(&result)?.as_bytes()).map_err(anyhow::Error::msg)?;

@@ -394,8 +394,10 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         // device, whatever --device says.
         let device = args.device.open()?;
         let t = Instant::now();
-        let model = crate::model_cmd::load_model(src, &device)?;
-        info!(seconds = t.elapsed().as_secs_f64(), "model loaded");
+        let mut model = crate::model_cmd::load_model(src, &device)?;
+        let precision = args.dtype.resolve(args.device)?;
+        model.set_precision(precision)?;
+        info!(seconds = t.elapsed().as_secs_f64(), ?precision, "model loaded");
         report_model = Some(serde_json::json!({
             "source": src.model.as_ref().or(src.weights.as_ref()).map(|p| p.display().to_string()),
             "kind": if src.model.is_some() { "directory" } else { "weights" },
@@ -405,6 +407,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
             "patch_size": model.config.patch_size,
             "embed_dim": model.config.embed_dim,
             "device": args.device.to_string(),
+            "precision": precision,
         }));
         clock.lap("load_model");
         let run = run_network(&args, &s, sim.as_ref(), &model, quiet, &mut clock, &mut warnings, &mut |f, image| keep(&mut store, f, Some(image)))?;

@@ -3,9 +3,12 @@
 //! query-tiled so long global sequences never materialise all score matrices), LayerScale and
 //! the pre-norm block. Module and key names follow the reference exactly.
 
-use candle_core::{D, DType, Module, Result, Tensor};
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, D, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 
+use super::bf16::{Kernel, PackedWeight};
 use super::weights::LoraPair;
 
 /// A Linear layer, `y = x W^T + b`, optionally with an unmerged LoRA `+ s (x A^T) B^T`.
@@ -17,6 +20,8 @@ pub struct Linear {
     pub bias: Option<Tensor>,
     /// LoRA kept beside the weight (training / adapter switching).
     pub lora: Option<LoraPair>,
+    /// The weight in bf16, packed for the bf16 kernels ([`Linear::use_bf16`]); inference only.
+    bf16: Option<Arc<Bf16Linear>>,
 }
 
 impl Linear {
@@ -24,7 +29,60 @@ impl Linear {
     pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get((out_dim, in_dim), "weight")?;
         let bias = if bias { Some(vb.get(out_dim, "bias")?) } else { None };
-        Ok(Linear { weight, bias, lora: None })
+        Ok(Linear { weight, bias, lora: None, bf16: None })
+    }
+
+    /// From tensors (`weight` [out, in], `bias` [out]).
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Linear { weight, bias, lora: None, bf16: None }
+    }
+
+    /// Runs this layer's product in bf16 x bf16 -> f32 from now on (f32 inputs on the CPU
+    /// that record no gradient; anything else keeps the f32 path). The weight is rounded and
+    /// packed once here. A layer with an unmerged LoRA pair stays f32: its weight changes.
+    pub fn use_bf16(&mut self, kernel: Kernel) -> Result<()> {
+        if self.lora.is_some() || !self.weight.device().is_cpu() {
+            return Ok(());
+        }
+        let (n, k) = self.weight.dims2()?;
+        let w = self.weight.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let bias = match &self.bias {
+            Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+            None => None,
+        };
+        self.bf16 = Some(Arc::new(Bf16Linear { weight: PackedWeight::new(&w, n, k, kernel), bias }));
+        Ok(())
+    }
+
+    /// Back to the f32 product.
+    pub fn use_f32(&mut self) {
+        self.bf16 = None;
+    }
+}
+
+/// The custom op of a bf16 Linear: `x W^T + b` through [`PackedWeight::matmul`].
+#[derive(Debug)]
+struct Bf16Linear {
+    weight: PackedWeight,
+    bias: Option<Vec<f32>>,
+}
+
+impl CustomOp1 for Bf16Linear {
+    fn name(&self) -> &'static str {
+        "bf16-linear"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(data) = storage else { candle_core::bail!("bf16-linear takes f32 input") };
+        let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("bf16-linear takes contiguous input") };
+        let (m, k) = layout.shape().dims2()?;
+        if k != self.weight.k() {
+            candle_core::bail!("bf16-linear: input width {k}, weight takes {}", self.weight.k());
+        }
+        let n = self.weight.n();
+        let mut out = vec![0f32; m * n];
+        self.weight.matmul(&data[start..end], m, self.bias.as_deref(), &mut out);
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
     }
 }
 
@@ -35,6 +93,15 @@ impl Module for Linear {
         let in_dim = *dims.last().unwrap();
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
+        if let Some(op) = &self.bf16
+            && x2.dtype() == DType::F32
+            && x2.device().is_cpu()
+            && !x2.track_op()
+        {
+            let mut out = dims;
+            *out.last_mut().unwrap() = op.weight.n();
+            return x2.contiguous()?.apply_op1_no_bwd(op.as_ref())?.reshape(out);
+        }
         let mut y = x2.matmul(&self.weight.t()?)?;
         if let Some(l) = &self.lora {
             let low = x2.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
@@ -231,6 +298,8 @@ pub struct Attention {
     q_norm: Option<LayerNorm>,
     k_norm: Option<LayerNorm>,
     num_heads: usize,
+    /// Attention scores and values through the bf16 flash kernel ([`Attention::use_bf16`]).
+    bf16: bool,
 }
 
 impl Attention {
@@ -248,7 +317,18 @@ impl Attention {
             q_norm,
             k_norm,
             num_heads,
+            bf16: false,
         })
+    }
+
+    /// Runs `qkv` and `proj` in bf16 and, where the CPU has AMX, the scores and the weighted
+    /// sum too (flash style, [`crate::bf16::attention`]); `false` goes back to f32.
+    pub fn use_bf16(&mut self, on: bool, kernel: Kernel) -> Result<()> {
+        self.bf16 = on && crate::bf16::attention_available();
+        for linear in [&mut self.qkv, &mut self.proj] {
+            if on { linear.use_bf16(kernel)? } else { linear.use_f32() }
+        }
+        Ok(())
     }
 
     /// x: (B, N, C) -> (B, N, C).
@@ -267,9 +347,39 @@ impl Attention {
             q = r.apply(&q)?;
             k = r.apply(&k)?;
         }
-        let o = attention(&q, &k, &v)?; // (B, H, N, D)
+        let inference = !(q.track_op() || k.track_op() || v.track_op());
+        let o = if self.bf16 && inference && q.dtype() == DType::F32 && q.device().is_cpu() {
+            q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v, &Bf16Attention)?
+        } else {
+            attention(&q, &k, &v)? // (B, H, N, D)
+        };
         let o = o.transpose(1, 2)?.reshape((b, n, c))?;
         self.proj.forward(&o)
+    }
+}
+
+/// The custom op of the bf16 flash attention over (B, H, N, D) f32 tensors.
+struct Bf16Attention;
+
+impl CustomOp3 for Bf16Attention {
+    fn name(&self) -> &'static str {
+        "bf16-flash-attention"
+    }
+
+    fn cpu_fwd(&self, q: &CpuStorage, lq: &Layout, k: &CpuStorage, lk: &Layout, v: &CpuStorage, lv: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+            let CpuStorage::F32(data) = s else { candle_core::bail!("bf16 attention takes f32 input") };
+            let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("bf16 attention takes contiguous input") };
+            Ok(&data[start..end])
+        }
+        let (b, h, n, d) = lq.shape().dims4()?;
+        if lk.shape() != lq.shape() || lv.shape() != lq.shape() {
+            candle_core::bail!("bf16 attention: q {:?}, k {:?}, v {:?} differ", lq.shape(), lk.shape(), lv.shape());
+        }
+        let (q, k, v) = (slice(q, lq)?, slice(k, lk)?, slice(v, lv)?);
+        let mut out = vec![0f32; q.len()];
+        crate::bf16::attention(q, k, v, (b * h, n, d), 1.0 / (d as f32).sqrt(), &mut out);
+        Ok((CpuStorage::F32(out), Shape::from((b, h, n, d))))
     }
 }
 
@@ -328,6 +438,15 @@ impl Block {
         let x = (x + a.broadcast_mul(&self.ls1)?)?;
         let m = self.mlp.forward(&self.norm2.forward(&x)?)?;
         x + m.broadcast_mul(&self.ls2)?
+    }
+
+    /// Runs the block's products in bf16 (`true`) or f32 ([`Attention::use_bf16`]).
+    pub fn use_bf16(&mut self, on: bool, kernel: Kernel) -> Result<()> {
+        self.attn.use_bf16(on, kernel)?;
+        for linear in [&mut self.mlp.fc1, &mut self.mlp.fc2] {
+            if on { linear.use_bf16(kernel)? } else { linear.use_f32() }
+        }
+        Ok(())
     }
 
     /// Every Linear of the block (attention and MLP), for LoRA.

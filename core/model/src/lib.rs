@@ -7,6 +7,7 @@
 //! loader is the architecture.
 
 pub mod aggregator;
+pub mod bf16;
 pub mod camera_head;
 pub mod config;
 pub mod dino;
@@ -103,6 +104,26 @@ pub struct Vggt {
     pub point_head: DptHead,
     device: Device,
     dtype: DType,
+    precision: Precision,
+}
+
+/// The number format of the Linear layers' products.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 throughout (parity with the reference; what the tests pin).
+    #[default]
+    F32,
+    /// bf16 x bf16 -> f32 products ([`bf16`]): AMX where the CPU has it.
+    Bf16,
+}
+
+impl Precision {
+    /// bf16 where the CPU multiplies bf16 natively (AMX), else f32: bf16 without AMX is
+    /// slower than f32 and less accurate.
+    pub fn best_for_this_cpu() -> Precision {
+        if bf16::amx_available() { Precision::Bf16 } else { Precision::F32 }
+    }
 }
 
 /// File names of a model directory.
@@ -139,6 +160,7 @@ impl Vggt {
             config: config.clone(),
             device: device.clone(),
             dtype: vb.dtype(),
+            precision: Precision::F32,
         })
     }
 
@@ -175,6 +197,32 @@ impl Vggt {
         attach("aggregator.frame_blocks".into(), &mut self.aggregator.frame_blocks);
         attach("aggregator.global_blocks".into(), &mut self.aggregator.global_blocks);
         attach("aggregator.patch_embed.blocks".into(), &mut self.aggregator.patch_embed.blocks);
+    }
+
+    /// Sets the number format of the transformer blocks' Linear layers (every block of the
+    /// patch embed, the aggregator and the camera trunk: nearly all of the network's work).
+    /// bf16 packs the weights once, here, for the best kernel of this CPU; LayerNorm,
+    /// softmax, residuals and the DPT heads stay f32, as under PyTorch's autocast; where the
+    /// CPU has AMX the attention products run in bf16 too, flash style.
+    pub fn set_precision(&mut self, precision: Precision) -> Result<(), ModelError> {
+        self.precision = precision;
+        let kernel = bf16::Kernel::best();
+        let blocks = self
+            .aggregator
+            .frame_blocks
+            .iter_mut()
+            .chain(self.aggregator.global_blocks.iter_mut())
+            .chain(self.aggregator.patch_embed.blocks.iter_mut())
+            .chain(self.camera_head.trunk.iter_mut());
+        for block in blocks {
+            block.use_bf16(precision == Precision::Bf16, kernel)?;
+        }
+        Ok(())
+    }
+
+    /// The number format of the Linear layers ([`Vggt::set_precision`]).
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The dtype the network computes in (its VarBuilder's).
