@@ -294,6 +294,83 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     f32::from_bits((exponent.wrapping_add(127) << 23) as u32) * p
 }
 
+/// A 3 x 3, stride-1, padding-1 convolution in bf16 x bf16 -> f32 on AMX: the nine taps are
+/// nine products of the weight slice with the padded image shifted by `dy * (W + 2) + dx`
+/// (the f32 path's scheme in `dpt.rs`), accumulated in the tiles; the image is packed once
+/// per frame with channel pairs side by side, so every shift is a plain tile load.
+#[derive(Clone, Debug)]
+pub struct PackedConv3x3 {
+    co: usize,
+    c: usize,
+    co_padded: usize,
+    c_padded: usize,
+    /// [9][co_padded][c_padded] bf16.
+    taps: Vec<u16>,
+}
+
+impl PackedConv3x3 {
+    /// Packs `weight` [co, c, 3, 3]; `None` where the CPU has no AMX.
+    pub fn new(weight: &[f32], co: usize, c: usize) -> Option<PackedConv3x3> {
+        assert_eq!(weight.len(), co * c * 9, "weight is not [co, c, 3, 3]");
+        if !amx_available() {
+            return None;
+        }
+        let co_padded = co.div_ceil(BLOCK) * BLOCK;
+        let c_padded = c.div_ceil(TILE_K) * TILE_K;
+        let mut taps = vec![0u16; 9 * co_padded * c_padded];
+        for o in 0..co {
+            for i in 0..c {
+                for t in 0..9 {
+                    taps[(t * co_padded + o) * c_padded + i] = bf16_bits(weight[(o * c + i) * 9 + t]);
+                }
+            }
+        }
+        Some(PackedConv3x3 { co, c, co_padded, c_padded, taps })
+    }
+
+    /// `out` [n, co, h, w] = conv(`x` [n, c, h, w]) + bias.
+    pub fn forward(&self, x: &[f32], (n, h, w): (usize, usize, usize), bias: Option<&[f32]>, out: &mut [f32]) {
+        let (co, c) = (self.co, self.c);
+        assert_eq!(x.len(), n * c * h * w, "x is not [n, c, h, w]");
+        assert_eq!(out.len(), n * co * h * w, "out is not [n, co, h, w]");
+        let row = w + 2;
+        let blocks = (h * row).div_ceil(BLOCK);
+        let plane = blocks * BLOCK + 2 * row + 2;
+        let pairs = self.c_padded / 2;
+        let mut image = vec![0u16; pairs * plane * 2];
+        let mut acc = vec![0f32; blocks * self.co_padded * BLOCK];
+        for f in 0..n {
+            let frame = &x[f * c * h * w..(f + 1) * c * h * w];
+            image.par_chunks_mut(plane * 2).enumerate().for_each(|(pair, packed)| {
+                for half in 0..2 {
+                    let ch = 2 * pair + half;
+                    if ch >= c {
+                        continue;
+                    }
+                    for r in 0..h {
+                        let src = &frame[(ch * h + r) * w..(ch * h + r + 1) * w];
+                        for (xx, v) in src.iter().enumerate() {
+                            packed[((r + 1) * row + xx + 1) * 2 + half] = bf16_bits(*v);
+                        }
+                    }
+                }
+            });
+            acc.par_chunks_mut(self.co_padded * BLOCK).enumerate().for_each(|(block, chunk)| {
+                amx::conv_block(&self.taps, self.co_padded, self.c_padded, &image, plane, row, block * BLOCK, chunk);
+            });
+            out[f * co * h * w..(f + 1) * co * h * w].par_chunks_mut(h * w).enumerate().for_each(|(o, plane_out)| {
+                let b = bias.map_or(0.0, |b| b[o]);
+                for r in 0..h {
+                    for xx in 0..w {
+                        let position = r * row + xx;
+                        plane_out[r * w + xx] = acc[((position / BLOCK) * self.co_padded + o) * BLOCK + position % BLOCK] + b;
+                    }
+                }
+            });
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod amx {
     use std::arch::asm;
@@ -346,11 +423,36 @@ mod amx {
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     unsafe fn block_product(a: *const u16, a_stride: usize, b0: *const u16, b1: *const u16, depth_blocks: usize, c: *mut f32, c_stride: usize) {
-        let tile_elems = TILE_K * TILE;
+        // SAFETY: as the function's contract says.
+        unsafe {
+            tiles_zero();
+            tiles_accumulate(a, a_stride, b0, b1, 64, TILE_K * TILE, depth_blocks);
+            tiles_store(c, c_stride);
+        }
+    }
+
+    /// Clears the four C tiles.
+    ///
+    /// # Safety
+    /// A tile configuration is loaded.
+    #[inline(always)]
+    unsafe fn tiles_zero() {
+        // SAFETY: tilezero touches only tile registers.
+        unsafe { asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem)) }
+    }
+
+    /// C += A x B over `depth_blocks` k blocks of 32: A is 32 rows (row stride `a_stride`
+    /// bytes, 32 bf16 further per k block), B two column blocks at `b0`, `b1` (16 rows of
+    /// `b_stride` bytes, `b_step` bf16 further per k block).
+    ///
+    /// # Safety
+    /// [`TileConfig::all_full`] is loaded and every row those addresses name is readable.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    unsafe fn tiles_accumulate(a: *const u16, a_stride: usize, b0: *const u16, b1: *const u16, b_stride: usize, b_step: usize, depth_blocks: usize) {
         // SAFETY: as the function's contract says.
         unsafe {
             let a1 = a.byte_add(TILE * a_stride);
-            asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
             for kb in 0..depth_blocks {
                 asm!(
                     "tileloadd tmm4, [{a0} + {sa}*1]",
@@ -363,13 +465,24 @@ mod amx {
                     "tdpbf16ps tmm3, tmm5, tmm7",
                     a0 = in(reg) a.add(kb * TILE_K),
                     a1 = in(reg) a1.add(kb * TILE_K),
-                    b0 = in(reg) b0.add(kb * tile_elems),
-                    b1 = in(reg) b1.add(kb * tile_elems),
+                    b0 = in(reg) b0.add(kb * b_step),
+                    b1 = in(reg) b1.add(kb * b_step),
                     sa = in(reg) a_stride,
-                    sb = in(reg) 64usize,
+                    sb = in(reg) b_stride,
                     options(nostack, readonly),
                 );
             }
+        }
+    }
+
+    /// Stores the four C tiles as 32 x 32 f32 at `c` (row stride `c_stride` bytes).
+    ///
+    /// # Safety
+    /// 32 rows of 128 bytes at `c` are writable.
+    #[inline(always)]
+    unsafe fn tiles_store(c: *mut f32, c_stride: usize) {
+        // SAFETY: as the function's contract says.
+        unsafe {
             asm!(
                 "tilestored [{c00} + {s}*1], tmm0",
                 "tilestored [{c01} + {s}*1], tmm1",
@@ -382,6 +495,34 @@ mod amx {
                 s = in(reg) c_stride,
                 options(nostack),
             );
+        }
+    }
+
+    /// One block of 32 output positions of [`super::PackedConv3x3::forward`], every output
+    /// channel: `acc` is [co_padded][32].
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn conv_block(taps: &[u16], co_padded: usize, c_padded: usize, image: &[u16], plane: usize, row: usize, position0: usize, acc: &mut [f32]) {
+        let config = TileConfig::all_full();
+        assert!(acc.len() == co_padded * BLOCK && taps.len() == 9 * co_padded * c_padded);
+        assert!(image.len() >= c_padded * plane && position0 + BLOCK + 2 * row + 2 <= plane, "image plane too small");
+        // SAFETY: AMX was granted (PackedConv3x3 is built only then). A rows: tap t, output
+        // channel co0..co0 + 32, 32 channels per k block inside `taps` (9 x co_padded x
+        // c_padded). B rows: 16 channel pairs of the image (pair stride plane * 2 bf16) at
+        // positions position0 + offset .. + 32, inside each pair's plane (asserted above).
+        // C: 32 rows of 32 f32 of `acc`. tilerelease runs before returning.
+        unsafe {
+            asm!("ldtilecfg [{0}]", in(reg) &config as *const TileConfig, options(nostack, readonly));
+            for co0 in (0..co_padded).step_by(BLOCK) {
+                tiles_zero();
+                for tap in 0..9 {
+                    let offset = (tap / 3) * row + tap % 3;
+                    let a = taps.as_ptr().add((tap * co_padded + co0) * c_padded);
+                    let b0 = image.as_ptr().add((position0 + offset) * 2);
+                    tiles_accumulate(a, c_padded * 2, b0, b0.add(2 * TILE), plane * 4, TILE * plane * 2, c_padded / TILE_K);
+                }
+                tiles_store(acc.as_mut_ptr().add(co0 * BLOCK), BLOCK * 4);
+            }
+            asm!("tilerelease", options(nostack, nomem));
         }
     }
 
@@ -572,6 +713,11 @@ mod amx {
     pub(super) fn attention_block(_: &[f32], _: usize, _: usize, _: usize, _: usize, _: usize, _: f32, _: &[u16], _: &[u16], _: &mut [f32]) {
         unreachable!("attention() asserts attention_available()")
     }
+
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn conv_block(_: &[u16], _: usize, _: usize, _: &[u16], _: usize, _: usize, _: usize, _: &mut [f32]) {
+        unreachable!("PackedConv3x3 exists only where amx_available()")
+    }
 }
 
 #[cfg(test)]
@@ -702,6 +848,44 @@ mod tests {
             let norm: f64 = want.iter().map(|b| (*b as f64).powi(2)).sum::<f64>().sqrt();
             // What is left is bf16's rounding of the probabilities and of v: ~2^-9 relative.
             assert!(err / norm < 4e-3, "{heads}x{n}x{d}: relative L2 error {}", err / norm);
+        }
+    }
+
+    #[test]
+    fn conv3x3_matches_the_direct_sum_where_the_cpu_has_amx() {
+        let Some(_) = PackedConv3x3::new(&[0.0; 9], 1, 1) else {
+            eprintln!("NOTE: this CPU has no AMX-BF16 (or Linux denied it); the bf16 convolution was not run");
+            return;
+        };
+        for (n, c, co, h, w) in [(1, 1, 1, 1, 1), (2, 3, 5, 7, 9), (1, 40, 33, 12, 20), (1, 64, 64, 30, 41)] {
+            let x = data(n * c * h * w, 7);
+            let weight = data(co * c * 9, 8);
+            let bias = data(co, 9);
+            let conv = PackedConv3x3::new(&weight, co, c).unwrap();
+            let mut out = vec![f32::NAN; n * co * h * w];
+            conv.forward(&x, (n, h, w), Some(&bias), &mut out);
+            let mut worst = 0f64;
+            for f in 0..n {
+                for o in 0..co {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            let mut acc = bias[o] as f64;
+                            for i in 0..c {
+                                for t in 0..9 {
+                                    let (sy, sx) = (y as i64 + (t / 3) as i64 - 1, xx as i64 + (t % 3) as i64 - 1);
+                                    if sy < 0 || sx < 0 || sy >= h as i64 || sx >= w as i64 {
+                                        continue;
+                                    }
+                                    let v = x[((f * c + i) * h + sy as usize) * w + sx as usize];
+                                    acc += round_to_bf16(v) as f64 * round_to_bf16(weight[(o * c + i) * 9 + t]) as f64;
+                                }
+                            }
+                            worst = worst.max((out[((f * co + o) * h + y) * w + xx] as f64 - acc).abs());
+                        }
+                    }
+                }
+            }
+            assert!(worst < 1e-4, "{n}x{c}->{co} {h}x{w}: worst error {worst}");
         }
     }
 }

@@ -24,6 +24,8 @@ struct Conv {
     padding: usize,
     /// Per tap (dy * 3 + dx): the [co, ci] weight slice, for the 3 x 3 path.
     taps: Option<Vec<Tensor>>,
+    /// The 3 x 3 path in bf16 on AMX ([`DptHead::set_bf16`]).
+    bf16: Option<std::sync::Arc<crate::bf16::PackedConv3x3>>,
 }
 
 impl Conv {
@@ -34,7 +36,19 @@ impl Conv {
         } else {
             None
         };
-        Ok(Conv { inner, taps, stride, padding })
+        Ok(Conv { inner, taps, stride, padding, bf16: None })
+    }
+
+    /// Runs the 3 x 3 path in bf16 where the CPU has AMX (others convs stay f32), or back.
+    fn set_bf16(&mut self, on: bool) -> Result<()> {
+        self.bf16 = None;
+        if on && self.taps.is_some() {
+            let w = self.inner.weight();
+            let (co, c, _, _) = w.dims4()?;
+            let values = w.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            self.bf16 = crate::bf16::PackedConv3x3::new(&values, co, c).map(std::sync::Arc::new);
+        }
+        Ok(())
     }
 
     /// The convolution as shifted views and one matmul (im2col from `narrow`s), for training:
@@ -79,6 +93,13 @@ impl Module for Conv {
         };
         let (n, c, h, w) = x.dims4()?;
         let co = taps[0].dim(0)?;
+        if let Some(packed) = &self.bf16 {
+            let xs = x.flatten_all()?.to_vec1::<f32>()?;
+            let bias = self.inner.bias().map(|b| b.to_vec1::<f32>()).transpose()?;
+            let mut out = vec![0f32; n * co * h * w];
+            packed.forward(&xs, (n, h, w), bias.as_deref(), &mut out);
+            return Tensor::from_vec(out, (n, co, h, w), x.device());
+        }
         let wp = w + 2;
         // Rows: 1 above, 2 below (the extra row keeps the last tap's columns in bounds).
         let plane = (h + 3) * wp;
@@ -190,6 +211,14 @@ struct FeatureFusionBlock {
 }
 
 impl FeatureFusionBlock {
+    fn set_bf16(&mut self, on: bool) -> Result<()> {
+        for unit in self.res_conf_unit1.iter_mut().chain(std::iter::once(&mut self.res_conf_unit2)) {
+            unit.conv1.set_bf16(on)?;
+            unit.conv2.set_bf16(on)?;
+        }
+        Ok(())
+    }
+
     fn new(f: usize, has_residual: bool, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             res_conf_unit1: if has_residual { Some(ResidualConvUnit::new(f, vb.pp("resConfUnit1"))?) } else { None },
@@ -307,6 +336,18 @@ pub struct DptOutput {
 }
 
 impl DptHead {
+    /// Runs the head's 3 x 3 convolutions in bf16 x bf16 -> f32 where the CPU has AMX
+    /// ([`crate::bf16::PackedConv3x3`]); `false` (and CPUs without AMX) keeps f32.
+    pub fn set_bf16(&mut self, on: bool) -> Result<()> {
+        for conv in self.layer_rn.iter_mut().chain([&mut self.output_conv1, &mut self.output_conv2_0]) {
+            conv.set_bf16(on)?;
+        }
+        for block in &mut self.refinenet {
+            block.set_bf16(on)?;
+        }
+        Ok(())
+    }
+
     /// Loads `depth_head.*` or `point_head.*`.
     pub fn new(cfg: &DptConfig, dim_in: usize, patch: usize, vb: VarBuilder) -> Result<Self> {
         let oc = cfg.out_channels;

@@ -202,8 +202,8 @@ impl Vggt {
     /// Sets the number format of the transformer blocks' Linear layers (every block of the
     /// patch embed, the aggregator and the camera trunk: nearly all of the network's work).
     /// bf16 packs the weights once, here, for the best kernel of this CPU; LayerNorm,
-    /// softmax, residuals and the DPT heads stay f32, as under PyTorch's autocast; where the
-    /// CPU has AMX the attention products run in bf16 too, flash style.
+    /// softmax and residuals stay f32, as under PyTorch's autocast; where the CPU has AMX the
+    /// attention products (flash style) and the DPT heads' 3 x 3 convolutions run in bf16 too.
     pub fn set_precision(&mut self, precision: Precision) -> Result<(), ModelError> {
         self.precision = precision;
         let kernel = bf16::Kernel::best();
@@ -217,6 +217,8 @@ impl Vggt {
         for block in blocks {
             block.use_bf16(precision == Precision::Bf16, kernel)?;
         }
+        self.depth_head.set_bf16(precision == Precision::Bf16)?;
+        self.point_head.set_bf16(precision == Precision::Bf16)?;
         Ok(())
     }
 
