@@ -44,13 +44,16 @@ pub fn user_error(msg: impl Into<String>) -> anyhow::Error {
 }
 
 /// Keeps glibc from returning every large freed tensor buffer to the OS: candle allocates a
-/// fresh buffer per op, and with glibc's default mmap threshold each one costs page faults
-/// (a third of a training step's time went to the kernel). The heap then stays at its peak.
+/// fresh buffer per op, and a buffer that glibc maps and unmaps costs page faults on every
+/// use (a third of a training step's time went to the kernel; VGGT-1B bf16 runs ~20 %
+/// faster without them). No buffer is mmap'd on its own (glibc caps M_MMAP_THRESHOLD at
+/// 32 MiB, below VGGT-1B's activations, so the threshold alone is not enough) and the heap's
+/// top is never trimmed: freed memory is reused, and the heap stays at its peak.
 fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; called before any other thread exists.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
         libc::mallopt(libc::M_TOP_PAD, 256 << 20);
     }

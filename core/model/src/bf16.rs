@@ -31,6 +31,14 @@ pub fn bf16_bits(x: f32) -> u16 {
     if x.is_nan() { quiet_nan } else { rounded }
 }
 
+/// [`bf16_bits`] for values known not to be NaN (probabilities): one select fewer in the
+/// softmax's inner loop.
+#[inline(always)]
+pub fn bf16_bits_finite(x: f32) -> u16 {
+    let b = x.to_bits();
+    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
 /// The f32 value of bf16 bits.
 #[inline]
 pub fn bf16_value(bits: u16) -> f32 {
@@ -64,6 +72,37 @@ impl Kernel {
 pub fn amx_available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
     *AVAILABLE.get_or_init(amx::request)
+}
+
+/// What happens to each output of a product as it is stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Epilogue {
+    /// Nothing.
+    None,
+    /// Exact (erf) GELU, as `fc1 -> gelu` in the MLP.
+    Gelu,
+}
+
+impl Epilogue {
+    /// Applies the epilogue to one value.
+    #[inline(always)]
+    pub fn apply(self, x: f32) -> f32 {
+        match self {
+            Epilogue::None => x,
+            Epilogue::Gelu => 0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2)),
+        }
+    }
+}
+
+/// erf to 1.5e-7 absolute (Abramowitz & Stegun 7.1.26), branch-free so that it vectorises;
+/// libm's erff is a call per element (3 % of a VGGT-1B forward pass).
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    let poly = t * (0.254_829_6 + t * (-0.284_496_72 + t * (1.421_413_8 + t * (-1.453_152_1 + t * 1.061_405_4))));
+    let y = 1.0 - poly * exp_nonpositive(-a * a);
+    if x < 0.0 { -y } else { y }
 }
 
 /// Columns of B per AMX tile and rows of A / C per tile.
@@ -156,6 +195,12 @@ impl PackedWeight {
 
     /// `out = x W^T (+ bias)` for `x` [m, k] row-major; `out` is [m, n].
     pub fn matmul(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32]) {
+        self.matmul_then(x, m, bias, Epilogue::None, out)
+    }
+
+    /// [`PackedWeight::matmul`] with `epilogue` applied to each output as it is stored (the
+    /// MLP's GELU without a pass of its own over the activations).
+    pub fn matmul_then(&self, x: &[f32], m: usize, bias: Option<&[f32]>, epilogue: Epilogue, out: &mut [f32]) {
         let (n, k) = (self.n, self.k);
         assert_eq!(x.len(), m * k, "x is not [m, k]");
         assert_eq!(out.len(), m * n, "out is not [m, n]");
@@ -196,8 +241,12 @@ impl PackedWeight {
                         parallelism,
                     );
                 }
-                if let Some(b) = bias {
-                    out.par_chunks_mut(n).for_each(|row| row.iter_mut().zip(b).for_each(|(o, b)| *o += b));
+                if bias.is_some() || epilogue != Epilogue::None {
+                    out.par_chunks_mut(n).for_each(|row| {
+                        for (j, o) in row.iter_mut().enumerate() {
+                            *o = epilogue.apply(*o + bias.map_or(0.0, |b| b[j]));
+                        }
+                    });
                 }
             }
             Layout::Amx { tiles, k_blocks, n_padded } => {
@@ -208,15 +257,16 @@ impl PackedWeight {
                 out.par_chunks_mut(blocks_per_task * BLOCK * n).enumerate().for_each(|(task, out_rows)| {
                     let row0 = task * blocks_per_task * BLOCK;
                     let rows = out_rows.len() / n;
-                    amx::rows(&x[row0 * k..(row0 + rows) * k], rows, k, tiles, *k_blocks, *n_padded, n, bias, out_rows);
+                    amx::rows(&x[row0 * k..(row0 + rows) * k], rows, k, tiles, (*k_blocks, *n_padded, n), bias, epilogue, out_rows);
                 });
             }
         }
     }
 }
 
-/// Keys per step of [`attention`]'s online softmax.
-const KEY_BLOCK: usize = 128;
+/// Keys per step of [`attention`]'s online softmax (64: 1.5x slower than 256; 512: slower
+/// again, the scores leave L1).
+const KEY_BLOCK: usize = 256;
 
 /// Whether [`attention`] can run here (it needs AMX; elsewhere the f32 attention runs).
 pub fn attention_available() -> bool {
@@ -224,8 +274,8 @@ pub fn attention_available() -> bool {
 }
 
 /// Softmax attention `softmax(scale q k^T) v` in bf16 x bf16 -> f32 products, flash style:
-/// per head and block of 32 queries, the keys pass in blocks of 128 with an online softmax
-/// (running maximum and sum in f32), so no score block beyond 32 x 128 floats ever exists,
+/// per head and block of 32 queries, the keys pass in blocks of 256 with an online softmax
+/// (running maximum and sum in f32), so no score block beyond 32 x 256 floats ever exists,
 /// whatever the sequence length. `q`, `k`, `v` and `out` are contiguous `(heads, n, d)`.
 /// The scores are scaled and exponentiated in f32; the probabilities are rounded to bf16 for
 /// the second product, as a bf16 autocast attention does.
@@ -251,8 +301,8 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], (heads, n, d): (usize, usize, 
     k_tiles.par_chunks_mut(k_tiles_len).zip(v_tiles.par_chunks_mut(v_tiles_len)).enumerate().for_each(|(h, (kt, vt))| {
         let kh = &k[h * n * d..(h + 1) * n * d];
         let vh = &v[h * n * d..(h + 1) * n * d];
-        pack_b(kt, n, d, d_padded / TILE_K, |key, dd| kh[key * d + dd]);
-        pack_b(vt, d, n, n_padded / TILE_K, |dd, key| vh[key * d + dd]);
+        pack_keys(kt, kh, n, d, d_padded / TILE_K);
+        pack_values(vt, vh, n, d, n_padded / TILE_K);
     });
     let blocks = out.par_chunks_mut(n * d).enumerate().flat_map(|(h, head)| head.par_chunks_mut(BLOCK * d).enumerate().map(move |(qb, o)| (h, qb, o)));
     blocks.for_each(|(h, qb, o)| {
@@ -264,15 +314,30 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], (heads, n, d): (usize, usize, 
     });
 }
 
-/// Packs B[kk, col] = `value(col, kk)` (cols x depth) as tiles of 16 columns x 32 depth, column
-/// block major, `depth_blocks` tiles per column block; `tiles` is zero-filled and long enough.
-fn pack_b(tiles: &mut [u16], cols: usize, depth: usize, depth_blocks: usize, value: impl Fn(usize, usize) -> f32) {
-    for col in 0..cols {
-        let (block, c) = (col / TILE, col % TILE);
-        for kk in 0..depth {
-            let (kb, within) = (kk / TILE_K, kk % TILE_K);
-            let tile = (block * depth_blocks + kb) * TILE_K * TILE;
-            tiles[tile + (within / 2) * 2 * TILE + 2 * c + within % 2] = bf16_bits(value(col, kk));
+/// Packs K (n x d, row-major) as the B operand of q k^T: columns are keys, depth is d;
+/// column blocks of 16 keys, `depth_blocks` tiles each. `tiles` is zero-filled.
+fn pack_keys(tiles: &mut [u16], k: &[f32], n: usize, d: usize, depth_blocks: usize) {
+    for (key, row) in k.chunks_exact(d).enumerate().take(n) {
+        let column = (key / TILE) * depth_blocks * TILE_K * TILE + 2 * (key % TILE);
+        for (kb, chunk) in row.chunks(TILE_K).enumerate() {
+            let tile = &mut tiles[column + kb * TILE_K * TILE..];
+            for (i, v) in chunk.iter().enumerate() {
+                tile[(i / 2) * 2 * TILE + i % 2] = bf16_bits(*v);
+            }
+        }
+    }
+}
+
+/// Packs V (n x d, row-major) as the B operand of p v: columns are d, depth is keys; column
+/// blocks of 16, `depth_blocks` tiles of 32 keys each. `tiles` is zero-filled.
+fn pack_values(tiles: &mut [u16], v: &[f32], n: usize, d: usize, depth_blocks: usize) {
+    for (key, row) in v.chunks_exact(d).enumerate().take(n) {
+        let (kb, pair, half) = (key / TILE_K, (key % TILE_K) / 2, key % 2);
+        for (block, chunk) in row.chunks(TILE).enumerate() {
+            let tile = &mut tiles[(block * depth_blocks + kb) * TILE_K * TILE + pair * 2 * TILE + half..];
+            for (c, value) in chunk.iter().enumerate() {
+                tile[2 * c] = bf16_bits(*value);
+            }
         }
     }
 }
@@ -375,7 +440,7 @@ impl PackedConv3x3 {
 mod amx {
     use std::arch::asm;
 
-    use super::{BLOCK, TILE, TILE_K, bf16_bits};
+    use super::{BLOCK, Epilogue, TILE, TILE_K, bf16_bits, bf16_bits_finite};
 
     /// Linux's arch_prctl codes (asm/prctl.h) and the tile-data state component.
     const ARCH_REQ_XCOMP_PERM: libc::c_ulong = 0x1023;
@@ -609,11 +674,13 @@ mod amx {
                     let correction = if max[r] == f32::NEG_INFINITY { 0.0 } else { super::exp_nonpositive(max[r] - new_max) };
                     let mut lane_sum = [0f32; LANES];
                     let prow = &mut p[r * KB..(r + 1) * KB];
+                    // Keys past the end score -inf: exp_nonpositive clamps them to e^-87
+                    // (1.6e-38, nothing beside the row maximum's 1) and their values are zero.
                     for (pc, xc) in prow.chunks_exact_mut(LANES).zip(row.chunks_exact(LANES)) {
                         for l in 0..LANES {
-                            let e = if xc[l] == f32::NEG_INFINITY { 0.0 } else { super::exp_nonpositive(xc[l] - new_max) };
+                            let e = super::exp_nonpositive(xc[l] - new_max);
                             lane_sum[l] += e;
-                            pc[l] = bf16_bits(e);
+                            pc[l] = bf16_bits_finite(e);
                         }
                     }
                     let block_sum: f32 = lane_sum.iter().sum();
@@ -647,14 +714,37 @@ mod amx {
 
     /// `out` [rows, n] = `x` [rows, k] W^T + bias for one task's rows.
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn rows(x: &[f32], rows: usize, k: usize, tiles: &[u16], k_blocks: usize, n_padded: usize, n: usize, bias: Option<&[f32]>, out: &mut [f32]) {
+    pub(super) fn rows(
+        x: &[f32],
+        rows: usize,
+        k: usize,
+        tiles: &[u16],
+        sizes: (usize, usize, usize),
+        bias: Option<&[f32]>,
+        epilogue: Epilogue,
+        out: &mut [f32],
+    ) {
         // SAFETY: weights are packed for AMX only where amx_available() (AMX implies AVX-512).
-        unsafe { rows_avx512(x, rows, k, tiles, k_blocks, n_padded, n, bias, out) }
+        unsafe {
+            match epilogue {
+                Epilogue::None => rows_avx512::<false>(x, rows, k, tiles, sizes, bias, out),
+                Epilogue::Gelu => rows_avx512::<true>(x, rows, k, tiles, sizes, bias, out),
+            }
+        }
     }
 
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
-    fn rows_avx512(x: &[f32], rows: usize, k: usize, tiles: &[u16], k_blocks: usize, n_padded: usize, n: usize, bias: Option<&[f32]>, out: &mut [f32]) {
+    fn rows_avx512<const GELU: bool>(
+        x: &[f32],
+        rows: usize,
+        k: usize,
+        tiles: &[u16],
+        (k_blocks, n_padded, n): (usize, usize, usize),
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        let epilogue = if GELU { Epilogue::Gelu } else { Epilogue::None };
         let k_padded = k_blocks * TILE_K;
         let rows_padded = rows.div_ceil(BLOCK) * BLOCK;
         let mut a = vec![0u16; rows_padded * k_padded];
@@ -686,8 +776,8 @@ mod amx {
                             let dst = &mut out[(r0 + i) * n + c0..(r0 + i) * n + c0 + valid_cols];
                             let src = &c[i * BLOCK..i * BLOCK + valid_cols];
                             match bias {
-                                Some(b) => dst.iter_mut().zip(src).zip(&b[c0..c0 + valid_cols]).for_each(|((d, s), b)| *d = s + b),
-                                None => dst.copy_from_slice(src),
+                                Some(b) => dst.iter_mut().zip(src).zip(&b[c0..c0 + valid_cols]).for_each(|((d, s), b)| *d = epilogue.apply(s + b)),
+                                None => dst.iter_mut().zip(src).for_each(|(d, s)| *d = epilogue.apply(*s)),
                             }
                         }
                     }
@@ -705,7 +795,7 @@ mod amx {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn rows(_: &[f32], _: usize, _: usize, _: &[u16], _: usize, _: usize, _: usize, _: Option<&[f32]>, _: &mut [f32]) {
+    pub(super) fn rows(_: &[f32], _: usize, _: usize, _: &[u16], _: (usize, usize, usize), _: Option<&[f32]>, _: super::Epilogue, _: &mut [f32]) {
         unreachable!("AMX weights are packed only where amx_available()")
     }
 
@@ -886,6 +976,52 @@ mod tests {
                 }
             }
             assert!(worst < 1e-4, "{n}x{c}->{co} {h}x{w}: worst error {worst}");
+        }
+    }
+
+    #[test]
+    fn erf_and_the_gelu_epilogue_are_accurate() {
+        let mut worst = 0f64;
+        for i in -60_000..=60_000 {
+            let x = i as f64 / 10_000.0;
+            worst = worst.max((erf(x as f32) as f64 - libm_erf(x)).abs());
+        }
+        assert!(worst < 6e-7, "erf worst absolute error {worst}");
+        let (m, n, k) = (37, 70, 96);
+        let x = data(m * k, 10);
+        let w = data(n * k, 11);
+        let bias = data(n, 12);
+        for kernel in [Kernel::Portable, Kernel::best()] {
+            let packed = PackedWeight::new(&w, n, k, kernel);
+            let (mut plain, mut fused) = (vec![0f32; m * n], vec![0f32; m * n]);
+            packed.matmul(&x, m, Some(&bias), &mut plain);
+            packed.matmul_then(&x, m, Some(&bias), Epilogue::Gelu, &mut fused);
+            for (p, f) in plain.iter().zip(&fused) {
+                let exact = 0.5 * *p as f64 * (1.0 + libm_erf(*p as f64 / std::f64::consts::SQRT_2));
+                assert!((*f as f64 - exact).abs() < 1e-6 * (1.0 + p.abs() as f64), "{kernel:?}: gelu({p}) = {f}, not {exact}");
+            }
+        }
+    }
+
+    /// erf in f64 from its Taylor series (|x| < 3) and continued fraction, for the check above.
+    fn libm_erf(x: f64) -> f64 {
+        if x.abs() < 3.0 {
+            let (mut term, mut sum, mut k) = (x, x, 0.0);
+            while term.abs() > 1e-17 {
+                k += 1.0;
+                term *= -x * x / k;
+                sum += term / (2.0 * k + 1.0);
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            // erfc(x) by Lentz's continued fraction, accurate far beyond f32 for |x| >= 3.
+            let a = x.abs();
+            let mut f = a;
+            for n in (1..60).rev() {
+                f = a + (n as f64 / 2.0) / f;
+            }
+            let erfc = (-a * a).exp() / (std::f64::consts::PI.sqrt() * f);
+            (1.0 - erfc).copysign(x)
         }
     }
 }

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, D, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 
-use super::bf16::{Kernel, PackedWeight};
+use super::bf16::{Epilogue, Kernel, PackedWeight};
 use super::weights::LoraPair;
 
 /// A Linear layer, `y = x W^T + b`, optionally with an unmerged LoRA `+ s (x A^T) B^T`.
@@ -58,6 +58,37 @@ impl Linear {
     pub fn use_f32(&mut self) {
         self.bf16 = None;
     }
+
+    /// `gelu(self(x))` (exact GELU): in the bf16 kernel's store where that kernel runs.
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(op) = &self.bf16
+            && x.dtype() == DType::F32
+            && x.device().is_cpu()
+            && !x.track_op()
+        {
+            let dims = x.dims().to_vec();
+            let in_dim = *dims.last().unwrap();
+            let rows: usize = dims[..dims.len() - 1].iter().product();
+            let mut out = dims;
+            *out.last_mut().unwrap() = op.weight.n();
+            let gelu = Bf16LinearGelu(op.as_ref());
+            return x.reshape((rows, in_dim))?.contiguous()?.apply_op1_no_bwd(&gelu)?.reshape(out);
+        }
+        self.forward(x)?.gelu_erf()
+    }
+}
+
+/// [`Bf16Linear`] with the GELU epilogue.
+struct Bf16LinearGelu<'a>(&'a Bf16Linear);
+
+impl CustomOp1 for Bf16LinearGelu<'_> {
+    fn name(&self) -> &'static str {
+        "bf16-linear-gelu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.0.run(storage, layout, Epilogue::Gelu)
+    }
 }
 
 /// The custom op of a bf16 Linear: `x W^T + b` through [`PackedWeight::matmul`].
@@ -73,6 +104,12 @@ impl CustomOp1 for Bf16Linear {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run(storage, layout, Epilogue::None)
+    }
+}
+
+impl Bf16Linear {
+    fn run(&self, storage: &CpuStorage, layout: &Layout, epilogue: Epilogue) -> Result<(CpuStorage, Shape)> {
         let CpuStorage::F32(data) = storage else { candle_core::bail!("bf16-linear takes f32 input") };
         let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("bf16-linear takes contiguous input") };
         let (m, k) = layout.shape().dims2()?;
@@ -81,7 +118,7 @@ impl CustomOp1 for Bf16Linear {
         }
         let n = self.weight.n();
         let mut out = vec![0f32; m * n];
-        self.weight.matmul(&data[start..end], m, self.bias.as_deref(), &mut out);
+        self.weight.matmul_then(&data[start..end], m, self.bias.as_deref(), epilogue, &mut out);
         Ok((CpuStorage::F32(out), Shape::from((m, n))))
     }
 }
@@ -175,7 +212,7 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2.forward(&self.fc1.forward_gelu(x)?)
     }
 }
 

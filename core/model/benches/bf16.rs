@@ -1,0 +1,56 @@
+//! The bf16 kernels against f32 on the shapes of VGGT-1B at 2 x 518 x 518 (2,748 tokens of
+//! width 1,024): the four Linear layers of a block, and one global attention (16 heads).
+//!
+//! `cargo bench -p evrecon-model --bench bf16`. Threads: rayon's default (RAYON_NUM_THREADS).
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use evrecon_model::bf16::{self, Kernel, PackedWeight};
+
+fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+fn main() {
+    let tokens = 2748;
+    println!("rayon threads: {}; AMX: {}", rayon::current_num_threads(), bf16::amx_available());
+    println!("| work | f32 (candle / gemm) ms | bf16 {:?} ms | speed-up | bf16 GFLOP/s |", Kernel::best());
+    println!("|---|---|---|---|---|");
+    for (name, k, n) in
+        [("qkv 1024 -> 3072", 1024, 3072), ("proj 1024 -> 1024", 1024, 1024), ("fc1 1024 -> 4096", 1024, 4096), ("fc2 4096 -> 1024", 4096, 1024)]
+    {
+        let x = Tensor::randn(0f32, 1.0, (tokens, k), &Device::Cpu).unwrap();
+        let w = Tensor::randn(0f32, 0.02, (n, k), &Device::Cpu).unwrap();
+        let f32_s = best_of(5, || {
+            let _ = x.matmul(&w.t().unwrap()).unwrap();
+        });
+        let packed = PackedWeight::new(&w.flatten_all().unwrap().to_vec1::<f32>().unwrap(), n, k, Kernel::best());
+        let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut out = vec![0f32; tokens * n];
+        let bf16_s = best_of(5, || packed.matmul(&xs, tokens, None, &mut out));
+        let flop = 2.0 * (tokens * k * n) as f64;
+        println!("| {name} | {:.1} | {:.1} | {:.2}x | {:.0} |", f32_s * 1e3, bf16_s * 1e3, f32_s / bf16_s, flop / bf16_s / 1e9);
+    }
+    if bf16::attention_available() {
+        let (heads, d) = (16, 64);
+        let q = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
+        let f32_s = best_of(3, || {
+            let _ = evrecon_model::layers::attention(&q, &k, &v).unwrap();
+        });
+        let [qs, ks, vs] = [&q, &k, &v].map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let mut out = vec![0f32; qs.len()];
+        let bf16_s = best_of(3, || bf16::attention(&qs, &ks, &vs, (heads, tokens, d), 0.125, &mut out));
+        let flop = 4.0 * (heads * tokens * tokens * d) as f64;
+        println!("| global attention, 16 heads x 64 | {:.1} | {:.1} | {:.2}x | {:.0} |", f32_s * 1e3, bf16_s * 1e3, f32_s / bf16_s, flop / bf16_s / 1e9);
+    }
+}
