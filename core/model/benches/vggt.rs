@@ -2,15 +2,16 @@
 //! random weights at 2 and 4 frames of 518 x 518, 8 frames of 252 x 504 and the
 //! reconstruction's 24-frame chunk of 252 x 504 (15,672 tokens per global attention).
 //!
-//! `cargo bench -p evrecon-core --bench vggt [-- CASES]` with CASES among `tiny 2x518 4x518
-//! 8x252x504 24x252x504` (default: all). Threads: rayon's default (set RAYON_NUM_THREADS).
+//! `cargo bench -p evrecon-model --bench vggt [-- CASES] [f32|bf16]` with CASES among `tiny
+//! dpt 2x518 4x518 8x252x504 24x252x504` (default: all), each VGGT-1B case in f32 and, where the
+//! CPU has AMX, bf16 (default: both). Threads: rayon's default (set RAYON_NUM_THREADS).
 //! GFLOP/s counts the aggregator's matmuls (linear layers and attention); peak RSS is the
 //! process's VmHWM after each case, cases run in increasing size.
 
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use evrecon_model::{Checkpoint, Vggt, VggtConfig};
+use evrecon_model::{Checkpoint, Precision, Vggt, VggtConfig};
 
 /// Matmul FLOPs of the DINO + aggregator transformer blocks for S frames of h x w patches.
 fn aggregator_flops(cfg: &VggtConfig, s: usize, h: usize, w: usize) -> f64 {
@@ -40,7 +41,8 @@ fn run_case(model: &Vggt, s: usize, h: usize, w: usize) -> (f64, f64, f64, f64) 
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
-    let want = |name: &str| args.is_empty() || args.iter().any(|a| a == name);
+    let cases_named = args.iter().any(|a| a != "f32" && a != "bf16");
+    let want = |name: &str| !cases_named || args.iter().any(|a| a == name);
     println!("rayon threads: {}", rayon::current_num_threads());
     println!("| config | frames | size | total s | aggregator s | camera head s | depth + point heads s | aggregator GFLOP/s | peak RSS GiB |");
     println!("|---|---|---|---|---|---|---|---|---|");
@@ -77,18 +79,30 @@ fn main() {
     if cases.iter().any(|c| want(c.0)) {
         let cfg = VggtConfig::vggt_1b();
         let t = Instant::now();
-        let model = Vggt::new(cfg.clone(), &Checkpoint::random(0.02), &Device::Cpu).unwrap();
+        let mut model = Vggt::new(cfg.clone(), &Checkpoint::random(0.02), &Device::Cpu).unwrap();
         eprintln!("built VGGT-1B with random weights in {:.1} s", t.elapsed().as_secs_f64());
+        // Both precisions where the CPU has AMX (pass `f32` or `bf16` to run one).
+        let pick = |p: &str| !args.iter().any(|a| a == "f32" || a == "bf16") || args.iter().any(|a| a == p);
+        let mut precisions = Vec::new();
+        if pick("f32") {
+            precisions.push(Precision::F32);
+        }
+        if pick("bf16") && evrecon_model::bf16::amx_available() {
+            precisions.push(Precision::Bf16);
+        }
         for (name, s, h, w) in cases {
             if !want(name) {
                 continue;
             }
-            let (total, agg, cam, heads) = run_case(&model, s, h, w);
-            let gflops = aggregator_flops(&cfg, s, h / 14, w / 14) / agg / 1e9;
-            println!(
-                "| VGGT-1B f32 | {s} | {w}x{h} | {total:.1} | {agg:.1} | {cam:.2} | {heads:.1} | {gflops:.0} | {:.2} |",
-                evrecon_tests::peak_rss_mib() / 1024.0
-            );
+            for &precision in &precisions {
+                model.set_precision(precision).unwrap();
+                let (total, agg, cam, heads) = run_case(&model, s, h, w);
+                let gflops = aggregator_flops(&cfg, s, h / 14, w / 14) / agg / 1e9;
+                println!(
+                    "| VGGT-1B {precision:?} | {s} | {w}x{h} | {total:.1} | {agg:.1} | {cam:.2} | {heads:.1} | {gflops:.0} | {:.2} |",
+                    evrecon_tests::peak_rss_mib() / 1024.0
+                );
+            }
         }
     }
 }
