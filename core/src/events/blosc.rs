@@ -73,7 +73,10 @@ pub(crate) fn decode(src: &[u8], chunk_bytes: Option<usize>) -> Result<Vec<u8>, 
             } else {
                 let n = match codec {
                     1 => lz4_flex::block::decompress_into(csrc, dst).map_err(|e| format!("blosc lz4 block {b}: {e}"))?,
-                    4 => zstd::bulk::decompress_to_buffer(csrc, dst).map_err(|e| format!("blosc zstd block {b}: {e}"))?,
+                    4 => ZSTD.with(|z| match &mut *z.borrow_mut() {
+                        Ok(z) => z.decompress_to_buffer(csrc, dst).map_err(|e| format!("blosc zstd block {b}: {e}")),
+                        Err(e) => Err(format!("blosc zstd: no decompression context: {e}")),
+                    })?,
                     0 => return Err("blosc codec blosclz is not supported (lz4 and zstd are)".into()),
                     2 => return Err("blosc codec snappy is not supported (lz4 and zstd are)".into()),
                     3 => return Err("blosc codec zlib is not supported (lz4 and zstd are)".into()),
@@ -88,17 +91,56 @@ pub(crate) fn decode(src: &[u8], chunk_bytes: Option<usize>) -> Result<Vec<u8>, 
         let o = &mut out[b * blocksize..b * blocksize + bsize];
         if doshuffle {
             let ne = bsize / typesize;
-            for i in 0..ne {
-                for j in 0..typesize {
-                    o[i * typesize + j] = tmp[j * ne + i];
-                }
-            }
+            unshuffle(&tmp[..ne * typesize], typesize, &mut o[..ne * typesize]);
             o[ne * typesize..].copy_from_slice(&tmp[ne * typesize..bsize]);
         } else {
             o.copy_from_slice(&tmp[..bsize]);
         }
     }
     Ok(out)
+}
+
+thread_local! {
+    /// One zstd decompression context per thread: creating one per block was 3 % of reading a
+    /// DSEC file.
+    static ZSTD: std::cell::RefCell<std::io::Result<zstd::bulk::Decompressor<'static>>> = std::cell::RefCell::new(zstd::bulk::Decompressor::new());
+}
+
+/// Undoes Blosc's byte shuffle: `src` holds byte j of every element in plane j. The common
+/// element sizes read the planes side by side (so the loop vectorises); others go byte by byte.
+fn unshuffle(src: &[u8], typesize: usize, out: &mut [u8]) {
+    let ne = src.len() / typesize;
+    match typesize {
+        2 => {
+            let (a, b) = src.split_at(ne);
+            for ((o, a), b) in out.chunks_exact_mut(2).zip(a).zip(b) {
+                o.copy_from_slice(&[*a, *b]);
+            }
+        }
+        4 => {
+            let (a, rest) = src.split_at(ne);
+            let (b, rest) = rest.split_at(ne);
+            let (c, d) = rest.split_at(ne);
+            for ((((o, a), b), c), d) in out.chunks_exact_mut(4).zip(a).zip(b).zip(c).zip(d) {
+                o.copy_from_slice(&[*a, *b, *c, *d]);
+            }
+        }
+        8 => {
+            let planes: Vec<&[u8]> = src.chunks_exact(ne).collect();
+            for (i, o) in out.chunks_exact_mut(8).enumerate() {
+                for (j, plane) in planes.iter().enumerate() {
+                    o[j] = plane[i];
+                }
+            }
+        }
+        _ => {
+            for i in 0..ne {
+                for j in 0..typesize {
+                    out[i * typesize + j] = src[j * ne + i];
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -131,5 +173,22 @@ mod tests {
         assert!(decode(&frame, None).unwrap_err().contains("at most"));
         frame[4..8].copy_from_slice(&(1u32 << 20).to_le_bytes());
         assert!(decode(&frame, Some(1 << 16)).unwrap_err().contains("65536-byte chunks"));
+    }
+
+    #[test]
+    fn unshuffle_inverts_the_byte_shuffle_for_every_element_size() {
+        for typesize in 1..=9 {
+            let ne = 37;
+            let elements: Vec<u8> = (0..ne * typesize).map(|i| (i * 7 + typesize) as u8).collect();
+            let mut shuffled = vec![0u8; elements.len()];
+            for i in 0..ne {
+                for j in 0..typesize {
+                    shuffled[j * ne + i] = elements[i * typesize + j];
+                }
+            }
+            let mut out = vec![0u8; elements.len()];
+            unshuffle(&shuffled, typesize, &mut out);
+            assert_eq!(out, elements, "typesize {typesize}");
+        }
     }
 }

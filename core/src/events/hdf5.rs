@@ -136,7 +136,36 @@ impl H5Type for AnyFloat {
 }
 
 /// Rows read per slice.
-const SLICE_ROWS: u64 = 1 << 18;
+const SLICE_ROWS: u64 = 1 << 20;
+
+/// An integer column as stored (the widths DSEC uses kept, so that x, y and p need no
+/// conversion), or widened to i64.
+enum Ints {
+    U8(Vec<u8>),
+    U16(Vec<u16>),
+    U32(Vec<u32>),
+    I64(Vec<i64>),
+}
+
+impl Ints {
+    fn len(&self) -> usize {
+        match self {
+            Ints::U8(v) => v.len(),
+            Ints::U16(v) => v.len(),
+            Ints::U32(v) => v.len(),
+            Ints::I64(v) => v.len(),
+        }
+    }
+
+    fn get(&self, i: usize) -> i64 {
+        match self {
+            Ints::U8(v) => v[i] as i64,
+            Ints::U16(v) => v[i] as i64,
+            Ints::U32(v) => v[i] as i64,
+            Ints::I64(v) => v[i],
+        }
+    }
+}
 
 /// One event column: a 1-D dataset, or column `col` of an N x 4 dataset.
 struct Column {
@@ -147,9 +176,46 @@ struct Column {
 
 impl Column {
     fn read_int(&self, path: &Path, start: u64, end: u64) -> Result<Vec<i64>> {
+        match self.read_ints(path, start, end)? {
+            Ints::U8(v) => Ok(v.into_iter().map(i64::from).collect()),
+            Ints::U16(v) => Ok(v.into_iter().map(i64::from).collect()),
+            Ints::U32(v) => Ok(v.into_iter().map(i64::from).collect()),
+            Ints::I64(v) => Ok(v),
+        }
+    }
+
+    /// Rows `start..end` of an integer column. Native little-endian integers (every DSEC /
+    /// Monash file) go through the reader's native copy, one memcpy per chunk with the chunks
+    /// decompressed in parallel, and keep their width; other integer types are read element
+    /// by element (5x slower).
+    fn read_ints(&self, path: &Path, start: u64, end: u64) -> Result<Ints> {
         let sel = self.selection(start, end);
+        macro_rules! native {
+            ($t:ty) => {{
+                let arr = self.dataset.read_slice_parallel::<$t>(&sel).map_err(|e| self.err(path, e))?;
+                let (vec, offset) = arr.into_raw_vec_and_offset();
+                debug_assert!(offset.unwrap_or(0) == 0);
+                vec
+            }};
+        }
+        if let Datatype::FixedPoint { size, signed, byte_order: ByteOrder::LittleEndian } = self.dataset.dtype()
+            && self.col.is_none()
+        {
+            let widen = |v: Vec<i64>| Ints::I64(v);
+            match (size, signed) {
+                (1, false) => return Ok(Ints::U8(native!(u8))),
+                (2, false) => return Ok(Ints::U16(native!(u16))),
+                (4, false) => return Ok(Ints::U32(native!(u32))),
+                (8, false) => return Ok(widen(native!(u64).into_iter().map(|v| v as i64).collect())),
+                (1, true) => return Ok(widen(native!(i8).into_iter().map(i64::from).collect())),
+                (2, true) => return Ok(widen(native!(i16).into_iter().map(i64::from).collect())),
+                (4, true) => return Ok(widen(native!(i32).into_iter().map(i64::from).collect())),
+                (8, true) => return Ok(Ints::I64(native!(i64))),
+                _ => {}
+            }
+        }
         let arr = self.dataset.read_slice::<AnyInt>(&sel).map_err(|e| self.err(path, e))?;
-        Ok(arr.iter().map(|v| v.0).collect())
+        Ok(Ints::I64(arr.iter().map(|v| v.0).collect()))
     }
 
     fn read_float(&self, path: &Path, start: u64, end: u64) -> Result<Vec<f64>> {
@@ -195,6 +261,9 @@ struct Hdf5Decoder {
     /// DSEC `ms_to_idx`, for seeking (small: 8 bytes per millisecond of recording).
     ms_to_idx: Option<Vec<i64>>,
     stats: DecodeStats,
+    /// The slice read last, and how much of it has been handed out.
+    buffered: EventBatch,
+    buffered_pos: usize,
 }
 
 pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn Decoder>)> {
@@ -274,49 +343,38 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
     let t_seconds = cols[0].is_float();
     metadata.push(("events".into(), len.to_string()));
     let info = StreamInfo { path: path.to_path_buf(), format, geometry, metadata };
-    Ok((info, Box::new(Hdf5Decoder { path: path.to_path_buf(), format, cols, len, pos: 0, t_offset, t_seconds, ms_to_idx, stats: DecodeStats::default() })))
+    Ok((
+        info,
+        Box::new(Hdf5Decoder {
+            path: path.to_path_buf(),
+            format,
+            cols,
+            len,
+            pos: 0,
+            t_offset,
+            t_seconds,
+            ms_to_idx,
+            stats: DecodeStats::default(),
+            buffered: EventBatch::default(),
+            buffered_pos: 0,
+        }),
+    ))
 }
 
 impl Decoder for Hdf5Decoder {
     fn decode(&mut self, out: &mut EventBatch, max: usize) -> Result<bool> {
-        if self.pos >= self.len {
-            return Ok(false);
-        }
-        let end = (self.pos + SLICE_ROWS.min(max as u64)).min(self.len);
-        let (start, path) = (self.pos, self.path.clone());
-        let t: Vec<i64> = if self.t_seconds {
-            self.cols[0].read_float(&path, start, end)?.into_iter().map(|s| (s * 1e6).round() as i64).collect()
-        } else {
-            self.cols[0].read_int(&path, start, end)?
-        };
-        let read_coord = |c: &Column| -> Result<Vec<i64>> {
-            if c.is_float() { Ok(c.read_float(&path, start, end)?.into_iter().map(|v| v as i64).collect()) } else { c.read_int(&path, start, end) }
-        };
-        let x = read_coord(&self.cols[1])?;
-        let y = read_coord(&self.cols[2])?;
-        let p: Vec<u8> = if self.cols[3].is_float() {
-            self.cols[3].read_float(&path, start, end)?.into_iter().map(|v| (v > 0.0) as u8).collect()
-        } else {
-            self.cols[3].read_int(&path, start, end)?.into_iter().map(|v| (v > 0) as u8).collect()
-        };
-        let n = (end - start) as usize;
-        if t.len() != n || x.len() != n || y.len() != n || p.len() != n {
-            return Err(EventError::Corrupt {
-                path,
-                format: self.format,
-                location: format!("rows {start}..{end}"),
-                why: "columns returned different lengths".into(),
-            });
-        }
-        for i in 0..n {
-            let (xi, yi) = (x[i], y[i]);
-            if !(0..u16::MAX as i64).contains(&xi) || !(0..u16::MAX as i64).contains(&yi) {
-                self.stats.outside_sensor += 1;
-                continue;
+        // Slices of SLICE_ROWS rows (16 DSEC chunks a column, decompressed in parallel),
+        // handed out `max` events at a time.
+        if self.buffered_pos >= self.buffered.len() {
+            self.buffered.clear();
+            self.buffered_pos = 0;
+            if !self.fill()? {
+                return Ok(false);
             }
-            out.push(t[i] + self.t_offset, xi as u16, yi as u16, p[i]);
         }
-        self.pos = end;
+        let end = (self.buffered_pos + max.max(1)).min(self.buffered.len());
+        out.extend_from(&self.buffered, self.buffered_pos..end);
+        self.buffered_pos = end;
         Ok(true)
     }
 
@@ -334,6 +392,91 @@ impl Decoder for Hdf5Decoder {
             Some(&i) => (i.max(0) as u64).min(self.len),
             None => self.len,
         };
+        self.buffered.clear();
+        self.buffered_pos = 0;
+        Ok(true)
+    }
+}
+
+impl Hdf5Decoder {
+    /// Reads the next slice of rows into `self.buffered`; `false` at the end.
+    fn fill(&mut self) -> Result<bool> {
+        let out = &mut self.buffered;
+        if self.pos >= self.len {
+            return Ok(false);
+        }
+        let end = (self.pos + SLICE_ROWS).min(self.len);
+        let (start, path) = (self.pos, self.path.clone());
+        let n = (end - start) as usize;
+        let corrupt = |why: &str| EventError::Corrupt { path: path.clone(), format: self.format, location: format!("rows {start}..{end}"), why: why.into() };
+        if !self.t_seconds && self.cols.iter().all(|c| !c.is_float()) {
+            // Integer columns (DSEC, Monash): the four read side by side.
+            let [ct, cx, cy, cp] = &self.cols;
+            let ((t, x), (y, p)) = rayon::join(
+                || rayon::join(|| ct.read_ints(&path, start, end), || cx.read_ints(&path, start, end)),
+                || rayon::join(|| cy.read_ints(&path, start, end), || cp.read_ints(&path, start, end)),
+            );
+            let (t, x, y, p) = (t?, x?, y?, p?);
+            if t.len() != n || x.len() != n || y.len() != n || p.len() != n {
+                return Err(corrupt("columns returned different lengths"));
+            }
+            let offset = self.t_offset;
+            if let (Ints::U16(x), Ints::U16(y)) = (&x, &y)
+                && !x.iter().zip(y).any(|(a, b)| *a == u16::MAX || *b == u16::MAX)
+            {
+                // The common case, without a branch per event: u16 coordinates, none of
+                // them the out-of-range 65535.
+                out.x.extend_from_slice(x);
+                out.y.extend_from_slice(y);
+                match &t {
+                    Ints::U32(t) => out.t.extend(t.iter().map(|v| *v as i64 + offset)),
+                    Ints::I64(t) => out.t.extend(t.iter().map(|v| v.saturating_add(offset))),
+                    other => out.t.extend((0..n).map(|i| other.get(i).saturating_add(offset))),
+                }
+                match &p {
+                    Ints::U8(p) => out.p.extend(p.iter().map(|v| (*v > 0) as u8)),
+                    other => out.p.extend((0..n).map(|i| (other.get(i) > 0) as u8)),
+                }
+            } else {
+                for i in 0..n {
+                    let (xi, yi) = (x.get(i), y.get(i));
+                    if !(0..u16::MAX as i64).contains(&xi) || !(0..u16::MAX as i64).contains(&yi) {
+                        self.stats.outside_sensor += 1;
+                        continue;
+                    }
+                    out.push(t.get(i).saturating_add(offset), xi as u16, yi as u16, (p.get(i) > 0) as u8);
+                }
+            }
+            self.pos = end;
+            return Ok(true);
+        }
+        let t: Vec<i64> = if self.t_seconds {
+            self.cols[0].read_float(&path, start, end)?.into_iter().map(|s| (s * 1e6).round() as i64).collect()
+        } else {
+            self.cols[0].read_int(&path, start, end)?
+        };
+        let read_coord = |c: &Column| -> Result<Vec<i64>> {
+            if c.is_float() { Ok(c.read_float(&path, start, end)?.into_iter().map(|v| v as i64).collect()) } else { c.read_int(&path, start, end) }
+        };
+        let x = read_coord(&self.cols[1])?;
+        let y = read_coord(&self.cols[2])?;
+        let p: Vec<u8> = if self.cols[3].is_float() {
+            self.cols[3].read_float(&path, start, end)?.into_iter().map(|v| (v > 0.0) as u8).collect()
+        } else {
+            self.cols[3].read_int(&path, start, end)?.into_iter().map(|v| (v > 0) as u8).collect()
+        };
+        if t.len() != n || x.len() != n || y.len() != n || p.len() != n {
+            return Err(corrupt("columns returned different lengths"));
+        }
+        for i in 0..n {
+            let (xi, yi) = (x[i], y[i]);
+            if !(0..u16::MAX as i64).contains(&xi) || !(0..u16::MAX as i64).contains(&yi) {
+                self.stats.outside_sensor += 1;
+                continue;
+            }
+            out.push(t[i] + self.t_offset, xi as u16, yi as u16, p[i]);
+        }
+        self.pos = end;
         Ok(true)
     }
 }
