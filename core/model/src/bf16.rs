@@ -1,8 +1,10 @@
-//! bf16 x bf16 -> f32 matrix products for the Linear layers (`--dtype bf16`), the way PyTorch's
-//! CPU autocast runs them: both operands rounded to bf16 (round to nearest even), products
-//! accumulated in f32, everything around them (LayerNorm, softmax, residuals) left in f32.
+//! bf16 x bf16 -> f32 products for `--dtype bf16`, the way PyTorch's CPU autocast runs them:
+//! both operands rounded to bf16 (round to nearest even), products accumulated in f32,
+//! everything around them (LayerNorm, softmax, residuals) left in f32. Three users: the
+//! Linear layers ([`PackedWeight`], with the MLP's GELU fused into the store), the attention
+//! ([`attention`], flash style) and the DPT heads' 3 x 3 convolutions ([`PackedConv3x3`]).
 //!
-//! Two kernels compute the same thing:
+//! Two kernels compute the Linear products:
 //! - **AMX** (Intel Sapphire Rapids and later): `tdpbf16ps` on 16 x 16 f32 tiles. Written by
 //!   hand because neither candle nor gemm has a bf16 path for x86 (candle's CPU bf16 matmul
 //!   converts to f32), and Rust's AMX intrinsics are unstable on 1.95: the few instructions are
@@ -11,10 +13,11 @@
 //! - **portable**: the operands rounded to bf16 and kept as f32, multiplied by gemm. bf16
 //!   products are exact in f32, so the two kernels differ only in the order of the f32 sums;
 //!   the tests run the portable one everywhere and compare the AMX one with it where the CPU
-//!   has AMX.
+//!   has AMX. The attention and the convolution exist only on AMX (elsewhere they stay f32).
 //!
 //! The weights are converted and packed once, when the model is prepared for bf16
 //! ([`PackedWeight::new`]); activations are rounded per call, in parallel with the product.
+//! Every output is summed in one fixed order whatever the thread count: same bytes out.
 
 use std::sync::OnceLock;
 
@@ -94,7 +97,8 @@ impl Epilogue {
     }
 }
 
-/// erf to 1.5e-7 absolute (Abramowitz & Stegun 7.1.26), branch-free so that it vectorises;
+/// erf to 5e-7 absolute in f32 (Abramowitz & Stegun 7.1.26: 1.5e-7, plus f32 rounding),
+/// branch-free so that it vectorises;
 /// libm's erff is a call per element (3 % of a VGGT-1B forward pass).
 #[inline(always)]
 pub fn erf(x: f32) -> f32 {

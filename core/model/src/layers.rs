@@ -32,11 +32,6 @@ impl Linear {
         Ok(Linear { weight, bias, lora: None, bf16: None })
     }
 
-    /// From tensors (`weight` [out, in], `bias` [out]).
-    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Linear { weight, bias, lora: None, bf16: None }
-    }
-
     /// Runs this layer's product in bf16 x bf16 -> f32 from now on (f32 inputs on the CPU
     /// that record no gradient; anything else keeps the f32 path). The weight is rounded and
     /// packed once here. A layer with an unmerged LoRA pair stays f32: its weight changes.
@@ -61,20 +56,32 @@ impl Linear {
 
     /// `gelu(self(x))` (exact GELU): in the bf16 kernel's store where that kernel runs.
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(op) = &self.bf16
-            && x.dtype() == DType::F32
-            && x.device().is_cpu()
-            && !x.track_op()
-        {
-            let dims = x.dims().to_vec();
-            let in_dim = *dims.last().unwrap();
-            let rows: usize = dims[..dims.len() - 1].iter().product();
-            let mut out = dims;
-            *out.last_mut().unwrap() = op.weight.n();
-            let gelu = Bf16LinearGelu(op.as_ref());
-            return x.reshape((rows, in_dim))?.contiguous()?.apply_op1_no_bwd(&gelu)?.reshape(out);
+        match self.forward_bf16(x, Epilogue::Gelu) {
+            Some(y) => y,
+            None => self.forward(x)?.gelu_erf(),
         }
-        self.forward(x)?.gelu_erf()
+    }
+
+    /// The bf16 product (..., in) -> (..., out) with `epilogue`, where this layer runs it on
+    /// this input; `None` where the f32 path must run.
+    fn forward_bf16(&self, x: &Tensor, epilogue: Epilogue) -> Option<Result<Tensor>> {
+        let op = self.bf16.as_ref()?;
+        if x.dtype() != DType::F32 || !x.device().is_cpu() || x.track_op() {
+            return None;
+        }
+        let mut dims = x.dims().to_vec();
+        let in_dim = *dims.last()?;
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        *dims.last_mut()? = op.weight.n();
+        let run = || -> Result<Tensor> {
+            let x2 = x.reshape((rows, in_dim))?.contiguous()?;
+            let y = match epilogue {
+                Epilogue::None => x2.apply_op1_no_bwd(op.as_ref())?,
+                Epilogue::Gelu => x2.apply_op1_no_bwd(&Bf16LinearGelu(op.as_ref()))?,
+            };
+            y.reshape(dims)
+        };
+        Some(run())
     }
 }
 
@@ -129,16 +136,10 @@ impl Module for Linear {
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().unwrap();
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let x2 = x.reshape((rows, in_dim))?;
-        if let Some(op) = &self.bf16
-            && x2.dtype() == DType::F32
-            && x2.device().is_cpu()
-            && !x2.track_op()
-        {
-            let mut out = dims;
-            *out.last_mut().unwrap() = op.weight.n();
-            return x2.contiguous()?.apply_op1_no_bwd(op.as_ref())?.reshape(out);
+        if let Some(y) = self.forward_bf16(x, Epilogue::None) {
+            return y;
         }
+        let x2 = x.reshape((rows, in_dim))?;
         let mut y = x2.matmul(&self.weight.t()?)?;
         if let Some(l) = &self.lora {
             let low = x2.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
