@@ -214,8 +214,7 @@ impl FrameBuilder {
         let data = match self.representation {
             Representation::Tencode { bins } => {
                 let mut voxel = std::mem::take(&mut self.scratch);
-                self.voxel_into(events, bins, &mut mapped, &mut voxel);
-                let out = tencode_from_voxel(&voxel, bins, pixels);
+                let out = self.tencode(events, bins, &mut mapped, &mut voxel);
                 self.scratch = voxel;
                 out
             }
@@ -275,6 +274,81 @@ impl FrameBuilder {
             events: mapped,
             representation: self.representation,
         }
+    }
+
+    /// Tencode of a window, equal to [`tencode_from_voxel`] of its voxel grid, computed with
+    /// the grid pixel-major (`[pixel][bin]`: the two bins an event touches share a cache line,
+    /// where the bin-major grid costs two misses an event) and the pixels split into one
+    /// range per thread, each thread passing over all events and keeping its own. (Tried and
+    /// not kept: partitioning the events into L2-sized blocks of cells first, +12 % on random
+    /// pixels and 2x slower on real recordings, whose events are already local.)
+    fn tencode(&self, events: &EventBatch, bins: usize, mapped: &mut usize, v: &mut Vec<f32>) -> Vec<f32> {
+        use rayon::prelude::*;
+        let pixels = self.map.height * self.map.width;
+        let mut out = vec![0f32; 3 * pixels];
+        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return out };
+        if bins == 0 || pixels == 0 {
+            return out;
+        }
+        v.clear();
+        v.resize(bins * pixels, 0.0);
+        // f32 is exact here: offsets within a window are far below 2^24 us.
+        let scale = ((bins - 1) as f64 / (t1 - t0).max(1) as f64) as f32;
+        let greens: Vec<f32> = (0..bins).map(|i| if bins > 1 { ((255.0 * (1.0 - i as f64 / (bins - 1) as f64)) / 255.0) as f32 } else { 1.0 }).collect();
+        // Small windows are not worth a second pass over the events.
+        let ranges = if events.len() < 1 << 16 { 1 } else { rayon::current_num_threads().clamp(1, 8) };
+        let chunk = pixels.div_ceil(ranges);
+        let (red, rest) = out.split_at_mut(pixels);
+        let (green, blue) = rest.split_at_mut(pixels);
+        let identity = self.map.is_identity();
+        let (sw, sh) = (self.map.src_width, self.map.src_height);
+        let pixel = |x: u16, y: u16| -> Option<usize> {
+            if identity {
+                let (x, y) = (x as usize, y as usize);
+                (x < sw && y < sh).then_some(y * sw + x)
+            } else {
+                self.map.map(x, y)
+            }
+        };
+        let counts: Vec<usize> = v
+            .par_chunks_mut(chunk * bins)
+            .zip(red.par_chunks_mut(chunk))
+            .zip(green.par_chunks_mut(chunk).zip(blue.par_chunks_mut(chunk)))
+            .enumerate()
+            .map(|(range, ((cells, red), (green, blue)))| {
+                let first = range * chunk;
+                let len = cells.len() / bins;
+                let mut count = 0;
+                for i in 0..events.len() {
+                    let Some(px) = pixel(events.x[i], events.y[i]) else { continue };
+                    let Some(local) = px.checked_sub(first).filter(|&l| l < len) else { continue };
+                    count += 1;
+                    let tau = (events.t[i] - t0) as f32 * scale;
+                    let b = tau as usize; // tau >= 0, so truncation is floor
+                    let d = tau - b as f32;
+                    let s = if events.p[i] == 1 { 1.0f32 } else { -1.0 };
+                    let cell = &mut cells[local * bins..(local + 1) * bins];
+                    if b + 1 < bins {
+                        cell[b] += s * (1.0 - d);
+                        cell[b + 1] += s * d;
+                    } else if b < bins {
+                        cell[b] += s * (1.0 - d);
+                    }
+                }
+                // Later bins overwrite earlier ones: the last non-zero bin decides.
+                for (k, cell) in cells.chunks_exact(bins).enumerate() {
+                    if let Some(i) = cell.iter().rposition(|c| *c != 0.0) {
+                        let positive = cell[i] > 0.0;
+                        red[k] = positive as u8 as f32;
+                        green[k] = greens[i];
+                        blue[k] = (!positive) as u8 as f32;
+                    }
+                }
+                count
+            })
+            .collect();
+        *mapped = counts.iter().sum();
+        out
     }
 
     /// The unnormalised E2Depth voxel grid (§1) of a window (`bins x pixels`, bilinear in time
@@ -655,6 +729,35 @@ mod tests {
         close(&out[0..6], &[1., 0., 0., 0., 0., 1.], 1e-6);
         close(&out[6..12], &[0.25, 0.75, 0., 0., 0., 0.], 1e-6);
         close(&out[12..18], &[0., 1., 0., 0., 0., 0.], 1e-6);
+    }
+
+    /// The pixel-major, thread-split Tencode equals Tencode of the bin-major voxel grid, bit
+    /// for bit, on a window large enough for the parallel path, through the identity map and
+    /// through a table that drops and merges pixels.
+    #[test]
+    fn fast_tencode_equals_tencode_of_the_voxel_grid() {
+        let (w, h) = (97usize, 61usize);
+        let mut events = EventBatch::default();
+        let mut s = 12345u64;
+        for i in 0..200_000i64 {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let (x, y) = ((s >> 33) as usize % (w + 3), (s >> 13) as usize % (h + 2)); // some outside the sensor
+            events.push(1_000 + i * 3 + (s % 3) as i64, x as u16, y as u16, ((s >> 7) & 1) as u8);
+        }
+        let lut: Vec<u32> =
+            (0..w * h).map(|i| if i % 11 == 0 { u32::MAX } else { ((i / w / 2) * (w / 2) + (i % w) / 2).min((w / 2) * (h / 2) - 1) as u32 }).collect();
+        for map in [PixelMap::identity(w, h), PixelMap::from_lut(w, h, w / 2, h / 2, lut)] {
+            for bins in [1, 2, 5, 9] {
+                let mut builder = FrameBuilder::new(Representation::Tencode { bins }, map.clone());
+                let fast = builder.build(&events, 0, 1 << 30);
+                let voxel = builder.voxel_grid(&events, bins);
+                let want = tencode_from_voxel(&voxel, bins, map.width * map.height);
+                assert_eq!(fast.data, want, "bins {bins}, identity {}", map.is_identity());
+                let mut mapped = 0;
+                builder.voxel_into(&events, bins, &mut mapped, &mut Vec::new());
+                assert_eq!(fast.events, mapped);
+            }
+        }
     }
 
     #[test]
