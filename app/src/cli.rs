@@ -221,6 +221,9 @@ pub struct DistillArgs {
     /// which has no ground truth; 0 = the paper's losses).
     #[arg(long, default_value_t = 0.0)]
     pub supervised: f64,
+    /// Weight of the camera term inside the supervised losses (VGGT's: 5).
+    #[arg(long, default_value_t = 5.0)]
+    pub supervised_camera: f64,
     /// CMFM confidence regulariser alpha.
     #[arg(long, default_value_t = 0.2)]
     pub conf_alpha: f64,

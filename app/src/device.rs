@@ -115,4 +115,17 @@ mod tests {
         assert!(err.contains("built without CUDA") && err.contains("--features cuda"), "{err}");
         assert!(matches!(ComputeDevice::Cpu.open().unwrap(), Device::Cpu));
     }
+
+    #[test]
+    fn dtype_choices_resolve_per_device() {
+        use evrecon_model::Precision;
+        let cpu = ComputeDevice::Cpu;
+        assert_eq!(DtypeChoice::F32.resolve(cpu).unwrap(), Precision::F32);
+        assert_eq!(DtypeChoice::Bf16.resolve(cpu).unwrap(), Precision::Bf16);
+        let auto = DtypeChoice::Auto.resolve(cpu).unwrap();
+        assert_eq!(auto == Precision::Bf16, evrecon_model::bf16::amx_available(), "auto is bf16 exactly where the CPU has AMX");
+        assert_eq!(DtypeChoice::Auto.resolve(ComputeDevice::Cuda(0)).unwrap(), Precision::F32);
+        let err = DtypeChoice::Bf16.resolve(ComputeDevice::Cuda(0)).unwrap_err().to_string();
+        assert!(err.contains("--dtype bf16") && err.contains("CPU"), "{err}");
+    }
 }

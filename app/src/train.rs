@@ -455,6 +455,7 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
         camera: args.camera,
         camera_delta: args.camera_delta,
         supervised: args.supervised,
+        supervised_camera: args.supervised_camera,
         geometry,
         relative_translation: run.relative_translation,
     };
@@ -463,6 +464,9 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     }
     if !loss.uses_teacher() && args.supervised == 0.0 {
         return Err(user_error("every loss weight is 0 (--cmfm, --stfd, --tcd, --camera, --supervised): nothing to train"));
+    }
+    if !(args.supervised_camera >= 0.0 && args.supervised_camera.is_finite()) {
+        return Err(user_error(format!("--supervised-camera {}: must be a number >= 0", args.supervised_camera)));
     }
     if !(args.supervised >= 0.0 && args.supervised.is_finite()) {
         return Err(user_error(format!("--supervised {}: must be a number >= 0", args.supervised)));

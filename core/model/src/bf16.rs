@@ -314,7 +314,8 @@ pub fn attention(q: &[f32], k: &[f32], v: &[f32], (heads, n, d): (usize, usize, 
         let q0 = h * n * d + qb * BLOCK * d;
         let kt = &k_tiles[h * k_tiles_len..(h + 1) * k_tiles_len];
         let vt = &v_tiles[h * v_tiles_len..(h + 1) * v_tiles_len];
-        amx::attention_block(&q[q0..q0 + rows * d], rows, n, d, d_padded, n_padded, scale, kt, vt, o);
+        let shape = BlockShape { rows, n, d, d_padded, n_padded, scale };
+        amx::attention_block(&q[q0..q0 + rows * d], &shape, kt, vt, o);
     });
 }
 
@@ -440,11 +441,27 @@ impl PackedConv3x3 {
     }
 }
 
+/// The sizes one block of [`attention`] works with.
+struct BlockShape {
+    /// Queries in this block (<= 32).
+    rows: usize,
+    /// Keys.
+    n: usize,
+    /// Head dimension.
+    d: usize,
+    /// Head dimension rounded up to 32.
+    d_padded: usize,
+    /// Keys rounded up to the key block.
+    n_padded: usize,
+    /// Score scale (1 / sqrt(d)).
+    scale: f32,
+}
+
 #[cfg(target_arch = "x86_64")]
 mod amx {
     use std::arch::asm;
 
-    use super::{BLOCK, Epilogue, TILE, TILE_K, bf16_bits, bf16_bits_finite};
+    use super::{BLOCK, BlockShape, Epilogue, TILE, TILE_K, bf16_bits, bf16_bits_finite};
 
     /// Linux's arch_prctl codes (asm/prctl.h) and the tile-data state component.
     const ARCH_REQ_XCOMP_PERM: libc::c_ulong = 0x1023;
@@ -596,37 +613,14 @@ mod amx {
     }
 
     /// One block of up to 32 queries of [`super::attention`] against every key of its head.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn attention_block(
-        q: &[f32],
-        rows: usize,
-        n: usize,
-        d: usize,
-        d_padded: usize,
-        n_padded: usize,
-        scale: f32,
-        k_tiles: &[u16],
-        v_tiles: &[u16],
-        out: &mut [f32],
-    ) {
+    pub(super) fn attention_block(q: &[f32], shape: &BlockShape, k_tiles: &[u16], v_tiles: &[u16], out: &mut [f32]) {
         // SAFETY: attention() asserts attention_available() (AMX, hence AVX-512) first.
-        unsafe { attention_block_avx512(q, rows, n, d, d_padded, n_padded, scale, k_tiles, v_tiles, out) }
+        unsafe { attention_block_avx512(q, shape, k_tiles, v_tiles, out) }
     }
 
-    #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
-    fn attention_block_avx512(
-        q: &[f32],
-        rows: usize,
-        n: usize,
-        d: usize,
-        d_padded: usize,
-        n_padded: usize,
-        scale: f32,
-        k_tiles: &[u16],
-        v_tiles: &[u16],
-        out: &mut [f32],
-    ) {
+    fn attention_block_avx512(q: &[f32], shape: &BlockShape, k_tiles: &[u16], v_tiles: &[u16], out: &mut [f32]) {
+        let &BlockShape { rows, n, d, d_padded, n_padded, scale } = shape;
         const KB: usize = super::KEY_BLOCK;
         let mut a_q = [0u16; BLOCK * 256];
         assert!(d_padded <= 256, "head dimension above 256");
@@ -803,8 +797,7 @@ mod amx {
         unreachable!("AMX weights are packed only where amx_available()")
     }
 
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn attention_block(_: &[f32], _: usize, _: usize, _: usize, _: usize, _: usize, _: f32, _: &[u16], _: &[u16], _: &mut [f32]) {
+    pub(super) fn attention_block(_: &[f32], _: &super::BlockShape, _: &[u16], _: &[u16], _: &mut [f32]) {
         unreachable!("attention() asserts attention_available()")
     }
 
@@ -928,9 +921,9 @@ mod tests {
             eprintln!("NOTE: this CPU has no AMX-BF16 (or Linux denied it); the bf16 attention was not run");
             return;
         }
-        // Sequence lengths around the 32-query and 128-key blocks; head sizes of the small
+        // Sequence lengths around the 32-query and 256-key blocks; head sizes of the small
         // model (24), VGGT-1B (64) and one above a tile pair (96).
-        for (heads, n, d) in [(1, 1, 24), (2, 31, 24), (3, 129, 64), (2, 300, 96), (1, 520, 64)] {
+        for (heads, n, d) in [(1, 1, 24), (2, 31, 24), (3, 129, 64), (1, 257, 64), (2, 300, 96), (1, 520, 64)] {
             let q: Vec<f32> = data(heads * n * d, 4).iter().map(|x| x * 3.0).collect();
             let k = data(heads * n * d, 5);
             let v = data(heads * n * d, 6);

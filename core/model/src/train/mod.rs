@@ -219,6 +219,10 @@ fn one() -> f64 {
     1.0
 }
 
+fn five() -> f64 {
+    5.0
+}
+
 fn hundred() -> f64 {
     100.0
 }
@@ -295,6 +299,9 @@ pub struct DistillLossConfig {
     /// alone let a small student copy the teacher's prior instead of reading the events.
     #[serde(default)]
     pub supervised: f64,
+    /// Weight of the camera term inside the supervised loss (VGGT's: 5).
+    #[serde(default = "five")]
+    pub supervised_camera: f64,
     /// Weight of the camera-geometry terms inside the supervised loss (see
     /// [`TeacherLossConfig::geometry`]); only with `supervised` > 0.
     #[serde(default)]
@@ -315,6 +322,7 @@ impl Default for DistillLossConfig {
             camera: 0.0,
             camera_delta: 1.0,
             supervised: 0.0,
+            supervised_camera: 5.0,
             geometry: 0.0,
             relative_translation: 100.0,
         }
@@ -378,6 +386,7 @@ pub fn distill_loss(
             camera_delta: cfg.camera_delta,
             geometry: cfg.geometry,
             relative_translation: cfg.relative_translation,
+            camera: cfg.supervised_camera,
             ..TeacherLossConfig::default()
         };
         let (sup, [camera, depth, points], geometry) = supervised_loss(student, &batch.events, batch, &sup_cfg)?;
