@@ -145,10 +145,15 @@ fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
     }
     let t = std::time::Instant::now();
     let mut model = Vggt::new(config, &Checkpoint::random(0.02), &device)?;
-    let precision = args.dtype.resolve(args.device)?;
-    model.set_precision(precision)?;
     let build_s = t.elapsed().as_secs_f64();
+    let precision = args.dtype.resolve(args.device)?;
     let images = Tensor::rand(0f32, 1.0, (args.frames, 3, h, w), &device)?;
+    // The f32 reference first: after set_precision(bf16) the model keeps bf16 weights only.
+    let against_f32 = args.against_f32 && precision != evrecon_model::Precision::F32;
+    let exact = if against_f32 { Some(model.forward(&images, false)?) } else { None };
+    let t = std::time::Instant::now();
+    model.set_precision(precision)?;
+    let pack_s = t.elapsed().as_secs_f64();
     let mut times = Vec::with_capacity(args.repeat + 1);
     let mut stages = Vec::with_capacity(args.repeat + 1);
     for _ in 0..=args.repeat {
@@ -160,10 +165,8 @@ fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
     }
     let (best_run, best) = times.iter().copied().enumerate().skip(1).fold((0, f64::INFINITY), |b, t| if t.1 < b.1 { t } else { b });
     // bf16 beside f32 on the same weights and input: relative L2 of what the heads return.
-    let against_f32 = if args.against_f32 && precision != evrecon_model::Precision::F32 {
+    let against_f32 = if let Some(exact) = exact {
         let low = model.forward(&images, false)?;
-        model.set_precision(evrecon_model::Precision::F32)?;
-        let exact = model.forward(&images, false)?;
         let rel = |a: &Tensor, b: &Tensor| -> anyhow::Result<f64> {
             let diff = (a - b)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
             let norm = b.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
@@ -179,7 +182,7 @@ fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
     };
     let result = serde_json::json!({
         "config": architecture, "device": args.device.to_string(), "precision": precision, "frames": args.frames, "size": [h, w],
-        "build_s": build_s, "warm_up_s": times[0], "best_s": best, "runs_s": &times[1..],
+        "build_s": build_s, "pack_s": pack_s, "warm_up_s": times[0], "best_s": best, "runs_s": &times[1..],
         "best_stages_s": stages[best_run], "relative_l2_vs_f32": against_f32,
     });
     if let Some(path) = &args.json {

@@ -33,10 +33,12 @@ impl Linear {
     }
 
     /// Runs this layer's product in bf16 x bf16 -> f32 from now on (f32 inputs on the CPU
-    /// that record no gradient; anything else keeps the f32 path). The weight is rounded and
-    /// packed once here. A layer with an unmerged LoRA pair stays f32: its weight changes.
+    /// that record no gradient; anything else takes the f32 path). The weight is rounded and
+    /// packed once here, and `weight` itself is kept in bf16 from then on, so that the layer
+    /// holds 4 bytes a parameter as in f32, not 6 (VGGT-1B: 2.4 GB less). A layer with an
+    /// unmerged LoRA pair stays f32: its weight changes.
     pub fn use_bf16(&mut self, kernel: Kernel) -> Result<()> {
-        if self.lora.is_some() || !self.weight.device().is_cpu() {
+        if self.lora.is_some() || !self.weight.device().is_cpu() || self.bf16.is_some() {
             return Ok(());
         }
         let (n, k) = self.weight.dims2()?;
@@ -46,12 +48,17 @@ impl Linear {
             None => None,
         };
         self.bf16 = Some(Arc::new(Bf16Linear { weight: PackedWeight::new(&w, n, k, kernel), bias }));
+        self.weight = self.weight.to_dtype(DType::BF16)?;
         Ok(())
     }
 
-    /// Back to the f32 product.
-    pub fn use_f32(&mut self) {
-        self.bf16 = None;
+    /// Back to the f32 product, on the bf16-rounded weight [`Linear::use_bf16`] kept (load
+    /// the model again for the original f32 weights).
+    pub fn use_f32(&mut self) -> Result<()> {
+        if self.bf16.take().is_some() {
+            self.weight = self.weight.to_dtype(DType::F32)?;
+        }
+        Ok(())
     }
 
     /// `gelu(self(x))` (exact GELU): in the bf16 kernel's store where that kernel runs.
@@ -140,7 +147,10 @@ impl Module for Linear {
             return y;
         }
         let x2 = x.reshape((rows, in_dim))?;
-        let mut y = x2.matmul(&self.weight.t()?)?;
+        // After use_bf16 the weight is stored in bf16; an input the bf16 kernel does not take
+        // (another dtype, a training graph) multiplies it in its own dtype.
+        let weight = if self.weight.dtype() == x2.dtype() { self.weight.clone() } else { self.weight.to_dtype(x2.dtype())? };
+        let mut y = x2.matmul(&weight.t()?)?;
         if let Some(l) = &self.lora {
             let low = x2.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
             y = (y + (low * l.scale)?)?;
@@ -364,7 +374,7 @@ impl Attention {
     pub fn use_bf16(&mut self, on: bool, kernel: Kernel) -> Result<()> {
         self.bf16 = on && crate::bf16::attention_available();
         for linear in [&mut self.qkv, &mut self.proj] {
-            if on { linear.use_bf16(kernel)? } else { linear.use_f32() }
+            if on { linear.use_bf16(kernel)? } else { linear.use_f32()? }
         }
         Ok(())
     }
@@ -482,7 +492,7 @@ impl Block {
     pub fn use_bf16(&mut self, on: bool, kernel: Kernel) -> Result<()> {
         self.attn.use_bf16(on, kernel)?;
         for linear in [&mut self.mlp.fc1, &mut self.mlp.fc2] {
-            if on { linear.use_bf16(kernel)? } else { linear.use_f32() }
+            if on { linear.use_bf16(kernel)? } else { linear.use_f32()? }
         }
         Ok(())
     }

@@ -204,6 +204,9 @@ impl Vggt {
     /// bf16 packs the weights once, here, for the best kernel of this CPU; LayerNorm,
     /// softmax and residuals stay f32, as under PyTorch's autocast; where the CPU has AMX the
     /// attention products (flash style) and the DPT heads' 3 x 3 convolutions run in bf16 too.
+    /// The blocks' weights are kept in bf16 from then on (memory as in f32, not 1.5x), so
+    /// going back to f32 computes in f32 on bf16-rounded weights: load the model again for
+    /// the exact ones.
     pub fn set_precision(&mut self, precision: Precision) -> Result<(), ModelError> {
         self.precision = precision;
         let kernel = bf16::Kernel::best();
