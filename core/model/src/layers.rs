@@ -139,13 +139,13 @@ impl Bf16Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(y) = self.forward_bf16(x, Epilogue::None) {
+            return y;
+        }
         // (..., in) -> (..., out), flattening leading dims for one matmul.
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().unwrap();
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        if let Some(y) = self.forward_bf16(x, Epilogue::None) {
-            return y;
-        }
         let x2 = x.reshape((rows, in_dim))?;
         // After use_bf16 the weight is stored in bf16; an input the bf16 kernel does not take
         // (another dtype, a training graph) multiplies it in its own dtype.
