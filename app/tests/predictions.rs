@@ -269,11 +269,12 @@ fn tracking_on_the_depth_repairs_corrupted_cameras() {
 }
 
 /// The same with 3 % multiplicative depth noise per pixel and a 5 % scale jitter per frame
-/// (frame 0 exact): the issue asks F >= 0.6 at 10 cm. Not met yet (2026-12-17: icp ATE 0.44 of
-/// a 3.0 m path, F 0.05): the orbit's view is mostly one ground plane, along whose normal
-/// moving and scaling look the same, and 3 % per-pixel noise (9 cm at 3 m) outweighs the few
-/// boxes that tell them apart, so the per-frame scale drifts (0.14 by frame 12). Run it with
-/// `--ignored`.
+/// (frame 0 exact): the issue asks F >= 0.6 at 10 cm. Not met yet (2026-12-21: icp ATE 0.45 of
+/// a 3.0 m path, F 0.12; exact cameras with this noise give F 0.86, so the fusion is not what
+/// fails). The orbit's view is mostly one ground plane, along whose normal moving and scaling
+/// look the same, and 3 % per-pixel noise (9 cm at 3 m) outweighs the few boxes that tell them
+/// apart, so the per-frame scale drifts. What was tried is in the issue's closing note of
+/// 2026-12-21. Run it with `--ignored`.
 #[test]
 #[ignore = "issue 15 open: tracking does not survive depth noise with scale jitter yet"]
 fn tracking_survives_noisy_depth_with_scale_jitter() {

@@ -229,9 +229,12 @@ fn fit_level(
                             continue;
                         }
                         let Some((p, n)) = lv.surface(u as usize, v as usize) else { continue };
+                        // The reference's own depth at the pixel sets the pair's scale: the
+                        // source point's depth shrinks with the estimate's scale and would let
+                        // a shrunk fit throw out the pairs that argue against it.
+                        let depth = r.world_from_cam.scaling() * p.z;
                         let (p, n) = (r.world_from_cam * p, r.world_from_cam.isometry.rotation * n);
                         let res = n.dot(&(x - p));
-                        let depth = r.world_from_cam.scaling() * pc.z;
                         // Farther than a third of the depth is another surface (or none yet).
                         if res.abs() > 0.3 * depth {
                             continue;
