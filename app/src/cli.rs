@@ -3,6 +3,9 @@
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
+use evrecon_core::repr::Representation;
+
+use crate::reconstruct::{GeometrySource, PointsSource};
 
 /// Event-camera recordings to 3D with EventVGGT: depth, camera poses, fused point clouds and
 /// meshes, written as files other tools open. Runs offline, with no screen.
@@ -106,9 +109,9 @@ pub struct TrainRunArgs {
     /// Event window (ms) paired with each RGB frame.
     #[arg(long, default_value_t = 50.0)]
     pub window_ms: f64,
-    /// Event representation of the student's input.
+    /// Event representation of the student's input (3 channels: tencode or tencode-raw).
     #[arg(long, default_value = "tencode")]
-    pub repr: String,
+    pub repr: Representation,
     /// Store the final weights as f16 (half the size; loads as f32).
     #[arg(long)]
     pub half: bool,
@@ -224,6 +227,11 @@ pub struct DistillArgs {
     /// Weight of the camera term inside the supervised losses (VGGT's: 5).
     #[arg(long, default_value_t = 5.0)]
     pub supervised_camera: f64,
+    /// Give the student's camera head an attention pooling over each frame's patch tokens with
+    /// this many heads (0: the teacher's camera head unchanged; needs --full). The pooling
+    /// starts silent, so the first step computes what the teacher does.
+    #[arg(long, default_value_t = 0)]
+    pub camera_patch_pool: usize,
     /// CMFM confidence regulariser alpha.
     #[arg(long, default_value_t = 0.2)]
     pub conf_alpha: f64,
@@ -255,8 +263,8 @@ pub struct ReconstructArgs {
     /// Where the geometry comes from: model (the network: --model / --weights, else the
     /// shipped samples/models/eventvggt-small or $EVRECON_MODEL) or gt (a simulator folder's
     /// ground-truth depth and poses, to check fusion and exports).
-    #[arg(long, default_value = "model")]
-    pub geometry: String,
+    #[arg(long, value_enum, default_value_t = GeometrySource::Model)]
+    pub geometry: GeometrySource,
     /// Model directory: config.json + weights.safetensors [+ LoRA adapter].
     #[arg(long)]
     pub model: Option<PathBuf>,
@@ -289,7 +297,7 @@ pub struct ReconstructArgs {
     pub window_ms: Option<f64>,
     /// Event representation (3 channels for the network) [tencode].
     #[arg(long)]
-    pub repr: Option<String>,
+    pub repr: Option<Representation>,
     /// Frames per network chunk [24].
     #[arg(long)]
     pub chunk: Option<usize>,
@@ -313,8 +321,8 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub voxel: Option<f64>,
     /// Geometry source: depth (depth head + cameras) or point-head (the point map) [depth].
-    #[arg(long)]
-    pub points: Option<String>,
+    #[arg(long, value_enum)]
+    pub points: Option<PointsSource>,
     /// A known metric scale: multiply the network's geometry by this (e.g. true camera height
     /// / predicted height). Without it the output is up to scale.
     #[arg(long)]
@@ -637,7 +645,7 @@ pub struct FramesArgs {
     /// Event representation: tencode (from the 5-bin voxel grid; the model's input),
     /// tencode-raw, voxel (5 bins), histogram, stacked.
     #[arg(long, default_value = "tencode")]
-    pub repr: String,
+    pub repr: Representation,
     /// Calibration file (ECD calib.txt, DSEC cam_to_cam.yaml, Kalibr yaml, COLMAP cameras.txt, evrecon TOML):
     /// events are undistorted through a lookup table before binning.
     #[arg(long)]

@@ -3,7 +3,7 @@
 use anyhow::Context;
 use evrecon_core::calib::{CameraModel, InputMapping};
 use evrecon_core::events::Geometry;
-use evrecon_core::repr::{FrameBuilder, PixelMap, Representation, WindowSchedule, Windows};
+use evrecon_core::repr::{FrameBuilder, PixelMap, WindowSchedule, Windows};
 use evrecon_core::tensor_file::FrameTensorWriter;
 use tracing::{info, warn};
 
@@ -31,8 +31,7 @@ fn read_frame_times(path: &std::path::Path) -> anyhow::Result<Vec<i64>> {
 
 /// Entry point of `evrecon frames`.
 pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
-    let representation = Representation::from_name(&args.repr)
-        .ok_or_else(|| user_error(format!("--repr {:?}: use tencode, tencode-raw, voxel, histogram or stacked", args.repr)))?;
+    let representation = args.repr;
     // Windows are whole microseconds: a length that rounds to 0 would never advance.
     if !((0.001..=3.6e6).contains(&args.window_ms)) {
         return Err(user_error(format!("--window-ms {}: must be a number of milliseconds in [0.001, 3600000]", args.window_ms)));

@@ -49,16 +49,40 @@ pub enum InputAblation {
     Shuffle,
 }
 
+/// Where a run's geometry comes from (`--geometry`, `geometry` in a settings file).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum GeometrySource {
+    /// The network's predictions.
+    #[default]
+    Model,
+    /// A simulator folder's ground-truth depth and poses (to check fusion and exports).
+    Gt,
+}
+
+/// Where per-pixel geometry comes from (`--points`, `points`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PointsSource {
+    /// The depth head and the cameras, as VGGT recommends.
+    #[default]
+    Depth,
+    /// The point map, turned into depth along each predicted camera's axis so that alignment,
+    /// checks and meshing work the same.
+    PointHead,
+}
+
 /// Every setting of a run: defaults, then the `--config` TOML file, then the flags.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Settings {
-    /// model | gt.
-    pub geometry: String,
+    /// Where the geometry comes from.
+    pub geometry: GeometrySource,
     /// Window length (ms).
     pub window_ms: f64,
     /// Event representation.
-    pub repr: String,
+    #[serde(with = "evrecon_core::repr::by_name")]
+    pub repr: Representation,
     /// Frames per chunk.
     pub chunk: usize,
     /// Frames shared by consecutive chunks.
@@ -79,10 +103,8 @@ pub struct Settings {
     pub max_points: Option<usize>,
     /// Known metric scale applied to the network's geometry.
     pub scale: Option<f64>,
-    /// Where per-pixel geometry comes from: `depth` (depth head + cameras, the default, as
-    /// VGGT recommends) or `point-head` (the point map, turned into depth along each
-    /// predicted camera's axis so alignment, checks and meshing work the same).
-    pub points: String,
+    /// Where per-pixel geometry comes from.
+    pub points: PointsSource,
     /// Write the mesh.
     pub mesh: bool,
     /// Chunk alignment.
@@ -104,9 +126,9 @@ pub struct Settings {
 impl Default for Settings {
     fn default() -> Self {
         Settings {
-            geometry: "model".into(),
+            geometry: GeometrySource::Model,
             window_ms: 50.0,
-            repr: "tencode".into(),
+            repr: Representation::default(),
             chunk: 24,
             overlap: 8,
             resolution: None,
@@ -117,7 +139,7 @@ impl Default for Settings {
             threads: None,
             max_points: None,
             scale: None,
-            points: "depth".into(),
+            points: PointsSource::Depth,
             mesh: true,
             align: AlignOptions::default(),
             loop_closure: false,
@@ -140,11 +162,14 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
         toml::from_str::<toml::Table>(&text).map_err(|e| user_error(format!("{}: {e}", p.display())))
     };
     let config = args.config.as_deref().map(read_table).transpose()?;
+    // A settings file's geometry counts unless the flag says gt; a value that is neither is
+    // the settings parse's error below.
     let geometry = match config.as_ref().and_then(|c| c.get("geometry")).and_then(|g| g.as_str()) {
-        Some(g) if args.geometry == "model" => g.to_string(),
-        _ => args.geometry.clone(),
+        Some("gt") if args.geometry == GeometrySource::Model => GeometrySource::Gt,
+        _ => args.geometry,
     };
-    let model_dir = if geometry == "model" { args.model.clone().or_else(|| if args.weights.is_none() { default_model_dir() } else { None }) } else { None };
+    let model_dir =
+        if geometry == GeometrySource::Model { args.model.clone().or_else(|| if args.weights.is_none() { default_model_dir() } else { None }) } else { None };
     let mut table = toml::Table::new();
     let mut sources = Vec::new();
     if let Some(p) = model_dir.as_ref().map(|d| d.join(MODEL_SETTINGS)).filter(|p| p.is_file()) {
@@ -156,8 +181,8 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
         sources.push(p.display().to_string());
     }
     let mut s: Settings = table.try_into().map_err(|e| user_error(format!("{}: {e}", sources.join(" + "))))?;
-    if args.geometry != "model" || args.config.is_none() {
-        s.geometry = args.geometry.clone();
+    if args.geometry != GeometrySource::Model || args.config.is_none() {
+        s.geometry = args.geometry;
     }
     macro_rules! flag {
         ($($f:ident),*) => { $( if let Some(v) = &args.$f { s.$f = v.clone(); } )* };
@@ -178,12 +203,6 @@ fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Option<PathBuf>
     }
     if let Some(p) = args.poses {
         s.poses = p;
-    }
-    if !matches!(s.geometry.as_str(), "model" | "gt") {
-        return Err(user_error(format!("--geometry {:?}: use model or gt", s.geometry)));
-    }
-    if !matches!(s.points.as_str(), "depth" | "point-head") {
-        return Err(user_error(format!("--points {:?}: use depth or point-head", s.points)));
     }
     // Windows are whole microseconds: a length that rounds to 0 would never advance.
     if !((0.001..=3.6e6).contains(&s.window_ms)) {
@@ -316,15 +335,15 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let input: PathBuf =
         args.input.clone().or_else(|| args.predictions.first().cloned()).ok_or_else(|| user_error("give a recording or --predictions FILE"))?;
     let from_files = !args.predictions.is_empty();
-    if from_files && s.geometry == "gt" {
+    if from_files && s.geometry == GeometrySource::Gt {
         return Err(user_error("--predictions replaces the network; --geometry gt reads a simulator folder instead: give one of them"));
     }
     let sim = (!from_files && SimFolder::is_sim_folder(&input)).then(|| SimFolder::open(&input)).transpose()?;
-    if s.geometry == "gt" && sim.is_none() {
+    if s.geometry == GeometrySource::Gt && sim.is_none() {
         return Err(user_error(format!("--geometry gt needs a simulator folder; {} is not one (no frames.txt, poses.txt, intrinsics.toml)", input.display())));
     }
     let model_src = match (&args.model, &args.weights) {
-        (None, None) if s.geometry == "model" => model_dir.map(|dir| {
+        (None, None) if s.geometry == GeometrySource::Model => model_dir.map(|dir| {
             info!(model = %dir.display(), "no --model given: using the shipped model");
             ModelSourceArgs { model: Some(dir), weights: None, model_config: Some(args.model_config.clone()), config_renamed: None, lora: None }
         }),
@@ -337,7 +356,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
             lora: args.lora.clone(),
         }),
     };
-    if s.geometry == "model" && model_src.is_none() && !from_files {
+    if s.geometry == GeometrySource::Model && model_src.is_none() && !from_files {
         return Err(user_error(NO_MODEL));
     }
     let frame_times = args.frame_times.as_deref().map(read_frame_times).transpose()?;
@@ -356,7 +375,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         warnings.push("--scale is not applied to a predictions.safetensors: its frames are as the run that wrote it scaled them".into());
     }
     let scale = s.scale.filter(|_| !already_scaled).map(nalgebra::Similarity3::from_scaling);
-    let source = if s.geometry == "gt" {
+    let source = if s.geometry == GeometrySource::Gt {
         "the ground truth"
     } else if from_files {
         "the predictions file"
@@ -372,7 +391,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         }
         store.push(&f, image).map_err(anyhow::Error::msg)
     };
-    let (links, events, cropped, chunks, sensor, net_size, images) = if s.geometry == "gt" {
+    let (links, events, cropped, chunks, sensor, net_size, images) = if s.geometry == GeometrySource::Gt {
         let sim = sim.as_ref().expect("checked");
         let bar = progress::stage(quiet, "load gt", sim.frames.len() as u64);
         for i in 0..sim.frames.len() {
@@ -446,7 +465,8 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     }
 
     // Fusion.
-    let mut fusion_opts = s.fusion.clone().unwrap_or_else(|| if s.geometry == "gt" { FusionOptions::ground_truth() } else { FusionOptions::default() });
+    let mut fusion_opts =
+        s.fusion.clone().unwrap_or_else(|| if s.geometry == GeometrySource::Gt { FusionOptions::ground_truth() } else { FusionOptions::default() });
     if let Some(p) = s.conf_percentile {
         fusion_opts.conf_percentile = p;
     }
@@ -534,7 +554,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let colmap_cloud = subsample(&cloud, 200_000);
     write_model(&colmap, &build_model(frames, &names, &colmap_cloud).map_err(anyhow::Error::msg)?, ColmapFormat::Text)?;
     outputs.push("colmap/".into());
-    write_predictions(&dir.join("predictions.safetensors"), frames, if s.geometry == "gt" { "ground-truth" } else { "model" })?;
+    write_predictions(&dir.join("predictions.safetensors"), frames, if s.geometry == GeometrySource::Gt { "ground-truth" } else { "model" })?;
     outputs.push("predictions.safetensors".into());
     let trajectory = Trajectory { poses: headers.iter().map(|f| (f.t_us, f.cam_from_world)).collect() };
     evrecon_export::write_atomic(&dir.join("poses.txt"), |w| std::io::Write::write_all(w, trajectory.to_tum().as_bytes()))?;
@@ -550,7 +570,7 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
     let report = Report {
         evrecon_version: env!("CARGO_PKG_VERSION"),
         input: input.display().to_string(),
-        geometry_source: if s.geometry == "gt" {
+        geometry_source: if s.geometry == GeometrySource::Gt {
             "ground truth depth and poses of the simulator folder (no network)".into()
         } else if from_files {
             format!("predictions files (no network): {}", args.predictions.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "))
@@ -570,8 +590,8 @@ pub fn reconstruct(args: ReconstructArgs, quiet: bool) -> anyhow::Result<()> {
         loop_closure: loop_report,
         fusion: fusion_report,
         mesh: mesh_report,
-        scale: match (s.geometry.as_str(), s.scale) {
-            ("gt", None) => "metric (ground truth)".into(),
+        scale: match (s.geometry, s.scale) {
+            (GeometrySource::Gt, None) => "metric (ground truth)".into(),
             (_, Some(k)) => format!("metric: the given --scale {k} applied"),
             _ if from_files => "as in the predictions files (chained into the first file's frame)".into(),
             _ => "up to scale: chunk 0's first camera, the network's normalised units (give --scale for metres)".into(),
@@ -673,8 +693,7 @@ fn run_network(
     warnings: &mut Vec<String>,
     keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
 ) -> anyhow::Result<NetworkRun> {
-    let representation =
-        Representation::from_name(&s.repr).ok_or_else(|| user_error(format!("--repr {:?}: use tencode, tencode-raw, voxel, histogram or stacked", s.repr)))?;
+    let representation = s.repr;
     if representation.channels() != 3 {
         return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", representation.name())));
     }
@@ -748,7 +767,7 @@ fn run_network(
                          clock: &mut Stopwatch|
      -> anyhow::Result<()> {
         clock.lap("event_frames");
-        let (raw, points) = predict_chunk(model, buffer, first, width, height, s.points == "point-head", s.input_ablation)?;
+        let (raw, points) = predict_chunk(model, buffer, first, width, height, s.points == PointsSource::PointHead, s.input_ablation)?;
         clock.lap("network");
         let (geoms, report) = choose_poses(raw, &points, pose_source, &s.align);
         pose_source = settle_pose_source(pose_source, &report);

@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use candle_core::{DType, Tensor, Var};
-use evrecon_core::repr::Representation;
 use evrecon_core::sim_folder::SimFolder;
 use evrecon_model::geometry::PredictedCamera;
 use evrecon_model::train::data::TrainingRecording;
@@ -46,9 +45,10 @@ fn sim_folders(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
 }
 
 fn load_recordings(paths: &[PathBuf], config: &VggtConfig, run: &TrainRunArgs) -> anyhow::Result<Vec<TrainingRecording>> {
-    let repr = Representation::from_name(&run.repr)
-        .filter(|r| r.channels() == 3)
-        .ok_or_else(|| user_error(format!("--repr {:?}: use a 3-channel representation (tencode, tencode-raw)", run.repr)))?;
+    let repr = run.repr;
+    if repr.channels() != 3 {
+        return Err(user_error(format!("--repr {}: use a 3-channel representation (tencode, tencode-raw)", repr.name())));
+    }
     let window_us = (run.window_ms * 1000.0).round() as i64;
     let mut out = Vec::new();
     for dir in sim_folders(paths)? {
@@ -383,7 +383,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
         Some(dir) => {
             let path = dir.join(WEIGHTS_FILE);
             let weights = candle_core::safetensors::load(&path, &device).map_err(|e| user_error(format!("{}: {e}", path.display())))?;
-            TrainableModel::from_weights(&config, &weights, DType::F32, &device).map_err(|e| user_error(format!("{}: {e}", path.display())))?
+            TrainableModel::from_weights(&config, &weights, run.seed, DType::F32, &device).map_err(|e| user_error(format!("{}: {e}", path.display())))?
         }
         None => TrainableModel::init(&config, run.seed, DType::F32, &device)?,
     };
@@ -482,13 +482,20 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     let device = run.device.open()?;
     prepare_out(run)?;
     let teacher = Vggt::load_dir(&args.teacher, &device)?;
-    let config = teacher.config.clone();
+    let mut config = teacher.config.clone();
+    if args.camera_patch_pool > 0 {
+        if !args.full {
+            return Err(user_error("--camera-patch-pool: the pooling is new weights, which LoRA does not train; give --full too"));
+        }
+        config.camera_head.patch_pool_heads = args.camera_patch_pool;
+        config.validate().map_err(|e| user_error(format!("--camera-patch-pool {}: {e}", args.camera_patch_pool)))?;
+    }
     let data = load_recordings(&run.data, &config, run)?;
     let weights_path = args.teacher.join(WEIGHTS_FILE);
     // The student: a trainable copy of the teacher (full) or the teacher plus LoRA variables.
     let (student_full, student_lora) = if args.full {
         let base = candle_core::safetensors::load(&weights_path, &device).with_context(|| format!("reading {}", weights_path.display()))?;
-        (Some(TrainableModel::from_weights(&config, &base, DType::F32, &device)?), None)
+        (Some(TrainableModel::from_weights(&config, &base, run.seed, DType::F32, &device)?), None)
     } else {
         let mut m = Vggt::load_dir(&args.teacher, &device)?;
         let lora = LoraTrainer::attach(&mut m, args.rank, args.alpha, run.seed)?;

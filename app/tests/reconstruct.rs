@@ -448,6 +448,10 @@ fn settings_out_of_range_name_the_setting_and_write_nothing() {
         ("[fusion]\nconf_percentile = 150.0\n", "[fusion] conf_percentile = 150"),
         ("[loops]\nmax_chunks = 0\n", "[loops] max_chunks = 0"),
         ("[fusion.consistency]\nneighbours = 0\n", "[fusion.consistency] neighbours = 0"),
+        // Named choices are typed: a word that is none of them names the choices.
+        ("repr = \"tencodex\"\n", "use tencode, tencode-raw, voxel, histogram or stacked"),
+        ("points = \"pointmap\"\n", "expected `depth` or `point-head`"),
+        ("geometry = \"truth\"\n", "expected `model` or `gt`"),
     ] {
         let cfg = tmp.path().join("run.toml");
         std::fs::write(&cfg, toml).unwrap();
@@ -458,6 +462,9 @@ fn settings_out_of_range_name_the_setting_and_write_nothing() {
         assert!(msg.contains(setting) && msg.contains("run.toml"), "{toml}: {msg}");
         assert!(!out_dir.exists());
     }
+    let out = run(&["reconstruct", "-q", "--repr", "voxels"], &[&samples().join("street"), Path::new("--out"), &tmp.path().join("r")]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--repr"), "{}", String::from_utf8_lossy(&out.stderr));
     let out = run(&["reconstruct", "-q", "--geometry", "gt", "--threads", "0"], &[&samples().join("street"), Path::new("--out"), &tmp.path().join("t")]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--threads 0"));

@@ -38,6 +38,32 @@ pub enum Representation {
     },
 }
 
+impl std::str::FromStr for Representation {
+    type Err = String;
+
+    /// [`Representation::from_name`], with a message naming the choices.
+    fn from_str(name: &str) -> Result<Self, String> {
+        Representation::from_name(name).ok_or_else(|| format!("{name:?} is not a representation: use {}", Representation::NAMES))
+    }
+}
+
+/// Serde for a [`Representation`] as its name (`tencode`, `voxel`, ...): how settings files and
+/// reports spell it (`#[serde(with = "evrecon_core::repr::by_name")]`).
+pub mod by_name {
+    use super::Representation;
+
+    /// Writes the name.
+    pub fn serialize<S: serde::Serializer>(r: &Representation, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(r.name())
+    }
+
+    /// Reads a name; anything else is an error naming the choices.
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Representation, D::Error> {
+        let name = <String as serde::Deserialize>::deserialize(d)?;
+        name.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 impl Default for Representation {
     fn default() -> Self {
         Representation::Tencode { bins: DEFAULT_BINS }
@@ -57,6 +83,9 @@ impl Representation {
             _ => return None,
         })
     }
+
+    /// The names [`Representation::from_name`] takes, for messages.
+    pub const NAMES: &'static str = "tencode, tencode-raw, voxel, histogram or stacked";
 
     /// Short name for reports and file metadata.
     pub fn name(&self) -> &'static str {

@@ -61,7 +61,7 @@ fn main() {
         &Device::Cpu,
     )
     .expect("teacher");
-    let student = TrainableModel::from_weights(&cfg, &teacher.weights(DType::F32).expect("weights"), DType::F32, &Device::Cpu).expect("student");
+    let student = TrainableModel::from_weights(&cfg, &teacher.weights(DType::F32).expect("weights"), 0, DType::F32, &Device::Cpu).expect("student");
     let mut opt = AdamW::new(student.named_vars(), AdamWConfig::default()).expect("optimizer");
     let dl = DistillLossConfig { camera: 1.0, ..Default::default() };
     let mixed = train::mixed_frames(frames, dl.mix_rate, &mut train::rng_for(0, 0, 2));

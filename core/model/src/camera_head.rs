@@ -7,6 +7,44 @@ use candle_nn::VarBuilder;
 use super::config::VggtConfig;
 use super::layers::{Block, BlockSpec, LayerNorm, Linear, Mlp};
 
+/// Attention pooling over one frame's patch tokens (`camera_head.patch_pool.*`, see
+/// `CameraHeadConfig::patch_pool_heads`): per head, a softmax over the patches of a learned
+/// score, the values summed with those weights, then a projection that starts at zero so a
+/// camera head fine-tuned with it starts as the one without.
+struct PatchPool {
+    norm: LayerNorm,
+    score: Linear,
+    value: Linear,
+    proj: Linear,
+    heads: usize,
+}
+
+impl PatchPool {
+    fn new(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            norm: LayerNorm::new(d, 1e-5, vb.pp("norm"))?,
+            score: Linear::new(d, heads, true, vb.pp("score"))?,
+            value: Linear::new(d, d, true, vb.pp("value"))?,
+            proj: Linear::new(d, d, true, vb.pp("proj"))?,
+            heads,
+        })
+    }
+
+    /// patches: [B, S, P, 2C] -> [B, S, 2C].
+    fn forward(&self, patches: &Tensor) -> Result<Tensor> {
+        let (b, s, p, d) = patches.dims4()?;
+        let (h, dh) = (self.heads, d / self.heads);
+        let x = self.norm.forward(&patches.contiguous()?)?;
+        // (B, S, P, H) -> (B*S*H, 1, P), softmax over the patches.
+        let weights = self.score.forward(&x)?.permute((0, 1, 3, 2))?.contiguous()?.reshape((b * s * h, 1, p))?;
+        let weights = candle_nn::ops::softmax_last_dim(&weights)?;
+        // (B, S, P, H, dh) -> (B*S*H, P, dh).
+        let values = self.value.forward(&x)?.reshape((b, s, p, h, dh))?.permute((0, 1, 3, 2, 4))?.contiguous()?.reshape((b * s * h, p, dh))?;
+        let pooled = weights.matmul(&values)?.reshape((b, s, d))?;
+        self.proj.forward(&pooled)
+    }
+}
+
 /// The camera head.
 pub struct CameraHead {
     /// Trunk blocks (attention across frames).
@@ -18,6 +56,8 @@ pub struct CameraHead {
     pose_ln_modulation: Linear,
     adaln_norm: LayerNorm,
     pose_branch: Mlp,
+    patch_pool: Option<PatchPool>,
+    patch_start: usize,
     iterations: usize,
 }
 
@@ -37,6 +77,8 @@ impl CameraHead {
             pose_ln_modulation: Linear::new(d, 3 * d, true, vb.pp("poseLN_modulation").pp(1))?,
             adaln_norm: LayerNorm::no_affine(d, 1e-6),
             pose_branch: Mlp::new(d, d / 2, 9, true, vb.pp("pose_branch"))?,
+            patch_pool: (h.patch_pool_heads > 0).then(|| PatchPool::new(d, h.patch_pool_heads, vb.pp("patch_pool"))).transpose()?,
+            patch_start: 1 + cfg.aggregator.num_register_tokens,
             iterations: cfg.camera_num_iterations,
         })
     }
@@ -45,7 +87,11 @@ impl CameraHead {
     pub fn forward(&self, last_layer: &Tensor) -> Result<Vec<Tensor>> {
         let (b, s, _, d) = last_layer.dims4()?;
         let tokens = last_layer.narrow(2, 0, 1)?.squeeze(2)?.contiguous()?; // (B, S, 2C)
-        let tokens = self.token_norm.forward(&tokens)?;
+        let mut tokens = self.token_norm.forward(&tokens)?;
+        if let Some(pool) = &self.patch_pool {
+            let patches = last_layer.narrow(2, self.patch_start, last_layer.dim(2)? - self.patch_start)?;
+            tokens = (tokens + pool.forward(&patches)?)?;
+        }
         let mut raw: Option<Tensor> = None;
         let mut out = Vec::with_capacity(self.iterations);
         for _ in 0..self.iterations {

@@ -92,6 +92,18 @@ pub struct CameraHeadConfig {
     /// Field-of-view activation ("relu").
     #[serde(default = "relu")]
     pub fl_act: String,
+    /// Heads of an attention pooling over each frame's patch tokens, added to its camera token
+    /// before the trunk (0: none, VGGT's layout). evrecon's own addition: a small model's
+    /// camera tokens came out nearly the same for every frame after the first (0.6 % of their
+    /// RMS apart, against 12 % for the patch tokens), so its camera head could not tell the
+    /// frames' motions apart; pooling the patch tokens gives the head what differs between
+    /// them, as pi3 decodes poses from patch tokens. Keys `camera_head.patch_pool.*`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub patch_pool_heads: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// A DPT dense head (depth or points).
@@ -230,6 +242,7 @@ impl VggtConfig {
                 trans_act: linear(),
                 quat_act: linear(),
                 fl_act: relu(),
+                patch_pool_heads: 0,
             },
             camera_num_iterations: 4,
             point_head: dpt(4, "inv_log"),
@@ -321,6 +334,9 @@ impl VggtConfig {
         }
         if !(2 * c).is_multiple_of(self.camera_head.num_heads) {
             return Err("2 x embed_dim must be divisible by the camera head's heads".into());
+        }
+        if self.camera_head.patch_pool_heads > 0 && !(2 * c).is_multiple_of(self.camera_head.patch_pool_heads) {
+            return Err("2 x embed_dim must be divisible by camera_head.patch_pool_heads".into());
         }
         if self.aggregator.aa_order != ["frame", "global"] || self.aggregator.aa_block_size != 1 {
             return Err("only aa_order [frame, global] with aa_block_size 1 is supported (VGGT's)".into());

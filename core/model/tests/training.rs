@@ -223,7 +223,7 @@ fn teacher_and_student() -> (Vggt, TrainableModel) {
     let t = TrainableModel::init(&cfg, 5, DType::F64, &Device::Cpu).unwrap();
     let weights = t.weights(DType::F64).unwrap();
     let teacher = Vggt::from_var_builder(&cfg, VarBuilder::from_tensors(weights.clone(), DType::F64, &Device::Cpu), &Device::Cpu).unwrap();
-    let student = TrainableModel::from_weights(&cfg, &weights, DType::F64, &Device::Cpu).unwrap();
+    let student = TrainableModel::from_weights(&cfg, &weights, 0, DType::F64, &Device::Cpu).unwrap();
     // Move the student off the teacher so feature and depth differences are not zero. The
     // noise is seeded, so every run checks the same point.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);

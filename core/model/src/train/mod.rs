@@ -50,7 +50,8 @@ fn initial_value(name: &str, dims: &[usize], rng: &mut ChaCha8Rng) -> Vec<f64> {
     if leaf == "gamma" {
         return vec![0.1; n];
     }
-    if leaf == "bias" || name.ends_with("empty_pose_tokens") {
+    // The camera head's patch pooling starts silent (see `CameraHeadConfig::patch_pool_heads`).
+    if leaf == "bias" || name.ends_with("empty_pose_tokens") || name.ends_with("patch_pool.proj.weight") {
         return vec![0.0; n];
     }
     if leaf == "weight" && dims.len() == 1 && module.contains("norm") {
@@ -86,11 +87,19 @@ impl TrainableModel {
         Ok(t)
     }
 
-    /// A network of `config` whose variables start from `weights` (full fine-tuning).
-    pub fn from_weights(config: &VggtConfig, weights: &HashMap<String, Tensor>, dtype: DType, device: &Device) -> Result<Self> {
+    /// A network of `config` whose variables start from `weights` (full fine-tuning). A camera
+    /// head's patch pooling the weights do not have starts fresh (deterministic in `seed`) and
+    /// silent, so the start computes what `weights` do.
+    pub fn from_weights(config: &VggtConfig, weights: &HashMap<String, Tensor>, seed: u64, dtype: DType, device: &Device) -> Result<Self> {
         let t = Self::zeroed(config, dtype, device)?;
-        for (name, var) in t.varmap.data().lock().unwrap().iter() {
-            let w = weights.get(name).ok_or_else(|| candle_core::Error::Msg(format!("the starting weights have no {name}")))?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for (name, var) in t.named_vars() {
+            if name.starts_with("camera_head.patch_pool.") && !weights.contains_key(&name) {
+                let values = initial_value(&name, var.dims(), &mut rng);
+                var.set(&Tensor::from_vec(values, var.dims(), device)?.to_dtype(dtype)?)?;
+                continue;
+            }
+            let w = weights.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("the starting weights have no {name}")))?;
             if w.dims() != var.dims() {
                 candle_core::bail!("starting weight {name} has shape {:?}, the network {:?}", w.dims(), var.dims());
             }
