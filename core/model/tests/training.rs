@@ -372,3 +372,36 @@ fn simulator_folders_become_paired_training_frames() {
         }
     }
 }
+
+/// The camera head's patch pooling (`patch_pool_heads`) starts silent on weights without it
+/// (the student computes what they do), and once it speaks the camera loss's gradients through
+/// it match finite differences.
+#[test]
+fn camera_patch_pooling_starts_silent_and_trains() {
+    let cfg = tiny_config();
+    let base = TrainableModel::init(&cfg, 5, DType::F64, &Device::Cpu).unwrap();
+    let weights = base.weights(DType::F64).unwrap();
+    let mut pooled_cfg = cfg.clone();
+    pooled_cfg.camera_head.patch_pool_heads = 2;
+    let pooled = TrainableModel::from_weights(&pooled_cfg, &weights, 0, DType::F64, &Device::Cpu).unwrap();
+    let images = Tensor::rand(0f64, 1f64, (3, 3, H, W), &Device::Cpu).unwrap();
+    let a: Vec<f64> = base.model.forward(&images, false).unwrap().pose_enc().flatten_all().unwrap().to_vec1().unwrap();
+    let b: Vec<f64> = pooled.model.forward(&images, false).unwrap().pose_enc().flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(a, b, "a silent pooling changes the pose");
+
+    let all: HashMap<String, Var> = pooled.named_vars().into_iter().collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let proj = all["camera_head.patch_pool.proj.weight"].clone();
+    proj.set(&seeded_normal(&mut rng, 0.5, proj.dims())).unwrap();
+    let moved: Vec<f64> = pooled.model.forward(&images, false).unwrap().pose_enc().flatten_all().unwrap().to_vec1().unwrap();
+    assert!(moved.iter().zip(&a).any(|(x, y)| (x - y).abs() > 1e-6), "the pooling does not reach the pose");
+    let batch = SequenceBatch::new(&recording(1), 0, 3, DType::F64, &Device::Cpu).unwrap();
+    let vars: Vec<(String, Var)> = ["camera_head.patch_pool.proj.weight", "camera_head.patch_pool.value.weight", "camera_head.patch_pool.score.weight"]
+        .iter()
+        .map(|k| (k.to_string(), all[*k].clone()))
+        .collect();
+    let loss_cfg = TeacherLossConfig::default();
+    let eval = || train::teacher_loss(&pooled.model, &batch, &loss_cfg).unwrap();
+    let n = check_term("camera", &vars, &eval);
+    assert!(n >= 3, "camera through the pooling: only {n} entries had a gradient to compare");
+}
