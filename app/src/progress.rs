@@ -9,7 +9,9 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 /// A spinner counting items (events, frames) with a rate.
 pub fn counter(quiet: bool, what: &str) -> ProgressBar {
     let bar = ProgressBar::with_draw_target(None, target(quiet));
-    bar.set_style(ProgressStyle::with_template(&format!("{{spinner}} {{elapsed_precise}} {{human_pos}} {what} ({{per_sec}}) {{msg}}")).unwrap());
+    bar.set_style(
+        ProgressStyle::with_template(&format!("{{spinner}} {{elapsed_precise}} {{human_pos}} {what} ({{per_sec}}) {{msg}}")).expect("a valid template"),
+    );
     bar.enable_steady_tick(Duration::from_millis(200));
     bar
 }
@@ -21,6 +23,6 @@ fn target(quiet: bool) -> ProgressDrawTarget {
 /// A bar over a known number of items with an ETA (one pipeline stage).
 pub fn stage(quiet: bool, what: &str, total: u64) -> ProgressBar {
     let bar = ProgressBar::with_draw_target(Some(total), target(quiet));
-    bar.set_style(ProgressStyle::with_template(&format!("{what:>10} [{{bar:30}}] {{pos}}/{{len}} {{elapsed}} ETA {{eta}} {{msg}}")).unwrap());
+    bar.set_style(ProgressStyle::with_template(&format!("{what:>10} [{{bar:30}}] {{pos}}/{{len}} {{elapsed}} ETA {{eta}} {{msg}}")).expect("a valid template"));
     bar
 }

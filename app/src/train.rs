@@ -129,17 +129,20 @@ fn run_loop(trainer: &mut Trainer, vars: &[(String, Var)], run: &TrainRunArgs, w
     let last = run.stop_after.unwrap_or(run.steps).min(run.steps);
     while trainer.opt.step < last {
         let r = trainer.step()?;
-        if csv.is_none() {
-            let fresh = !csv_path.exists() || std::fs::metadata(&csv_path)?.len() == 0;
-            let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path).with_context(|| format!("opening {}", csv_path.display()))?;
-            if fresh {
-                let names: Vec<&str> = r.terms.iter().map(|(n, _)| *n).collect();
-                writeln!(f, "step,lr,total,{},grad_norm", names.join(","))?;
+        let csv = match &mut csv {
+            Some(f) => f,
+            None => {
+                let fresh = !csv_path.exists() || std::fs::metadata(&csv_path)?.len() == 0;
+                let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path).with_context(|| format!("opening {}", csv_path.display()))?;
+                if fresh {
+                    let names: Vec<&str> = r.terms.iter().map(|(n, _)| *n).collect();
+                    writeln!(f, "step,lr,total,{},grad_norm", names.join(","))?;
+                }
+                csv.insert(f)
             }
-            csv = Some(f);
-        }
+        };
         let terms: Vec<String> = r.terms.iter().map(|(_, v)| format!("{v:.6}")).collect();
-        writeln!(csv.as_mut().unwrap(), "{},{:.3e},{:.6},{},{:.4}", r.step, r.lr, r.total, terms.join(","), r.grad_norm)?;
+        writeln!(csv, "{},{:.3e},{:.6},{},{:.4}", r.step, r.lr, r.total, terms.join(","), r.grad_norm)?;
         bar.set_position(r.step as u64);
         bar.set_message(format!("loss {:.4} ({})", r.total, r.terms.iter().map(|(n, v)| format!("{n} {v:.3}")).collect::<Vec<_>>().join(", ")));
         if r.step % run.checkpoint_every.max(1) == 0 || r.step == last {
@@ -310,7 +313,7 @@ fn evaluate_on(model: &Vggt, recordings: &[TrainingRecording], frames: usize, in
             }
             let enc: Vec<f32> = p.pose_enc().flatten_all()?.to_vec1()?;
             let est: Option<Vec<_>> =
-                enc.chunks(9).map(|e| PredictedCamera::from_encoding(&e.try_into().unwrap(), h, w).map(|c| c.cam_from_world.inverse())).collect();
+                enc.chunks(9).map(|e| PredictedCamera::from_encoding(&e.try_into().expect("chunks of 9"), h, w).map(|c| c.cam_from_world.inverse())).collect();
             let gt: Vec<_> = rec.frames[start..start + frames].iter().map(|f| f.cam_from_world.inverse()).collect();
             if let Some(t) = est.and_then(|est| trajectory_metrics(&est, &gt)) {
                 ates.push(t.ate);

@@ -1,6 +1,8 @@
 //! The command line as a user runs it: outputs, JSON keys, exit codes and messages for bad
 //! input, and no half-written output.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::PathBuf;
 use std::process::Command;
 

@@ -3,6 +3,8 @@
 //! here from a simulator folder's ground truth, the second chunk in another frame and scale)
 //! chained and evaluated against that ground truth.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;

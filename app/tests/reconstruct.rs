@@ -1,5 +1,7 @@
 //! `evrecon reconstruct` and `evrecon eval` end to end on the shipped samples.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

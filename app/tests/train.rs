@@ -2,6 +2,8 @@
 //! network: outputs, finite falling losses, resumed runs identical to uninterrupted ones,
 //! LoRA adapter + merged model loadable, bad input refused.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -4,6 +4,8 @@
 //! change the size of the generated EVT3 file (default 1 GB); peak memory is the process's
 //! VmHWM from /proc (Linux).
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 

@@ -2,6 +2,8 @@
 //! allocation. Hand-made broken files for each failure the brief lists, then property tests
 //! that throw truncations, byte flips and random payloads at every decoder.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::{Path, PathBuf};
 
 use evrecon_core::events::{self, EventBatch, EventError, Evt3Writer, Format, OpenOptions};

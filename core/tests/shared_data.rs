@@ -4,6 +4,8 @@
 //! The files are read in place. Without `../shared` these tests fail and say so: a missing
 //! fixture must never look like a pass.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::PathBuf;
 
 use evrecon_core::events::{self, EventBatch, Format, Geometry, OpenOptions};

@@ -4,6 +4,8 @@
 //! `scripts/fuzz-seeds` (prefixes of the shared recordings, small files made with h5py /
 //! numpy). Run through `scripts/fuzz-seeds`; the output is deterministic.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 

@@ -5,6 +5,8 @@
 //! input in `target/fuzz-smoke-failures/` for `cargo fuzz run TARGET FILE`. The long,
 //! coverage-guided runs are `scripts/fuzz` (FUZZING.md).
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;

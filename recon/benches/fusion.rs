@@ -12,6 +12,8 @@
 //! writes its frames as a depth folder and times Open3D on exactly those frames in the same
 //! run (`open3d_fusion.py`, OMP_NUM_THREADS = the rayon threads): the last column.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::time::Instant;
 
 use evrecon_core::calib::{CameraModel, Distortion};

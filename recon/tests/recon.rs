@@ -1,5 +1,7 @@
 //! Alignment, fusion and meshing against the simulator's ground truth (the shipped samples).
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_core::mesh::TriangleMesh;
 use evrecon_core::sim_folder::SimFolder;

@@ -1,6 +1,8 @@
 //! The shipped samples are exactly what the documented command makes (the simulator is
 //! deterministic), and our readers decode them.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::{Path, PathBuf};
 
 use evrecon_sim::{self as sim, SceneKind, SimConfig};

@@ -3,6 +3,8 @@
 //! and `random`, 0.15 for the randomised street and orbit), while the v1 street, which the
 //! first shipped model learnt as a prior, stays predictable (the check can fail).
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use evrecon_recon::baselines::DepthPrior;
 use evrecon_recon::metrics::{DepthProtocol, ScaleAlign, depth_metrics, mean_metrics, scale_factors};
 use evrecon_sim::{self as sim, SceneKind, SimConfig, render};

@@ -3,6 +3,8 @@
 //! in `target/validators/`, installed by `scripts/install-validators` (the README's test
 //! command runs it first); without them these tests fail and say how to install them.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -3,6 +3,8 @@
 //!
 //! `cargo bench -p evrecon-model --bench bf16`. Threads: rayon's default (RAYON_NUM_THREADS).
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};

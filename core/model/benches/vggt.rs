@@ -8,6 +8,8 @@
 //! GFLOP/s counts the aggregator's matmuls (linear layers and attention); peak RSS is the
 //! process's VmHWM after each case, cases run in increasing size.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};

@@ -144,7 +144,7 @@ impl Module for Linear {
         }
         // (..., in) -> (..., out), flattening leading dims for one matmul.
         let dims = x.dims().to_vec();
-        let in_dim = *dims.last().unwrap();
+        let in_dim = *dims.last().expect("a Linear's input has a last dimension");
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
         // After use_bf16 the weight is stored in bf16; an input the bf16 kernel does not take
@@ -159,7 +159,7 @@ impl Module for Linear {
             y = y.broadcast_add(b)?;
         }
         let mut out = dims;
-        *out.last_mut().unwrap() = self.weight.dim(0)?;
+        *out.last_mut().expect("a Linear's input has a last dimension") = self.weight.dim(0)?;
         y.reshape(out)
     }
 }

@@ -188,8 +188,8 @@ pub fn load_and_preprocess(paths: &[impl AsRef<Path>], mode: Mode, device: &Devi
     for p in paths {
         prepared.push(prepare(&open_rgb(p.as_ref())?, mode));
     }
-    let mh = prepared.iter().map(|p| p.0).max().unwrap();
-    let mw = prepared.iter().map(|p| p.1).max().unwrap();
+    let mh = prepared.iter().map(|p| p.0).max().unwrap_or(0);
+    let mw = prepared.iter().map(|p| p.1).max().unwrap_or(0);
     let mut all = Vec::with_capacity(prepared.len() * 3 * mh * mw);
     for (h, w, data) in prepared {
         let (top, left) = ((mh - h) / 2, (mw - w) / 2);

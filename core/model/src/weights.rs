@@ -241,16 +241,19 @@ impl RecordingBackend {
 
 impl SimpleBackend for RecordingBackend {
     fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        self.used.lock().unwrap().insert(name.to_string());
+        self.used.lock().unwrap_or_else(std::sync::PoisonError::into_inner).insert(name.to_string());
         if let Source::Random(std) = self.source {
             return Tensor::randn(0f32, std as f32, s, dev)?.to_dtype(dtype);
         }
         let Some(have) = self.shapes.get(name) else {
-            self.problems.lock().unwrap().push(format!("  missing: {name} (expected shape {:?})", s.dims()));
+            self.problems.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(format!("  missing: {name} (expected shape {:?})", s.dims()));
             return placeholder(s, dtype, dev);
         };
         if have.as_slice() != s.dims() {
-            self.problems.lock().unwrap().push(format!("  wrong shape: {name} is {have:?}, the config needs {:?}", s.dims()));
+            self.problems
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .push(format!("  wrong shape: {name} is {have:?}, the config needs {:?}", s.dims()));
             return placeholder(s, dtype, dev);
         }
         let mut t = self.load_raw(name, dev)?.to_dtype(DType::F32)?;
@@ -259,7 +262,11 @@ impl SimpleBackend for RecordingBackend {
         {
             let delta = pair.b.to_dtype(DType::F32)?.matmul(&pair.a.to_dtype(DType::F32)?)?;
             if delta.dims() != t.dims() {
-                self.problems.lock().unwrap().push(format!("  LoRA {name}: B A is {:?}, the weight is {:?}", delta.dims(), t.dims()));
+                self.problems.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(format!(
+                    "  LoRA {name}: B A is {:?}, the weight is {:?}",
+                    delta.dims(),
+                    t.dims()
+                ));
             } else {
                 t = (t + (delta * pair.scale)?)?;
             }
@@ -268,7 +275,7 @@ impl SimpleBackend for RecordingBackend {
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        self.used.lock().unwrap().insert(name.to_string());
+        self.used.lock().unwrap_or_else(std::sync::PoisonError::into_inner).insert(name.to_string());
         self.load_raw(name, dev)?.to_dtype(dtype)
     }
 
@@ -382,7 +389,7 @@ impl Checkpoint {
             let shapes = p.tensor_infos().iter().map(|(k, i)| (k.clone(), i.layout.shape().dims().to_vec())).collect();
             (Source::Pth(p), shapes)
         } else {
-            // SAFETY of the mapping: the file is opened read-only; like every mmap reader we
+            // SAFETY: the file is opened read-only; like every mmap reader we
             // assume nobody truncates it while the model loads.
             let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }
                 .map_err(|e| err(format!("not a readable safetensors file (truncated or corrupt?): {e}")))?;
@@ -468,16 +475,16 @@ impl Checkpoint {
     /// A VarBuilder reading this checkpoint; starts a new record of keys read, which
     /// [`Checkpoint::finish`] checks.
     pub fn var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'static> {
-        self.backend.0.used.lock().unwrap().clear();
-        self.backend.0.problems.lock().unwrap().clear();
+        self.backend.0.used.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clear();
+        self.backend.0.problems.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clear();
         VarBuilder::from_backend(Box::new(self.backend.clone()), dtype, device.clone())
     }
 
     /// After construction: one error listing every missing, mis-shaped and unexpected key.
     pub fn finish(&self) -> Result<(), WeightError> {
         let b = &self.backend.0;
-        let mut problems = b.problems.lock().unwrap().clone();
-        let used = b.used.lock().unwrap();
+        let mut problems = b.problems.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+        let used = b.used.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let mut unexpected: Vec<&String> = b.shapes.keys().filter(|k| !used.contains(*k) && !IGNORED.iter().any(|p| k.starts_with(p))).collect();
         unexpected.sort();
         for k in unexpected {

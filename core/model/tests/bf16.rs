@@ -4,6 +4,8 @@
 //! encoding 0.0116, `issue 18`), with AMX (Linear layers and flash attention) where the CPU
 //! has it and the portable kernel (Linear layers only) everywhere.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::Path;
 
 use candle_core::{Device, Tensor};

@@ -2,6 +2,8 @@
 //! f64 network (relative error < 1e-3), for the teacher's supervised losses and the
 //! distillation losses, with full fine-tuning and with LoRA; the optimizer resumes exactly.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, Var};

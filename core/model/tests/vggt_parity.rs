@@ -3,6 +3,8 @@
 //! max|diff| / max|ref| <= 1e-4 in f32, for the main, the square and the preprocessed runs,
 //! and the preprocessing itself bit-exact.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::collections::HashMap;
 use std::path::PathBuf;
 

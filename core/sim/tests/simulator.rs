@@ -2,6 +2,8 @@
 //! events at the right pixels and times; depth and poses re-project onto the written mesh;
 //! the written EVT3 round-trips through our reader event for event.
 
+#![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
+
 use std::path::Path;
 
 use evrecon_core::calib::CameraModel;

@@ -155,8 +155,8 @@ impl Aedat4Decoder {
             }
             let mut head = [0u8; 8];
             self.file.read_exact(&mut head).map_err(io_error(&self.path))?;
-            let stream = i32::from_le_bytes(head[0..4].try_into().unwrap());
-            let size = i32::from_le_bytes(head[4..8].try_into().unwrap());
+            let stream = i32::from_le_bytes(head[0..4].try_into().expect("4 bytes"));
+            let size = i32::from_le_bytes(head[4..8].try_into().expect("4 bytes"));
             if size < 0 || size as u64 > MAX_PACKET_BYTES || at + 8 + size as u64 > self.data_end {
                 return Err(if size >= 0 && at + 8 + size as u64 > self.data_end && (size as u64) <= MAX_PACKET_BYTES {
                     EventError::Truncated {

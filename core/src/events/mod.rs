@@ -10,7 +10,9 @@
 
 mod aedat2;
 mod aedat4;
-#[allow(clippy::all, unused_imports, dead_code, non_snake_case, deprecated, mismatched_lifetime_syntaxes)]
+// flatc's output, not ours to edit: its unsafe blocks and unwraps are flatbuffers' own, checked
+// by the verifier that runs before any accessor.
+#[allow(clippy::all, clippy::undocumented_unsafe_blocks, clippy::unwrap_used, unused_imports, dead_code, non_snake_case, deprecated, mismatched_lifetime_syntaxes)]
 #[rustfmt::skip]
 mod aedat4_generated;
 mod blosc;

@@ -181,7 +181,7 @@ pub(crate) fn open(path: &Path, options: &TextOptions) -> Result<(StreamInfo, Bo
         }
         let tokens: Vec<&str> = split(l).collect();
         if tokens.len() == 2 && tokens.iter().all(|t| t.parse::<u32>().is_ok()) {
-            let (w, h) = (tokens[0].parse::<u64>().unwrap(), tokens[1].parse::<u64>().unwrap());
+            let (w, h) = (tokens[0].parse::<u64>().expect("checked to parse as u32"), tokens[1].parse::<u64>().expect("checked to parse as u32"));
             geometry = Some(Geometry::checked(w, h).ok_or_else(|| bad(format!("line {line_no}: header claims {w}x{h} pixels")))?);
             continue;
         }

@@ -110,7 +110,8 @@ impl TrainableModel {
 
     /// Variables by name, sorted.
     pub fn named_vars(&self) -> Vec<(String, Var)> {
-        let mut v: Vec<(String, Var)> = self.varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let mut v: Vec<(String, Var)> =
+            self.varmap.data().lock().unwrap_or_else(std::sync::PoisonError::into_inner).iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     }
@@ -178,7 +179,10 @@ impl LoraTrainer {
         let targets = ["qkv", "proj", "fc1", "fc2"];
         let cfg = serde_json::json!({"peft_type": "LORA", "r": self.r, "lora_alpha": self.alpha, "target_modules": targets, "bias": "none"});
         crate::weights::write_safetensors_atomic(&dir.join(super::ADAPTER_FILE), &tensors)?;
-        evrecon_core::tensor_file::write_atomic(&dir.join("adapter_config.json"), serde_json::to_string_pretty(&cfg).unwrap().as_bytes())
+        evrecon_core::tensor_file::write_atomic(
+            &dir.join("adapter_config.json"),
+            serde_json::to_string_pretty(&cfg).expect("a JSON value serialises").as_bytes(),
+        )
     }
 }
 
@@ -614,7 +618,7 @@ pub fn save_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &AdamW, extra: s
     }
     crate::weights::write_safetensors_atomic(&dir.join(CHECKPOINT_TENSORS), &tensors)?;
     let state = serde_json::json!({"step": opt.step, "run": extra});
-    evrecon_core::tensor_file::write_atomic(&dir.join(CHECKPOINT_STATE), serde_json::to_string_pretty(&state).unwrap().as_bytes())
+    evrecon_core::tensor_file::write_atomic(&dir.join(CHECKPOINT_STATE), serde_json::to_string_pretty(&state).expect("a JSON value serialises").as_bytes())
 }
 
 /// Restores variables and optimizer state saved by [`save_checkpoint`]; returns the step.
