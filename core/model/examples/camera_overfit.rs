@@ -20,6 +20,9 @@ use evrecon_model::train::optim::{AdamW, AdamWConfig};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.len() < 2 {
+        return Err("usage: camera_overfit MODEL_DIR SIM_FOLDER [STEPS] [LR] [head|all] [START|all] [POOL_HEADS] [HELD_OUT_FOLDER]".into());
+    }
     let model_dir = PathBuf::from(&args[0]);
     let folder = PathBuf::from(&args[1]);
     let steps: usize = args.get(2).map_or(Ok(200), |s| s.parse())?;
