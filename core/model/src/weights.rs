@@ -7,7 +7,7 @@
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Mutex, PoisonError};
 
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::VarBuilder;
@@ -241,12 +241,12 @@ impl RecordingBackend {
 
 impl SimpleBackend for RecordingBackend {
     fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        self.used.lock().unwrap_or_else(std::sync::PoisonError::into_inner).insert(name.to_string());
+        self.used.lock().unwrap_or_else(PoisonError::into_inner).insert(name.to_string());
         if let Source::Random(std) = self.source {
             return Tensor::randn(0f32, std as f32, s, dev)?.to_dtype(dtype);
         }
         let Some(have) = self.shapes.get(name) else {
-            self.problems.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(format!("  missing: {name} (expected shape {:?})", s.dims()));
+            self.problems.lock().unwrap_or_else(PoisonError::into_inner).push(format!("  missing: {name} (expected shape {:?})", s.dims()));
             return placeholder(s, dtype, dev);
         };
         if have.as_slice() != s.dims() {
@@ -262,7 +262,7 @@ impl SimpleBackend for RecordingBackend {
         {
             let delta = pair.b.to_dtype(DType::F32)?.matmul(&pair.a.to_dtype(DType::F32)?)?;
             if delta.dims() != t.dims() {
-                self.problems.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(format!(
+                self.problems.lock().unwrap_or_else(PoisonError::into_inner).push(format!(
                     "  LoRA {name}: B A is {:?}, the weight is {:?}",
                     delta.dims(),
                     t.dims()
@@ -275,7 +275,7 @@ impl SimpleBackend for RecordingBackend {
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        self.used.lock().unwrap_or_else(std::sync::PoisonError::into_inner).insert(name.to_string());
+        self.used.lock().unwrap_or_else(PoisonError::into_inner).insert(name.to_string());
         self.load_raw(name, dev)?.to_dtype(dtype)
     }
 
@@ -475,16 +475,16 @@ impl Checkpoint {
     /// A VarBuilder reading this checkpoint; starts a new record of keys read, which
     /// [`Checkpoint::finish`] checks.
     pub fn var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'static> {
-        self.backend.0.used.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clear();
-        self.backend.0.problems.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clear();
+        self.backend.0.used.lock().unwrap_or_else(PoisonError::into_inner).clear();
+        self.backend.0.problems.lock().unwrap_or_else(PoisonError::into_inner).clear();
         VarBuilder::from_backend(Box::new(self.backend.clone()), dtype, device.clone())
     }
 
     /// After construction: one error listing every missing, mis-shaped and unexpected key.
     pub fn finish(&self) -> Result<(), WeightError> {
         let b = &self.backend.0;
-        let mut problems = b.problems.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
-        let used = b.used.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut problems = b.problems.lock().unwrap_or_else(PoisonError::into_inner).clone();
+        let used = b.used.lock().unwrap_or_else(PoisonError::into_inner);
         let mut unexpected: Vec<&String> = b.shapes.keys().filter(|k| !used.contains(*k) && !IGNORED.iter().any(|p| k.starts_with(p))).collect();
         unexpected.sort();
         for k in unexpected {
