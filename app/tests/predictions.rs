@@ -270,19 +270,29 @@ fn tracking_on_the_depth_repairs_corrupted_cameras() {
     }
 }
 
-/// The same with 3 % multiplicative depth noise per pixel and a 5 % scale jitter per frame
-/// (frame 0 exact): the issue asks F >= 0.6 at 10 cm. Not met yet (2026-12-21: icp ATE 0.45 of
-/// a 3.0 m path, F 0.12; exact cameras with this noise give F 0.86, so the fusion is not what
-/// fails). The orbit's view is mostly one ground plane, along whose normal moving and scaling
+/// The same with 3 % multiplicative depth noise per pixel, independent from pixel to pixel, and
+/// a 5 % scale jitter per frame (frame 0 exact): the issue asks F >= 0.6 at 10 cm. Not met yet.
+/// 2026-12-22: icp ATE 0.071 of a 3.0 m path (within the 5 %), F 0.021; before the
+/// noise-adaptive smoothing and the inverse-consistent scale of `evrecon_recon::tracking`, ATE
+/// 0.309 and F 0.005. Exact cameras with this noise give F 0.85, so the fusion is not what
+/// fails. The orbit's view is mostly one ground plane, along whose normal moving and scaling
 /// look the same, and 3 % per-pixel noise (9 cm at 3 m) outweighs the few boxes that tell them
-/// apart, so the per-frame scale drifts. What was tried is in the issue's closing note of
-/// 2026-12-21. Run it with `--ignored`.
+/// apart: from the exact poses the fit still moves frame 1 by 5 cm and 0.3 degrees, and from
+/// the corrupted start different starts end centimetres apart. (Until 2026-12-21 this test's
+/// noise came from a Weyl sequence, neighbours 0.618 apart modulo 1: the new tracking passes
+/// that, ATE 0.004 and F 0.87, which is why the noise is now a real hash.) Run it with
+/// `--ignored`.
 #[test]
 #[ignore = "issue 15 open: tracking does not survive depth noise with scale jitter yet"]
 fn tracking_survives_noisy_depth_with_scale_jitter() {
     let noise = |k: usize, p: usize, d: f32| -> f32 {
-        // A fixed hash of (frame, pixel) as the noise: the same bytes every run.
-        let h = ((k as u64 * 1_000_003 + p as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+        // A fixed hash of (frame, pixel) as the noise, independent from pixel to pixel
+        // (splitmix64's finaliser): the same bytes every run.
+        let mut z = (k as u64 * 1_000_003 + p as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        let h = (z >> 40) as f32 / (1u64 << 24) as f32;
         let jitter = if k == 0 { 1.0 } else { 1.0 + 0.05 * (((k * 7919) % 11) as f32 / 5.0 - 1.0) };
         d * jitter * (1.0 + 0.03 * (2.0 * h - 1.0))
     };

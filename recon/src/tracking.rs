@@ -4,6 +4,9 @@
 //! Each frame is fitted onto the chunk's already tracked frames (the last three and keyframes
 //! back to frame 0, which anchors the chunk) by projective point-to-plane ICP on a depth
 //! pyramid, coarse to fine, with Huber weights whose threshold follows the residuals' spread.
+//! Noisy depth (a network's, a few per cent per pixel) is smoothed per level as far as its
+//! estimated noise needs, and the per-frame scale is made inverse-consistent, since least
+//! squares on noisy points shrinks it a little every frame.
 //! Written here rather than taken from a crate: the Rust ICP crates match point to point over a
 //! k-d tree, which slides along walls and knows no depth-map projection, confidence weights,
 //! free scale or degeneracy test.
@@ -110,6 +113,46 @@ impl Level {
         Level { camera, depth, confidence }
     }
 
+    /// The level with its depth smoothed: the mean inverse depth over a `(2 radius + 1)^2`
+    /// window, neighbours more than 10 % from the centre's depth left out (another surface).
+    /// Inverse depth because a plane's is linear in the pixel coordinates: a plane stays a
+    /// plane. A network's depth carries a few per cent of noise per pixel, several pixel
+    /// spacings at the finest level, which would make every normal noise and every pixel a
+    /// crease.
+    fn smoothed(mut self, radius: usize) -> Level {
+        if radius == 0 {
+            return self;
+        }
+        let (w, h) = (self.camera.width as usize, self.camera.height as usize);
+        let depth = &self.depth;
+        let out: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let c = depth[i];
+                if c <= 0.0 {
+                    return 0.0;
+                }
+                let (u, v) = (i % w, i / w);
+                let (mut sum, mut n) = (0f64, 0usize);
+                for y in v.saturating_sub(radius)..(v + radius + 1).min(h) {
+                    for x in u.saturating_sub(radius)..(u + radius + 1).min(w) {
+                        let d = depth[y * w + x];
+                        if d > 0.0 && (d - c).abs() <= 0.1 * c {
+                            sum += 1.0 / d as f64;
+                            n += 1;
+                        }
+                    }
+                }
+                // A window cut by the border or an edge averages around another point.
+                if n < (2 * radius + 1).pow(2) {
+                    return 0.0;
+                }
+                (n as f64 / sum) as f32
+            })
+            .collect();
+        self.depth = out;
+        self
+    }
+
     fn point(&self, u: usize, v: usize) -> Option<Point3<f64>> {
         let d = self.depth[v * self.camera.width as usize + u];
         (d > 0.0).then(|| self.camera.unproject_pinhole(u as f64, v as f64, d as f64))
@@ -156,6 +199,41 @@ impl Level {
     }
 }
 
+/// The widest smoothing window: 5 x 5 pixels of a level (7 x 7 let a room's drift grow).
+const MAX_SMOOTHING_RADIUS: usize = 2;
+
+/// The depth noise a level's normals and crease tests stand, as a fraction of its pixel
+/// spacing: the crease test (second difference over 0.3 of the first) starts to throw out
+/// flat surface at about this much.
+const NOISE_PER_SPACING: f64 = 0.25;
+
+/// Depth noise (relative sigma) from which the scale of a fit is unbiased (`unbias_scale`):
+/// the bias grows with the noise's square and is below 0.02 % a frame under this.
+const UNBIAS_FROM_NOISE: f64 = 0.002;
+
+/// The depth's relative noise per pixel (a Gaussian's sigma, as a fraction of the depth),
+/// from horizontal second differences: on a surface they are all but zero, so their median
+/// (edges are outliers) is noise. 0 for exact depth.
+fn depth_noise(frame: &FrameGeometry) -> f64 {
+    let (w, h) = (frame.width(), frame.height());
+    let mut second: Vec<f32> = Vec::with_capacity(w * h);
+    for v in 0..h {
+        for u in 1..w.saturating_sub(1) {
+            if let (Some(l), Some(c), Some(r)) = (frame.depth_at(u - 1, v), frame.depth_at(u, v), frame.depth_at(u + 1, v)) {
+                second.push((l + r - 2.0 * c).abs() / c);
+            }
+        }
+    }
+    if second.len() < 100 {
+        return 0.0;
+    }
+    let mid = second.len() / 2;
+    let median = *second.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
+    // l + r - 2c of independent noise has sqrt(6) x the pixels' sigma, and the median of its
+    // absolute value is 0.674 of that.
+    median / (0.674 * 6f64.sqrt())
+}
+
 /// A frame's pyramid, finest level first.
 struct Pyramid(Vec<Level>);
 
@@ -171,8 +249,21 @@ fn level_factors(width: usize, levels: usize) -> Vec<usize> {
 }
 
 impl Pyramid {
-    fn of(frame: &FrameGeometry, levels: usize) -> Pyramid {
-        Pyramid(level_factors(frame.width(), levels).into_iter().map(|f| Level::of(frame, f)).collect())
+    /// The levels of `frame`, each smoothed as far as its `noise` (relative sigma) needs:
+    /// block averaging by `f` divides the noise by `f` and multiplies the pixel spacing by it,
+    /// a `(2 r + 1)^2` window divides the noise by `2 r + 1`. Exact depth is not smoothed.
+    fn of(frame: &FrameGeometry, levels: usize, noise: f64) -> Pyramid {
+        let spacing = 1.0 / frame.camera.fx.min(frame.camera.fy);
+        Pyramid(
+            level_factors(frame.width(), levels)
+                .into_iter()
+                .map(|f| {
+                    let window = noise / (f as f64 * f as f64 * spacing * NOISE_PER_SPACING);
+                    let radius = ((window - 1.0) / 2.0).ceil().clamp(0.0, MAX_SMOOTHING_RADIUS as f64) as usize;
+                    Level::of(frame, f).smoothed(radius)
+                })
+                .collect(),
+        )
     }
 }
 
@@ -348,6 +439,25 @@ fn fit_frame(frame: &Pyramid, references: &[Reference], start: Similarity3<f64>,
     fit
 }
 
+/// Takes the errors-in-variables bias out of a fit's scale. Least squares with noisy source
+/// points shrinks the source (the noise adds to the spread that the scale has to explain), by
+/// about 0.1 % a frame at 3 % noise, which compounds along the chunk (a room's scale was 1.5 %
+/// off after 17 frames). Fitting the previous frame back onto this one is biased the other way
+/// round; the inverse-consistent scale is the geometric mean of the two, after which the rigid
+/// motion is refitted with the scale fixed (the two trade off along a plane's normal).
+fn unbias_scale(fit: Fit, frame: &Pyramid, previous: &Pyramid, previous_pose: Similarity3<f64>, references: &[Reference], opts: &TrackOptions) -> Fit {
+    let back_ref = [Reference { pyramid: frame, world_from_cam: fit.world_from_cam }];
+    let Some(back) = fit_frame(previous, &back_ref, previous_pose, opts) else { return fit };
+    let shrink = back.world_from_cam.scaling() / previous_pose.scaling();
+    if !(0.9..=1.1).contains(&shrink) {
+        return fit;
+    }
+    let mut corrected = fit.world_from_cam;
+    corrected.set_scaling(fit.world_from_cam.scaling() / shrink.sqrt());
+    let rigid = TrackOptions { free_scale: false, ..opts.clone() };
+    fit_frame(frame, references, corrected, &rigid).map(|f| Fit { degenerate: f.degenerate || fit.degenerate, ..f }).unwrap_or(fit)
+}
+
 /// Keyframes (every 8th frame) stay references for the rest of the chunk, so the fit of a late
 /// frame still reaches back to the chunk's start.
 const KEYFRAME_EVERY: usize = 8;
@@ -393,10 +503,11 @@ pub fn track_frames(frames: &mut [FrameGeometry], opts: &TrackOptions) -> TrackR
     let mut poses: Vec<Similarity3<f64>> = vec![as_sim(frames[0].world_from_cam())];
     // Pyramids of the frames still to be referenced; others are dropped as tracking moves on.
     let mut pyramids: Vec<Option<Pyramid>> = (0..frames.len()).map(|_| None).collect();
-    pyramids[0] = Some(Pyramid::of(&frames[0], levels));
+    pyramids[0] = Some(Pyramid::of(&frames[0], levels, depth_noise(&frames[0])));
     let (mut residuals, mut ratios, mut scales) = (Vec::new(), Vec::new(), Vec::new());
     for k in 1..frames.len() {
-        let pyramid = Pyramid::of(&frames[k], levels);
+        let noise = depth_noise(&frames[k]);
+        let pyramid = Pyramid::of(&frames[k], levels, noise);
         let refs: Vec<usize> = reference_frames(k);
         let references: Vec<Reference> =
             refs.iter().map(|&r| Reference { pyramid: pyramids[r].as_ref().expect("references keep their pyramids"), world_from_cam: poses[r] }).collect();
@@ -426,6 +537,13 @@ pub fn track_frames(frames: &mut [FrameGeometry], opts: &TrackOptions) -> TrackR
             let relative_scale = f.world_from_cam.scaling() / prev.scaling();
             f.inlier_ratio >= opts.min_inlier_ratio && (0.5..=2.0).contains(&relative_scale)
         });
+        let accepted = match accepted {
+            Some(f) if opts.free_scale && noise >= UNBIAS_FROM_NOISE => {
+                let previous = pyramids[k - 1].as_ref().expect("the previous frame keeps its pyramid");
+                Some(unbias_scale(f, &pyramid, previous, prev, &references, opts))
+            }
+            other => other,
+        };
         match accepted {
             Some(f) => {
                 report.tracked += 1;
@@ -581,6 +699,46 @@ mod tests {
         }
         let [median, lo, hi] = report.scale.unwrap();
         assert!((median - 1.0).abs() < 1e-3 && lo > 0.995 && hi < 1.005, "scales {median} {lo} {hi}");
+    }
+
+    /// 3 % multiplicative depth noise per pixel (independent from pixel to pixel: a hash of
+    /// frame and pixel) and a 5 % depth scale jitter per frame, frame 0 exact: the app test's
+    /// corruption, on the room. Without smoothing and the unbiased scale the centres drifted
+    /// 10 cm in 17 frames.
+    #[test]
+    fn tracking_survives_noisy_depth_in_a_room() {
+        let (truth, mut frames) = still_head(&room(), 18);
+        for f in frames.iter_mut() {
+            let k = f.index;
+            let jitter = if k == 0 { 1.0 } else { 1.0 + 0.05 * (((k * 7919) % 11) as f32 / 5.0 - 1.0) };
+            for (p, d) in f.depth.iter_mut().enumerate() {
+                *d *= jitter * (1.0 + 0.03 * (2.0 * hash_unit(k, p) - 1.0));
+            }
+        }
+        let report = track_frames(&mut frames, &TrackOptions::default());
+        assert_eq!((report.tracked, report.kept_head), (17, 0), "{report:?}");
+        for (f, t) in frames.iter().zip(&truth) {
+            let e = centre_error(f, t).norm();
+            assert!(e < 0.05, "frame {}: centre off by {e:.4} m", f.index);
+        }
+        let noise = depth_noise(&frames[3]);
+        assert!((noise - 0.03 / 3f64.sqrt()).abs() < 0.003, "noise estimate {noise:.4} against 0.0173");
+    }
+
+    /// A number in [0, 1) from (frame, pixel), independent between neighbours (splitmix64's
+    /// finaliser).
+    fn hash_unit(k: usize, p: usize) -> f32 {
+        let mut z = (k as u64 * 1_000_003 + p as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        (z >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    #[test]
+    fn exact_depth_has_no_noise() {
+        let frame = render(&room(), 0, pose(0));
+        assert!(depth_noise(&frame) < 1e-4, "{}", depth_noise(&frame));
     }
 
     #[test]
