@@ -38,6 +38,13 @@ impl std::fmt::Display for UserError {
 
 impl std::error::Error for UserError {}
 
+impl UserError {
+    /// Always: it is the error the commands raise for bad input or usage.
+    pub fn is_user_error(&self) -> bool {
+        true
+    }
+}
+
 /// Shorthand for failing with a [`UserError`].
 pub fn user_error(msg: impl Into<String>) -> anyhow::Error {
     anyhow::Error::new(UserError(msg.into()))
@@ -94,28 +101,35 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-/// Input errors from the libraries are the user's to fix; everything else is internal.
+/// The exit code of a failed run: 2 where the first error in the chain that knows says it is
+/// the user's to fix (`is_user_error`), else internal.
 fn exit_code(err: &anyhow::Error) -> u8 {
-    for cause in err.chain() {
-        if cause.is::<UserError>()
-            || cause.is::<evrecon_core::events::EventError>()
-            || cause.is::<evrecon_core::calib::CalibError>()
-            || cause.is::<evrecon_model::ModelError>()
-            || cause.is::<evrecon_model::WeightError>()
-            || cause.is::<evrecon_core::sim_folder::FolderError>()
-            || cause.is::<evrecon_model::train::data::DataError>()
-        {
-            return match cause.downcast_ref::<evrecon_core::events::EventError>() {
-                Some(evrecon_core::events::EventError::Io { source, .. })
-                    if !matches!(source.kind(), std::io::ErrorKind::NotFound | std::io::ErrorKind::PermissionDenied) =>
-                {
-                    EXIT_INTERNAL
-                }
-                _ => EXIT_BAD_INPUT,
-            };
-        }
+    match err.chain().find_map(is_user_error) {
+        Some(true) => EXIT_BAD_INPUT,
+        _ => EXIT_INTERNAL,
     }
-    EXIT_INTERNAL
+}
+
+/// What an error of one of evrecon's own types says about who can fix it; `None` for errors
+/// of other crates (I/O, candle, serde), which say nothing.
+fn is_user_error(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
+    macro_rules! ask {
+        ($($error:ty),+) => {
+            $(if let Some(e) = cause.downcast_ref::<$error>() {
+                return Some(e.is_user_error());
+            })+
+        };
+    }
+    ask!(
+        UserError,
+        evrecon_core::events::EventError,
+        evrecon_core::calib::CalibError,
+        evrecon_core::sim_folder::FolderError,
+        evrecon_model::ModelError,
+        evrecon_model::WeightError,
+        evrecon_model::train::data::DataError
+    );
+    None
 }
 
 fn chain(err: &anyhow::Error) -> String {

@@ -149,6 +149,13 @@ pub struct CalibError {
     pub why: String,
 }
 
+impl CalibError {
+    /// Whether the user can fix it (exit code 2): always, a calibration file that cannot be used is theirs.
+    pub fn is_user_error(&self) -> bool {
+        true
+    }
+}
+
 impl CameraModel {
     /// Camera-frame point of pixel (u, v) at depth d, ignoring distortion (depth maps are of
     /// undistorted or network-space images; integer pixel centres, as VGGT unprojects).

@@ -40,6 +40,13 @@ pub struct FolderError {
     pub why: String,
 }
 
+impl FolderError {
+    /// Whether the user can fix it (exit code 2): always, a simulator folder that cannot be read is theirs.
+    pub fn is_user_error(&self) -> bool {
+        true
+    }
+}
+
 fn err(path: &Path, why: impl std::fmt::Display) -> FolderError {
     FolderError { path: path.to_path_buf(), why: why.to_string() }
 }

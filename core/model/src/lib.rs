@@ -52,6 +52,17 @@ pub enum ModelError {
     Candle(#[from] candle_core::Error),
 }
 
+impl ModelError {
+    /// Whether the user can fix it (exit code 2): the weights, the config and the input
+    /// are theirs (see [`WeightError::is_user_error`]).
+    pub fn is_user_error(&self) -> bool {
+        match self {
+            ModelError::Weights(e) => e.is_user_error(),
+            ModelError::Input(_) | ModelError::Config { .. } | ModelError::Candle(_) => true,
+        }
+    }
+}
+
 /// Everything one forward pass predicts, batch first, as the reference returns it.
 pub struct Predictions {
     /// Pose encoding of every camera-head iteration, each [B, S, 9]; the last is `pose_enc`.

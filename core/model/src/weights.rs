@@ -37,6 +37,14 @@ pub enum WeightError {
     Candle(#[from] candle_core::Error),
 }
 
+impl WeightError {
+    /// Whether the user can fix it (exit code 2): weights and configs are files they bring,
+    /// and candle fails while building the network from them when they do not fit.
+    pub fn is_user_error(&self) -> bool {
+        true
+    }
+}
+
 enum Source {
     Safetensors(candle_core::safetensors::MmapedSafetensors),
     Pth(candle_core::pickle::PthTensors),

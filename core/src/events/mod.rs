@@ -345,6 +345,17 @@ pub enum EventError {
     },
 }
 
+impl EventError {
+    /// Whether the user can fix it (exit code 2): a bad or missing file is theirs; a read
+    /// that fails on a file that exists and may be read (a disk error) is not.
+    pub fn is_user_error(&self) -> bool {
+        match self {
+            EventError::Io { source, .. } => matches!(source.kind(), std::io::ErrorKind::NotFound | std::io::ErrorKind::PermissionDenied),
+            _ => true,
+        }
+    }
+}
+
 /// Result type of the events module.
 pub type Result<T, E = EventError> = std::result::Result<T, E>;
 

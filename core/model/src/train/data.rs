@@ -47,6 +47,13 @@ pub struct DataError {
     pub why: String,
 }
 
+impl DataError {
+    /// Whether the user can fix it (exit code 2): always, training data that cannot be read is theirs.
+    pub fn is_user_error(&self) -> bool {
+        true
+    }
+}
+
 fn data_err(path: &Path, why: impl std::fmt::Display) -> DataError {
     DataError { path: path.to_path_buf(), why: why.to_string() }
 }
