@@ -114,11 +114,11 @@ impl Level {
     }
 
     /// The level with its depth smoothed: the mean inverse depth over a `(2 radius + 1)^2`
-    /// window, neighbours more than 10 % from the centre's depth left out (another surface).
-    /// Inverse depth because a plane's is linear in the pixel coordinates: a plane stays a
-    /// plane. A network's depth carries a few per cent of noise per pixel, several pixel
-    /// spacings at the finest level, which would make every normal noise and every pixel a
-    /// crease.
+    /// window; a pixel whose window is cut by the border or reaches another surface (a
+    /// neighbour without depth or more than 10 % from its own) gets none. Inverse depth because
+    /// a plane's is linear in the pixel coordinates: a plane stays a plane. A network's depth
+    /// carries a few per cent of noise per pixel, several pixel spacings at the finest level,
+    /// which would make every normal noise and every pixel a crease.
     fn smoothed(mut self, radius: usize) -> Level {
         if radius == 0 {
             return self;
@@ -142,7 +142,7 @@ impl Level {
                         }
                     }
                 }
-                // A window cut by the border or an edge averages around another point.
+                // A cut window would average around another point than the centre.
                 if n < (2 * radius + 1).pow(2) {
                     return 0.0;
                 }
