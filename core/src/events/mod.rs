@@ -798,3 +798,19 @@ impl ChunkReader {
 pub(crate) fn io_error(path: &Path) -> impl Fn(std::io::Error) -> EventError + '_ {
     move |source| EventError::Io { path: path.to_path_buf(), source }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The exit code follows this: a missing or unreadable file is the user's to fix, a read
+    /// that fails on a file that is there is not, and a bad file always is.
+    #[test]
+    fn io_errors_are_the_users_only_when_the_file_is_missing_or_closed() {
+        let io = |kind| EventError::Io { path: PathBuf::from("x.raw"), source: std::io::Error::from(kind) };
+        assert!(io(std::io::ErrorKind::NotFound).is_user_error());
+        assert!(io(std::io::ErrorKind::PermissionDenied).is_user_error());
+        assert!(!io(std::io::ErrorKind::Other).is_user_error());
+        assert!(EventError::UnknownFormat { path: PathBuf::from("x"), why: "no magic".into() }.is_user_error());
+    }
+}
