@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 use evrecon_core::repr::Representation;
 
-use crate::reconstruct::{GeometrySource, PointsSource};
+use evrecon::pipeline::{GeometrySource, PointsSource};
 
 /// Event-camera recordings to 3D with EventVGGT: depth, camera poses, fused point clouds and
 /// meshes, written as files other tools open. Runs offline, with no screen.
@@ -290,6 +290,12 @@ pub struct ReconstructArgs {
     /// Sensor size WIDTHxHEIGHT for files that do not store it.
     #[arg(long)]
     pub sensor: Option<String>,
+    /// Column order of text files (as `inspect --columns`): auto, txyp, xytp, xypt.
+    #[arg(long, default_value = "auto")]
+    pub columns: String,
+    /// Time unit of text files (as `inspect --time-unit`): auto, s, us, ns.
+    #[arg(long, default_value = "auto")]
+    pub time_unit: String,
     #[command(flatten)]
     pub read_policy: ReadPolicyArgs,
     /// Window length in milliseconds [50].
@@ -356,7 +362,7 @@ pub struct ReconstructArgs {
     /// or shuffle (each frame's pixels permuted: the same values, no layout). What `eval
     /// --baselines` runs to show whether a model reads its input [none].
     #[arg(long, value_enum)]
-    pub input_ablation: Option<crate::reconstruct::InputAblation>,
+    pub input_ablation: Option<evrecon::pipeline::InputAblation>,
     /// Where each frame's camera comes from: head (the camera head), point-map (fitted from
     /// the frame's depth onto its point map, as DUSt3R initialises poses; the fitted scale is
     /// a check that the two heads agree), icp (each frame tracked onto the previous one's depth
@@ -585,22 +591,6 @@ pub struct ReadPolicyArgs {
     /// The longest stretch without events, in seconds, that is cut into empty windows.
     #[arg(long, default_value_t = 10.0)]
     pub max_gap_s: f64,
-}
-
-/// What [`ReadPolicyArgs`] let through, once the windows are read: the stretches without
-/// events that `--skip-gaps` skipped and where the recording is cut off.
-pub fn damage_warnings(windows: &evrecon_core::repr::Windows) -> Vec<String> {
-    let mut out = Vec::new();
-    let gaps = windows.gaps();
-    if let Some(&(from, to)) = gaps.first() {
-        let total: f64 = gaps.iter().map(|(a, b)| (*b as f64 - *a as f64) / 1e6).sum();
-        out.push(format!("--skip-gaps skipped {} stretch(es) without events, {total:.1} s in all (the first from t = {from} us to {to} us)", gaps.len()));
-    }
-    if let Some(t) = windows.stream().truncation() {
-        let file = windows.stream().info().path.display();
-        out.push(format!("{file}: the recording is cut off ({t}); the events before the cut were used (--strict: an error)"));
-    }
-    out
 }
 
 impl ReadPolicyArgs {

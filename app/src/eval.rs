@@ -17,8 +17,8 @@ use evrecon_recon::metrics::{
 use serde_json::{Value, json};
 
 use crate::cli::EvalArgs;
-use crate::reconstruct::{InputAblation, Settings};
 use crate::user_error;
+use evrecon::pipeline::{InputAblation, Settings};
 
 /// The prediction's depth resampled onto the GT pixel grid (nearest pixel through the same
 /// cover-and-crop mapping `reconstruct` used); GT pixels outside the crop get 0 (invalid).

@@ -97,7 +97,7 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     let stats = windows.stream().stats();
-    for w in crate::cli::damage_warnings(&windows) {
+    for w in evrecon::pipeline::damage_warnings(&windows) {
         warn!("{w}");
     }
     writer.finish()?;

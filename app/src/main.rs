@@ -26,29 +26,7 @@ const EXIT_BAD_INPUT: u8 = 2;
 /// Exit code for internal failures (bugs, disk full, ...).
 const EXIT_INTERNAL: u8 = 1;
 
-/// An error the user can fix (bad input or usage): exit code 2.
-#[derive(Debug)]
-pub struct UserError(pub String);
-
-impl std::fmt::Display for UserError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for UserError {}
-
-impl UserError {
-    /// Always: it is the error the commands raise for bad input or usage.
-    pub fn is_user_error(&self) -> bool {
-        true
-    }
-}
-
-/// Shorthand for failing with a [`UserError`].
-pub fn user_error(msg: impl Into<String>) -> anyhow::Error {
-    anyhow::Error::new(UserError(msg.into()))
-}
+pub use evrecon::{UserError, user_error};
 
 /// Keeps glibc from returning every large freed tensor buffer to the OS: candle allocates a
 /// fresh buffer per op, and a buffer that glibc maps and unmaps costs page faults on every

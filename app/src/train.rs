@@ -95,8 +95,8 @@ fn prepare_out(run: &TrainRunArgs) -> anyhow::Result<()> {
         return Err(user_error(format!("--resume: {} has no checkpoint", run.out.display())));
     }
     std::fs::create_dir_all(&run.out).with_context(|| format!("creating {}", run.out.display()))?;
-    if run.threads > crate::reconstruct::MAX_THREADS {
-        return Err(user_error(format!("--threads {}: at most {} (0: all cores)", run.threads, crate::reconstruct::MAX_THREADS)));
+    if run.threads > evrecon::pipeline::MAX_THREADS {
+        return Err(user_error(format!("--threads {}: at most {} (0: all cores)", run.threads, evrecon::pipeline::MAX_THREADS)));
     }
     if run.threads > 0 {
         let _ = rayon::ThreadPoolBuilder::new().num_threads(run.threads).build_global();
