@@ -15,7 +15,7 @@ fn ground_truth_settings() -> Settings {
 
 fn orbit() -> (std::path::PathBuf, SimFolder) {
     let dir = evrecon_tests::sample("orbit");
-    let sim = SimFolder::open(&dir).unwrap();
+    let sim = SimFolder::open(&dir).expect("samples/orbit is a simulator folder");
     (dir, sim)
 }
 
@@ -23,8 +23,8 @@ fn orbit() -> (std::path::PathBuf, SimFolder) {
 fn frames(settings: Settings, dir: &Path) -> (Reconstruction<'static>, FrameStore, FramesRun) {
     let (input, sim) = orbit();
     let mut run = Reconstruction::new(settings, &NoProgress);
-    let mut store = FrameStore::create(&dir.join(".frames.spill")).unwrap();
-    let made = run.frames(&input, GeometryInput::GroundTruth(&sim), &mut store).unwrap();
+    let mut store = FrameStore::create(&dir.join(".frames.spill")).expect("a spill file in a temporary folder");
+    let made = run.frames(&input, GeometryInput::GroundTruth(&sim), &mut store).expect("the ground truth loads");
     (run, store, made)
 }
 
