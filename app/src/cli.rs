@@ -408,8 +408,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 80.0)]
     pub max_depth: f32,
     /// Depth scale alignment: none, frame-median, sequence-median, frame-lsq, sequence-lsq.
-    #[arg(long, default_value = "sequence-median")]
-    pub align: String,
+    #[arg(long, default_value = "sequence-median", value_parser = parse_align)]
+    pub align: evrecon_recon::metrics::ScaleAlign,
     /// Distance threshold for precision / recall / F-score (GT units).
     #[arg(long, default_value_t = 0.05)]
     pub tau: f64,
@@ -781,4 +781,16 @@ pub struct SimulateArgs {
 
 fn parse_pose_source(s: &str) -> Result<evrecon_recon::poses::PoseSource, String> {
     evrecon_recon::poses::PoseSource::parse(s).ok_or_else(|| format!("{s:?}: use head, point-map, icp or auto"))
+}
+
+fn parse_align(name: &str) -> Result<evrecon_recon::metrics::ScaleAlign, String> {
+    use evrecon_recon::metrics::ScaleAlign;
+    Ok(match name {
+        "none" => ScaleAlign::None,
+        "frame-median" => ScaleAlign::FrameMedian,
+        "sequence-median" => ScaleAlign::SequenceMedian,
+        "frame-lsq" => ScaleAlign::FrameLsq,
+        "sequence-lsq" => ScaleAlign::SequenceLsq,
+        other => return Err(format!("{other:?}: use none, frame-median, sequence-median, frame-lsq or sequence-lsq")),
+    })
 }

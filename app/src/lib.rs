@@ -1,6 +1,7 @@
 //! evrecon as a library: the reconstruction pipeline that `evrecon reconstruct` runs, stage by
-//! stage ([`Reconstruction`]), with its typed [`Settings`] and the error for input the user
-//! can fix ([`UserError`]). The `evrecon` binary on top only parses flags, opens the inputs,
+//! stage ([`Reconstruction`]), with its typed [`Settings`], the evaluation against ground
+//! truth and its baselines ([`evaluation`]), and the error for input the user can fix
+//! ([`UserError`]). The `evrecon` binary on top only parses flags, opens the inputs,
 //! draws progress and picks exit codes; a second front end (bindings, a service) calls this.
 //!
 //! ```no_run
@@ -18,6 +19,7 @@
 //! ```
 
 pub mod error;
+pub mod evaluation;
 pub mod pipeline;
 
 pub use error::{UserError, user_error};

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_export::depth_folder::read_depth_folder;
-use evrecon_export::predictions::{read_predictions, read_vggt_npz};
+use evrecon_export::predictions::{PointMapData, read_predictions, read_vggt_npz};
 use evrecon_recon::align::{ChunkChainer, LinkReport};
 use evrecon_recon::poses::PoseSource;
 
@@ -66,19 +66,7 @@ pub fn from_prediction_files(
     keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
 ) -> anyhow::Result<FilesRun> {
     if !files.iter().any(|p| is_chunk_input(p)) {
-        let [file] = files else {
-            return Err(user_error("--predictions: give one predictions.safetensors (a whole scene), or .npz chunks / depth folders"));
-        };
-        if times.is_some() {
-            return Err(user_error("--frame-times: a predictions.safetensors carries its frame times"));
-        }
-        let (frames, _) = read_predictions(file).map_err(|e| user_error(e.to_string()))?;
-        let first = frames.first().map(|f| [f.camera.width, f.camera.height]).unwrap_or_default();
-        for f in frames {
-            let image = frame_image(&f);
-            keep(f, &image)?;
-        }
-        return Ok(FilesRun { links: Vec::new(), poses: Vec::new(), chunks: 1, net_size: first });
+        return whole_scene(files, times, keep);
     }
     if let Some(p) = files.iter().find(|p| !is_chunk_input(p)) {
         return Err(user_error(format!(
@@ -89,9 +77,41 @@ pub fn from_prediction_files(
     if times.is_none() && !files.iter().all(|p| p.is_dir()) {
         warnings.push(format!("--predictions without --frame-times: frames are timed by index x {} ms, which no ground truth matches", s.window_ms));
     }
-    let mut chainer = ChunkChainer::new(s.align.clone());
-    let mut poses = Vec::new();
-    let mut pose_source = s.poses;
+    let (chunks, net_size) = load_chunks(files, times, s)?;
+    chain_chunks(chunks, s, keep, net_size)
+}
+
+/// One predictions.safetensors: a whole scene, its frames as they are.
+fn whole_scene(files: &[PathBuf], times: Option<&[i64]>, keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>) -> anyhow::Result<FilesRun> {
+    let [file] = files else {
+        return Err(user_error("--predictions: give one predictions.safetensors (a whole scene), or .npz chunks / depth folders"));
+    };
+    if times.is_some() {
+        return Err(user_error("--frame-times: a predictions.safetensors carries its frame times"));
+    }
+    let (frames, _) = read_predictions(file).map_err(|e| user_error(e.to_string()))?;
+    let first = frames.first().map(|f| [f.camera.width, f.camera.height]).unwrap_or_default();
+    for f in frames {
+        let image = frame_image(&f);
+        keep(f, &image)?;
+    }
+    Ok(FilesRun { links: Vec::new(), poses: Vec::new(), chunks: 1, net_size: first })
+}
+
+/// One chunk file, read and numbered into the run's frames.
+struct LoadedChunk {
+    file: PathBuf,
+    frames: Vec<FrameGeometry>,
+    /// Its point maps (a VGGT .npz with world points; a depth folder has none).
+    maps: Option<Vec<PointMapData>>,
+    /// Frames it shares with the chunk before it.
+    shared: usize,
+}
+
+/// Reads every chunk file, gives each frame its time (`--frame-times`, a depth folder's
+/// pose times, else index x window) and its index in the run (shared frames keep the index
+/// they had in the chunk before). Returns the chunks and the frames' size.
+fn load_chunks(files: &[PathBuf], times: Option<&[i64]>, s: &Settings) -> anyhow::Result<(Vec<LoadedChunk>, [u32; 2])> {
     let (mut next_time, mut first_index) = (0usize, 0usize);
     let mut previous: Vec<(usize, i64)> = Vec::new(); // (index, time) of the last chunk's frames
     let mut net_size = [0u32; 2];
@@ -130,15 +150,7 @@ pub fn from_prediction_files(
                 k
             )));
         }
-        // Shared frames: the longest tail of the previous chunk whose times begin this one,
-        // else --overlap.
-        let shared = match (&own, previous.is_empty()) {
-            (_, true) => 0,
-            (Some(t), false) => {
-                (1..=previous.len().min(n)).rev().find(|&k| previous[previous.len() - k..].iter().zip(t).all(|((_, p), q)| p == q)).unwrap_or(0)
-            }
-            (None, false) => s.overlap.min(n.saturating_sub(1)).min(previous.len()),
-        };
+        let shared = shared_frames(&previous, own.as_deref(), n, s.overlap);
         let start_of_shared = previous.len() - shared;
         if !previous.is_empty() && shared == 0 {
             return Err(user_error(format!(
@@ -153,17 +165,42 @@ pub fn from_prediction_files(
         first_index += n - shared;
         previous = frames.iter().map(|f| (f.index, f.t_us)).collect();
         net_size = frames.first().map(|f| [f.camera.width, f.camera.height]).unwrap_or(net_size);
-        loaded.push((file.clone(), frames, maps, shared));
+        loaded.push(LoadedChunk { file: file.clone(), frames, maps, shared });
     }
     if let Some(t) = times
         && next_time != t.len()
     {
         return Err(user_error(format!("--frame-times holds {} times but the files have {next_time} frames", t.len())));
     }
+    Ok((loaded, net_size))
+}
+
+/// Frames a chunk of `n` shares with the one before (`previous`: its frames' indices and
+/// times): the longest tail of the previous chunk whose times begin this one, else
+/// `--overlap`.
+fn shared_frames(previous: &[(usize, i64)], own: Option<&[i64]>, n: usize, overlap: usize) -> usize {
+    match (own, previous.is_empty()) {
+        (_, true) => 0,
+        (Some(t), false) => (1..=previous.len().min(n)).rev().find(|&k| previous[previous.len() - k..].iter().zip(t).all(|((_, p), q)| p == q)).unwrap_or(0),
+        (None, false) => overlap.min(n.saturating_sub(1)).min(previous.len()),
+    }
+}
+
+/// Poses each chunk (`--poses`) and chains it onto the ones before, as network chunks are.
+fn chain_chunks(
+    mut loaded: Vec<LoadedChunk>,
+    s: &Settings,
+    keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
+    net_size: [u32; 2],
+) -> anyhow::Result<FilesRun> {
+    let mut chainer = ChunkChainer::new(s.align.clone());
+    let mut poses = Vec::new();
+    let mut pose_source = s.poses;
     let count = loaded.len();
     for k in 0..count {
-        let (file, frames, maps, _) = std::mem::replace(&mut loaded[k], (PathBuf::new(), Vec::new(), None, 0));
-        let next_shared = loaded.get(k + 1).map_or(0, |l| l.3);
+        let next_shared = loaded.get(k + 1).map_or(0, |l| l.shared);
+        let LoadedChunk { file, frames, maps, .. } =
+            std::mem::replace(&mut loaded[k], LoadedChunk { file: PathBuf::new(), frames: Vec::new(), maps: None, shared: 0 });
         let (frames, report) = match &maps {
             Some(m) => choose_poses(frames, m, pose_source, &s.align),
             None => {

@@ -29,6 +29,17 @@ pub enum InputAblation {
     Shuffle,
 }
 
+impl InputAblation {
+    /// The name flags and settings files use.
+    pub fn name(self) -> &'static str {
+        match self {
+            InputAblation::None => "none",
+            InputAblation::Zero => "zero",
+            InputAblation::Shuffle => "shuffle",
+        }
+    }
+}
+
 /// Where a run's geometry comes from (`--geometry`, `geometry` in a settings file).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
