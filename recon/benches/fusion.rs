@@ -99,6 +99,62 @@ fn open3d_on(frames: &[FrameGeometry], python: &std::path::Path) -> serde_json::
     serde_json::from_slice(&out.stdout).expect("the Open3D script's JSON line")
 }
 
+/// The `--poses icp` row: the frames' cameras shrunk 10 % towards the origin and wobbled by
+/// 1 degree, tracked back on their exact depth.
+fn icp_row(frames: &[FrameGeometry], pixels: usize) {
+    let mut head = frames.to_vec();
+    for (i, f) in head.iter_mut().enumerate().skip(1) {
+        let mut wfc = f.world_from_cam();
+        wfc.translation.vector *= 0.9;
+        let wobble = Vector3::new((i as f64 * 1.3).sin(), (i as f64 * 2.1).cos(), (i as f64 * 0.7).sin()).normalize();
+        wfc.rotation = UnitQuaternion::from_scaled_axis(wobble * 1f64.to_radians()) * wfc.rotation;
+        f.cam_from_world = wfc.inverse();
+    }
+    let t = Instant::now();
+    let report = track_frames(&mut head, &TrackOptions::default());
+    let s = t.elapsed().as_secs_f64();
+    let worst = head.iter().zip(frames).map(|(a, b)| (a.center() - b.center()).norm()).fold(0.0, f64::max);
+    println!(
+        "| --poses icp (tracking on the depth) | {s:.2} | {:.1} M | {} tracked, {} degenerate, {} kept the head; worst centre error {worst:.3} m | goal < 10 |",
+        pixels as f64 / s / 1e6,
+        report.tracked,
+        report.degenerate,
+        report.kept_head
+    );
+}
+
+/// The `--poses point-map` row: every frame's pose fitted onto its own exact point map.
+fn point_map_row(frames: &[FrameGeometry], pixels: usize) {
+    let maps: Vec<Vec<[f32; 3]>> = frames
+        .iter()
+        .map(|f| {
+            let (w, wfc) = (f.width(), f.world_from_cam());
+            (0..f.depth.len())
+                .map(|i| {
+                    let p = wfc * f.unproject_cam((i % w) as f64, (i / w) as f64, f.depth[i] as f64);
+                    [p.x as f32, p.y as f32, p.z as f32]
+                })
+                .collect()
+        })
+        .collect();
+    let confidence = vec![1f32; frames[0].depth.len()];
+    let opts = AlignOptions::default();
+    let t = Instant::now();
+    let fits: Vec<_> = frames.par_iter().zip(&maps).map(|(f, m)| fit_point_map(f, m, &confidence, &opts)).collect();
+    let s = t.elapsed().as_secs_f64();
+    let worst = fits
+        .iter()
+        .zip(frames)
+        .filter_map(|(fit, f)| fit.as_ref().map(|fit| (fit.fit.transform.isometry.translation.vector - f.center().coords).norm()))
+        .fold(0.0, f64::max);
+    let fitted = fits.iter().filter(|f| f.is_some()).count();
+    println!(
+        "| --poses point-map (Procrustes per frame) | {s:.2} | {:.1} M | {fitted} of {} frames fitted; worst centre error {worst:.1e} m | goal < 1 |",
+        pixels as f64 / s / 1e6,
+        frames.len()
+    );
+}
+
 fn main() {
     // `-- voxel tsdf check outliers` runs only the named stages (for profiling one).
     let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
@@ -151,55 +207,10 @@ fn main() {
         );
     }
     if run("icp") {
-        let mut head = frames.clone();
-        for (i, f) in head.iter_mut().enumerate().skip(1) {
-            let mut wfc = f.world_from_cam();
-            wfc.translation.vector *= 0.9;
-            let wobble = Vector3::new((i as f64 * 1.3).sin(), (i as f64 * 2.1).cos(), (i as f64 * 0.7).sin()).normalize();
-            wfc.rotation = UnitQuaternion::from_scaled_axis(wobble * 1f64.to_radians()) * wfc.rotation;
-            f.cam_from_world = wfc.inverse();
-        }
-        let t = Instant::now();
-        let report = track_frames(&mut head, &TrackOptions::default());
-        let s = t.elapsed().as_secs_f64();
-        let worst = head.iter().zip(&frames).map(|(a, b)| (a.center() - b.center()).norm()).fold(0.0, f64::max);
-        println!(
-            "| --poses icp (tracking on the depth) | {s:.2} | {:.1} M | {} tracked, {} degenerate, {} kept the head; worst centre error {worst:.3} m | goal < 10 |",
-            pixels as f64 / s / 1e6,
-            report.tracked,
-            report.degenerate,
-            report.kept_head
-        );
+        icp_row(&frames, pixels);
     }
     if run("point-map") {
-        let maps: Vec<Vec<[f32; 3]>> = frames
-            .iter()
-            .map(|f| {
-                let (w, wfc) = (f.width(), f.world_from_cam());
-                (0..f.depth.len())
-                    .map(|i| {
-                        let p = wfc * f.unproject_cam((i % w) as f64, (i / w) as f64, f.depth[i] as f64);
-                        [p.x as f32, p.y as f32, p.z as f32]
-                    })
-                    .collect()
-            })
-            .collect();
-        let confidence = vec![1f32; frames[0].depth.len()];
-        let opts = AlignOptions::default();
-        let t = Instant::now();
-        let fits: Vec<_> = frames.par_iter().zip(&maps).map(|(f, m)| fit_point_map(f, m, &confidence, &opts)).collect();
-        let s = t.elapsed().as_secs_f64();
-        let worst = fits
-            .iter()
-            .zip(&frames)
-            .filter_map(|(fit, f)| fit.as_ref().map(|fit| (fit.fit.transform.isometry.translation.vector - f.center().coords).norm()))
-            .fold(0.0, f64::max);
-        let fitted = fits.iter().filter(|f| f.is_some()).count();
-        println!(
-            "| --poses point-map (Procrustes per frame) | {s:.2} | {:.1} M | {fitted} of {} frames fitted; worst centre error {worst:.1e} m | goal < 1 |",
-            pixels as f64 / s / 1e6,
-            frames.len()
-        );
+        point_map_row(&frames, pixels);
     }
     let checked = FusionOptions { consistency: Some(ConsistencyOptions::default()), ..plain.clone() };
     if run("check") {

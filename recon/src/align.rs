@@ -347,46 +347,7 @@ impl ChunkChainer {
         if pairs.is_empty() {
             return Err(AlignError(format!("chunks {from_chunk} and {} share no frame: use an overlap of at least 1 frame", self.chunks)));
         }
-        let gate = |frames: &mut dyn Iterator<Item = &FrameGeometry>| -> f32 {
-            let all: Vec<f32> = frames.flat_map(|f| f.confidence.iter().copied()).step_by(7).collect();
-            crate::fusion::percentile(&all, opts.gate_percentile)
-        };
-        let gate_src = gate(&mut pairs.iter().map(|p| p.0));
-        let gate_dst = gate(&mut pairs.iter().map(|p| p.1));
-        let total_px: usize = pairs.iter().map(|(f, _)| f.depth.len()).sum();
-        let stride = total_px.div_ceil(opts.max_correspondences).max(1);
-        let (mut src, mut dst, mut w) = (Vec::new(), Vec::new(), Vec::new());
-        let mut counter = 0usize;
-        for (a, b) in &pairs {
-            if a.width() != b.width() || a.height() != b.height() {
-                return Err(AlignError(format!(
-                    "frame {} has {}x{} in one chunk and {}x{} in the other",
-                    a.index,
-                    a.width(),
-                    a.height(),
-                    b.width(),
-                    b.height()
-                )));
-            }
-            let (wa, wb) = (a.world_from_cam(), b.world_from_cam());
-            for v in 0..a.height() {
-                for u in 0..a.width() {
-                    counter += 1;
-                    if !counter.is_multiple_of(stride) {
-                        continue;
-                    }
-                    let i = v * a.width() + u;
-                    let (ca, cb) = (a.confidence[i], b.confidence[i]);
-                    if ca < gate_src || cb < gate_dst || ca <= 0.0 || cb <= 0.0 {
-                        continue;
-                    }
-                    let (Some(da), Some(db)) = (a.depth_at(u, v), b.depth_at(u, v)) else { continue };
-                    src.push(wa * a.unproject_cam(u as f64, v as f64, da as f64));
-                    dst.push(wb * b.unproject_cam(u as f64, v as f64, db as f64));
-                    w.push(((ca as f64) * (cb as f64)).sqrt());
-                }
-            }
-        }
+        let (src, dst, w) = correspondences(&pairs, opts)?;
         let mut flags = Vec::new();
         let fit = if src.len() >= opts.min_correspondences { robust_similarity(&src, &dst, &w, opts) } else { None };
         let mut camera_fallback = false;
@@ -434,15 +395,7 @@ impl ChunkChainer {
             let m = c.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / c.len() as f64;
             c.iter().map(|p| (p.coords - m).norm()).fold(0.0, f64::max).max(1e-9)
         });
-        let mut center_dis: f64 = 0.0;
-        let mut rot_dis: f64 = 0.0;
-        for (a, b) in &pairs {
-            let mut moved = (*a).clone();
-            moved.depth.clear();
-            transform_frame(&mut moved, &transform);
-            center_dis = center_dis.max((moved.center() - b.center()).norm() / radius);
-            rot_dis = rot_dis.max(moved.cam_from_world.rotation.angle_to(&b.cam_from_world.rotation).to_degrees());
-        }
+        let (center_dis, rot_dis) = shared_camera_disagreement(&pairs, &transform, radius);
         if center_dis > 0.02 {
             flags.push(format!("shared cameras disagree by {:.1}% of the radius after alignment (max 2%)", center_dis * 100.0));
         }
@@ -482,6 +435,61 @@ impl ChunkChainer {
         });
         Ok(transform)
     }
+}
+
+/// World points of the pixels two chunks' shared frames both see confidently (above each
+/// side's gate percentile), on a stride that keeps at most `max_correspondences`, with their
+/// weights: `(chunk's points, pending points, weights)`.
+fn correspondences(pairs: &[(&FrameGeometry, &FrameGeometry)], opts: &AlignOptions) -> Result<(Vec<Point3<f64>>, Vec<Point3<f64>>, Vec<f64>), AlignError> {
+    let gate = |frames: &mut dyn Iterator<Item = &FrameGeometry>| -> f32 {
+        let all: Vec<f32> = frames.flat_map(|f| f.confidence.iter().copied()).step_by(7).collect();
+        crate::fusion::percentile(&all, opts.gate_percentile)
+    };
+    let gate_src = gate(&mut pairs.iter().map(|p| p.0));
+    let gate_dst = gate(&mut pairs.iter().map(|p| p.1));
+    let total_px: usize = pairs.iter().map(|(f, _)| f.depth.len()).sum();
+    let stride = total_px.div_ceil(opts.max_correspondences).max(1);
+    let (mut src, mut dst, mut w) = (Vec::new(), Vec::new(), Vec::new());
+    let mut counter = 0usize;
+    for (a, b) in pairs {
+        if a.width() != b.width() || a.height() != b.height() {
+            return Err(AlignError(format!("frame {} has {}x{} in one chunk and {}x{} in the other", a.index, a.width(), a.height(), b.width(), b.height())));
+        }
+        let (wa, wb) = (a.world_from_cam(), b.world_from_cam());
+        for v in 0..a.height() {
+            for u in 0..a.width() {
+                counter += 1;
+                if !counter.is_multiple_of(stride) {
+                    continue;
+                }
+                let i = v * a.width() + u;
+                let (ca, cb) = (a.confidence[i], b.confidence[i]);
+                if ca < gate_src || cb < gate_dst || ca <= 0.0 || cb <= 0.0 {
+                    continue;
+                }
+                let (Some(da), Some(db)) = (a.depth_at(u, v), b.depth_at(u, v)) else { continue };
+                src.push(wa * a.unproject_cam(u as f64, v as f64, da as f64));
+                dst.push(wb * b.unproject_cam(u as f64, v as f64, db as f64));
+                w.push(((ca as f64) * (cb as f64)).sqrt());
+            }
+        }
+    }
+    Ok((src, dst, w))
+}
+
+/// How far the shared cameras end up apart once the chunk's side is moved by `transform`:
+/// the largest centre distance (relative to `radius`) and the largest rotation (degrees).
+fn shared_camera_disagreement(pairs: &[(&FrameGeometry, &FrameGeometry)], transform: &Similarity3<f64>, radius: f64) -> (f64, f64) {
+    let mut center_dis: f64 = 0.0;
+    let mut rot_dis: f64 = 0.0;
+    for (a, b) in pairs {
+        let mut moved = (*a).clone();
+        moved.depth.clear();
+        transform_frame(&mut moved, transform);
+        center_dis = center_dis.max((moved.center() - b.center()).norm() / radius);
+        rot_dis = rot_dis.max(moved.cam_from_world.rotation.angle_to(&b.cam_from_world.rotation).to_degrees());
+    }
+    (center_dis, rot_dis)
 }
 
 #[cfg(test)]

@@ -11,7 +11,7 @@ use foldhash::fast::FixedState;
 
 use evrecon_core::geometry::{FrameGeometry, PointCloud, robust_extent};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Matrix3, Point3, Vector3};
 use rayon::prelude::*;
 
 /// Multi-view geometric consistency settings (MVSNet defaults).
@@ -222,25 +222,22 @@ struct FramePoints {
     consistent_ratio: f32,
 }
 
-fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel: f64) -> FramePoints {
-    let f = &frames[r];
-    let (w, h) = (f.width(), f.height());
-    let inv_voxel = 1.0 / voxel;
-    let camera_points = camera_points(f);
-    let gate = percentile(&f.confidence, opts.conf_percentile).max(opts.min_confidence);
-    let sources: Vec<usize> = match &opts.consistency {
-        Some(c) => {
-            let mut s: Vec<usize> = (0..frames.len()).filter(|&j| j != r).collect();
-            s.sort_by_key(|&j| (j.abs_diff(r), j));
-            s.truncate(c.neighbours);
-            s
-        }
-        None => Vec::new(),
-    };
-    let wfc_r = f.world_from_cam();
-    let rot_r = wfc_r.rotation;
-    let rot_r_m = rot_r.to_rotation_matrix().into_inner();
-    let t_r = wfc_r.translation.vector;
+/// A source frame of the consistency check with the pixel maps to it and back.
+struct SourceView<'a> {
+    frame: &'a FrameGeometry,
+    to_source: Matrix3<f64>,
+    to_source_offset: Vector3<f64>,
+    to_reference: Matrix3<f64>,
+    to_reference_offset: Vector3<f64>,
+}
+
+/// The consistency check's sources for frame `r`: its nearest `neighbours` frames in index
+/// (none without the check).
+fn source_views<'a>(frames: &'a [FrameGeometry], r: usize, opts: &FusionOptions) -> Vec<SourceView<'a>> {
+    let Some(c) = &opts.consistency else { return Vec::new() };
+    let mut sources: Vec<usize> = (0..frames.len()).filter(|&j| j != r).collect();
+    sources.sort_by_key(|&j| (j.abs_diff(r), j));
+    sources.truncate(c.neighbours);
     // Reference pixel (u d, v d, d) -> source pixel (x z, y z, z) and back, as 3x3 maps plus
     // offsets (K_s R K_r^-1, K_s t): quaternion products and unprojections per pixel and
     // source would dominate the check.
@@ -250,15 +247,62 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
         let k_from_inv = k_from.try_inverse().expect("focal lengths are positive");
         (k_to * motion.rotation.to_rotation_matrix().into_inner() * k_from_inv, k_to * motion.translation.vector)
     };
-    let rel: Vec<_> = sources
+    let f = &frames[r];
+    sources
         .iter()
         .map(|&s| {
             let fs = &frames[s];
-            let (to_s, to_s_offset) = pixel_map(f, fs);
-            let (to_r, to_r_offset) = pixel_map(fs, f);
-            (fs, to_s, to_s_offset, to_r, to_r_offset)
+            let (to_source, to_source_offset) = pixel_map(f, fs);
+            let (to_reference, to_reference_offset) = pixel_map(fs, f);
+            SourceView { frame: fs, to_source, to_source_offset, to_reference, to_reference_offset }
         })
-        .collect();
+        .collect()
+}
+
+/// The sources that confirm the reference pixel (u, v) at depth `d` (it reprojects there and
+/// back within the tolerances) and the sum of `d` and their depths; `None` when fewer than
+/// `min_views` do.
+#[inline]
+fn confirming_views(rel: &[SourceView], c: &ConsistencyOptions, u: usize, v: usize, d: f32) -> Option<(usize, f64)> {
+    let reference = Vector3::new(u as f64 * d as f64, v as f64 * d as f64, d as f64);
+    let max_err2 = c.max_reprojection_px * c.max_reprojection_px;
+    let (mut agreeing, mut depth_sum) = (0usize, d as f64);
+    for (k, view) in rel.iter().enumerate() {
+        // Too few sources left to reach min_views: the pixel fails whatever they say.
+        if agreeing + (rel.len() - k) < c.min_views {
+            break;
+        }
+        let hs = view.to_source * reference + view.to_source_offset;
+        if hs.z <= 0.0 {
+            continue;
+        }
+        let (qx, qy) = (hs.x / hs.z, hs.y / hs.z);
+        let Some(ds) = bilinear_depth(view.frame, qx, qy) else { continue };
+        let back = view.to_reference * Vector3::new(qx * ds, qy * ds, ds) + view.to_reference_offset;
+        if back.z <= 0.0 {
+            continue;
+        }
+        let (px, py) = (back.x / back.z, back.y / back.z);
+        let err2 = (px - u as f64).powi(2) + (py - v as f64).powi(2);
+        let rel_depth = (back.z - d as f64).abs() / d as f64;
+        if err2 < max_err2 && rel_depth < c.max_relative_depth {
+            agreeing += 1;
+            depth_sum += back.z;
+        }
+    }
+    (agreeing >= c.min_views).then_some((agreeing, depth_sum))
+}
+
+fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel: f64) -> FramePoints {
+    let f = &frames[r];
+    let (w, h) = (f.width(), f.height());
+    let inv_voxel = 1.0 / voxel;
+    let camera_points = camera_points(f);
+    let gate = percentile(&f.confidence, opts.conf_percentile).max(opts.min_confidence);
+    let wfc_r = f.world_from_cam();
+    let rot_r_m = wfc_r.rotation.to_rotation_matrix().into_inner();
+    let t_r = wfc_r.translation.vector;
+    let rel = source_views(frames, r, opts);
     let mut out = FramePoints {
         points: Vec::new(),
         voxels: if voxel > 0.0 { (0..SHARDS).map(|_| Vec::with_capacity(2 * w * h / SHARDS)).collect() } else { Vec::new() },
@@ -289,39 +333,16 @@ fn frame_points(frames: &[FrameGeometry], r: usize, opts: &FusionOptions, voxel:
                 out.out_of_range += 1;
                 continue;
             }
-            let mut depth_sum = d as f64;
-            let mut agreeing = 0usize;
-            if let Some(c) = &opts.consistency {
-                let reference = Vector3::new(u as f64 * d as f64, v as f64 * d as f64, d as f64);
-                let max_err2 = c.max_reprojection_px * c.max_reprojection_px;
-                for (k, (fs, to_s, to_s_offset, to_r, to_r_offset)) in rel.iter().enumerate() {
-                    // Too few sources left to reach min_views: the pixel fails whatever they say.
-                    if agreeing + (rel.len() - k) < c.min_views {
-                        break;
-                    }
-                    let hs = to_s * reference + to_s_offset;
-                    if hs.z <= 0.0 {
+            let (agreeing, depth_sum) = match &opts.consistency {
+                Some(c) => match confirming_views(&rel, c, u, v, d) {
+                    Some(found) => found,
+                    None => {
+                        out.inconsistent += 1;
                         continue;
                     }
-                    let (qx, qy) = (hs.x / hs.z, hs.y / hs.z);
-                    let Some(ds) = bilinear_depth(fs, qx, qy) else { continue };
-                    let back = to_r * Vector3::new(qx * ds, qy * ds, ds) + to_r_offset;
-                    if back.z <= 0.0 {
-                        continue;
-                    }
-                    let (px, py) = (back.x / back.z, back.y / back.z);
-                    let err2 = (px - u as f64).powi(2) + (py - v as f64).powi(2);
-                    let rel_depth = (back.z - d as f64).abs() / d as f64;
-                    if err2 < max_err2 && rel_depth < c.max_relative_depth {
-                        agreeing += 1;
-                        depth_sum += back.z;
-                    }
-                }
-                if agreeing < c.min_views {
-                    out.inconsistent += 1;
-                    continue;
-                }
-            }
+                },
+                None => (0, d as f64),
+            };
             let fused = depth_sum / (agreeing + 1) as f64;
             let p = Point3::from(rot_r_m * f.unproject_cam(u as f64, v as f64, fused).coords + t_r);
             let normal = normal_at(&camera_points, w, h, u, v).map(|n| {

@@ -288,120 +288,65 @@ impl TsdfVolume {
         self.options.min_observations * *c.select_nth_unstable_by(mid, f32::total_cmp).1
     }
 
+    /// The triangles of block `bi`'s cubes (a cube's corners reach one voxel into the +x /
+    /// +y / +z neighbours).
+    fn block_triangles(&self, bi: usize, min_w: f32) -> Vec<CubeTriangle> {
+        let key = self.keys[bi];
+        let block = &self.blocks[bi];
+        // The block and its +x / +y / +z neighbours, looked up once per block rather than once
+        // per corner.
+        let neighbours: [Option<&Block>; 8] = std::array::from_fn(|n| {
+            let (ox, oy, oz) = ((n & 1) as i64, ((n >> 1) & 1) as i64, ((n >> 2) & 1) as i64);
+            self.index.get(&[key[0] + ox, key[1] + oy, key[2] + oz]).map(|&i| &*self.blocks[i])
+        });
+        let local = |l: [i64; 3]| -> Option<(f32, f32, [f32; 3])> {
+            let outside = [(l[0] >= BLOCK) as usize, (l[1] >= BLOCK) as usize, (l[2] >= BLOCK) as usize];
+            let b = neighbours[outside[0] | outside[1] << 1 | outside[2] << 2]?;
+            let vi =
+                (((l[2] - outside[2] as i64 * BLOCK) * BLOCK + (l[1] - outside[1] as i64 * BLOCK)) * BLOCK + (l[0] - outside[0] as i64 * BLOCK)) as usize;
+            Some((b.tsdf[vi], b.weight[vi], [b.color[0][vi], b.color[1][vi], b.color[2][vi]]))
+        };
+        let mut tris = Vec::new();
+        for lz in 0..BLOCK {
+            for ly in 0..BLOCK {
+                for lx in 0..BLOCK {
+                    let vi = ((lz * BLOCK + ly) * BLOCK + lx) as usize;
+                    if block.weight[vi] < min_w {
+                        continue;
+                    }
+                    let mut vals = [0f32; 8];
+                    let mut cols = [[0f32; 3]; 8];
+                    let mut ok = true;
+                    for (c, off) in CORNERS.iter().enumerate() {
+                        match local([lx + off[0], ly + off[1], lz + off[2]]) {
+                            Some((t, w, col)) if w >= min_w && t.abs() < 0.999 => {
+                                vals[c] = t;
+                                cols[c] = col;
+                            }
+                            _ => {
+                                ok = false;
+                                break;
+                            }
+                        }
+                    }
+                    if ok {
+                        let g0 = [key[0] * BLOCK + lx, key[1] * BLOCK + ly, key[2] * BLOCK + lz];
+                        cube_triangles(g0, &vals, &cols, self.voxel, &mut tris);
+                    }
+                }
+            }
+        }
+        tris
+    }
+
     /// Marching cubes over every cube whose eight corners are observed well enough, vertices
     /// shared between neighbouring cubes, triangles facing the free space (positive TSDF).
     pub fn extract_mesh(&self) -> TriangleMesh {
-        // Corner offsets and edge endpoints in Paul Bourke's numbering (the tables' layout).
-        const CORNERS: [[i64; 3]; 8] = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]];
-        const EDGES: [[usize; 2]; 12] = [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]];
         let min_w = self.min_weight();
         let mut order: Vec<usize> = (0..self.blocks.len()).collect();
         order.sort_unstable_by_key(|&i| self.keys[i]);
         // Per block, in parallel: triangles as edge keys with their vertex data.
-        // A cube edge: its lower corner's voxel coordinates (32 bits each, two's complement)
-        // and its axis, packed so the vertex map hashes one 16-byte word.
-        type EdgeKey = u128;
-        let edge_key = |corner: [i64; 3], axis: usize| -> EdgeKey {
-            (corner[0] as u32 as u128) | (corner[1] as u32 as u128) << 32 | (corner[2] as u32 as u128) << 64 | (axis as u128) << 96
-        };
-        let per_block: Vec<Vec<[(EdgeKey, [f32; 3], [f32; 3]); 3]>> = order
-            .par_iter()
-            .map(|&bi| {
-                let key = self.keys[bi];
-                let block = &self.blocks[bi];
-                // The block and its +x / +y / +z neighbours (a cube's corners reach one voxel
-                // into them), looked up once per block rather than once per corner.
-                let neighbours: [Option<&Block>; 8] = std::array::from_fn(|n| {
-                    let (ox, oy, oz) = ((n & 1) as i64, ((n >> 1) & 1) as i64, ((n >> 2) & 1) as i64);
-                    self.index.get(&[key[0] + ox, key[1] + oy, key[2] + oz]).map(|&i| &*self.blocks[i])
-                });
-                let local = |l: [i64; 3]| -> Option<(f32, f32, [f32; 3])> {
-                    let outside = [(l[0] >= BLOCK) as usize, (l[1] >= BLOCK) as usize, (l[2] >= BLOCK) as usize];
-                    let b = neighbours[outside[0] | outside[1] << 1 | outside[2] << 2]?;
-                    let vi = (((l[2] - outside[2] as i64 * BLOCK) * BLOCK + (l[1] - outside[1] as i64 * BLOCK)) * BLOCK + (l[0] - outside[0] as i64 * BLOCK))
-                        as usize;
-                    Some((b.tsdf[vi], b.weight[vi], [b.color[0][vi], b.color[1][vi], b.color[2][vi]]))
-                };
-                let mut tris = Vec::new();
-                for lz in 0..BLOCK {
-                    for ly in 0..BLOCK {
-                        for lx in 0..BLOCK {
-                            let vi = ((lz * BLOCK + ly) * BLOCK + lx) as usize;
-                            if block.weight[vi] < min_w {
-                                continue;
-                            }
-                            let g0 = [key[0] * BLOCK + lx, key[1] * BLOCK + ly, key[2] * BLOCK + lz];
-                            let mut vals = [0f32; 8];
-                            let mut cols = [[0f32; 3]; 8];
-                            let mut ok = true;
-                            for (c, off) in CORNERS.iter().enumerate() {
-                                match local([lx + off[0], ly + off[1], lz + off[2]]) {
-                                    Some((t, w, col)) if w >= min_w && t.abs() < 0.999 => {
-                                        vals[c] = t;
-                                        cols[c] = col;
-                                    }
-                                    _ => {
-                                        ok = false;
-                                        break;
-                                    }
-                                }
-                            }
-                            if !ok {
-                                continue;
-                            }
-                            let mut case = 0usize;
-                            for (c, v) in vals.iter().enumerate() {
-                                if *v < 0.0 {
-                                    case |= 1 << c;
-                                }
-                            }
-                            if case == 0 || case == 255 {
-                                continue;
-                            }
-                            // TSDF gradient (points to free space) to orient the triangles.
-                            let mut grad = [0f32; 3];
-                            for (c, off) in CORNERS.iter().enumerate() {
-                                for k in 0..3 {
-                                    grad[k] += vals[c] * if off[k] == 1 { 1.0 } else { -1.0 };
-                                }
-                            }
-                            let vertex = |e: usize| -> (EdgeKey, [f32; 3], [f32; 3]) {
-                                let [a, b] = EDGES[e];
-                                let (oa, ob) = (CORNERS[a], CORNERS[b]);
-                                let axis = (0..3).find(|&k| oa[k] != ob[k]).expect("edge along one axis");
-                                let low = if oa[axis] < ob[axis] { oa } else { ob };
-                                let ek = edge_key([g0[0] + low[0], g0[1] + low[1], g0[2] + low[2]], axis);
-                                let f = vals[a] / (vals[a] - vals[b]);
-                                let mut p = [0f32; 3];
-                                let mut col = [0f32; 3];
-                                for k in 0..3 {
-                                    let pa = (g0[k] + oa[k]) as f64 * self.voxel;
-                                    let pb = (g0[k] + ob[k]) as f64 * self.voxel;
-                                    p[k] = (pa + f as f64 * (pb - pa)) as f32;
-                                    col[k] = cols[a][k] + f * (cols[b][k] - cols[a][k]);
-                                }
-                                (ek, p, col)
-                            };
-                            let row = &TRI_TABLE[case];
-                            let mut t = 0;
-                            while t + 2 < 16 && row[t] >= 0 {
-                                let mut tri = [vertex(row[t] as usize), vertex(row[t + 1] as usize), vertex(row[t + 2] as usize)];
-                                let (a, b, c) = (tri[0].1, tri[1].1, tri[2].1);
-                                let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-                                let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-                                let n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
-                                if n[0] * grad[0] + n[1] * grad[1] + n[2] * grad[2] < 0.0 {
-                                    tri.swap(1, 2);
-                                }
-                                tris.push(tri);
-                                t += 3;
-                            }
-                        }
-                    }
-                }
-                tris
-            })
-            .collect();
+        let per_block: Vec<Vec<CubeTriangle>> = order.par_iter().map(|&bi| self.block_triangles(bi, min_w)).collect();
         let triangles: usize = per_block.iter().map(Vec::len).sum();
         // A closed surface has about half as many vertices as triangles.
         let mut mesh = TriangleMesh {
@@ -578,6 +523,75 @@ fn update_block_portable(block: &mut Block, p: &FrameProjection, origin: nalgebr
                 weight[lx] = w_sum;
             }
         }
+    }
+}
+
+/// Corner offsets of a cube in Paul Bourke's numbering (the marching-cubes tables' layout).
+const CORNERS: [[i64; 3]; 8] = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]];
+/// A cube's edges as pairs of corners, in the same numbering.
+const EDGES: [[usize; 2]; 12] = [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]];
+
+/// A cube edge: its lower corner's voxel coordinates (32 bits each, two's complement) and its
+/// axis, packed so the vertex map hashes one 16-byte word.
+type EdgeKey = u128;
+
+fn edge_key(corner: [i64; 3], axis: usize) -> EdgeKey {
+    (corner[0] as u32 as u128) | (corner[1] as u32 as u128) << 32 | (corner[2] as u32 as u128) << 64 | (axis as u128) << 96
+}
+
+/// A triangle's corners: the edge each lies on (vertices are shared by edge), position, colour.
+type CubeTriangle = [(EdgeKey, [f32; 3], [f32; 3]); 3];
+
+/// Marching cubes on one cube (lower corner at voxel `g0`; TSDF `vals` and colours `cols` at
+/// its corners): its triangles, oriented to face the free space, onto `tris`.
+#[inline]
+fn cube_triangles(g0: [i64; 3], vals: &[f32; 8], cols: &[[f32; 3]; 8], voxel: f64, tris: &mut Vec<CubeTriangle>) {
+    let mut case = 0usize;
+    for (c, v) in vals.iter().enumerate() {
+        if *v < 0.0 {
+            case |= 1 << c;
+        }
+    }
+    if case == 0 || case == 255 {
+        return;
+    }
+    // TSDF gradient (points to free space) to orient the triangles.
+    let mut grad = [0f32; 3];
+    for (c, off) in CORNERS.iter().enumerate() {
+        for k in 0..3 {
+            grad[k] += vals[c] * if off[k] == 1 { 1.0 } else { -1.0 };
+        }
+    }
+    let vertex = |e: usize| -> (EdgeKey, [f32; 3], [f32; 3]) {
+        let [a, b] = EDGES[e];
+        let (oa, ob) = (CORNERS[a], CORNERS[b]);
+        let axis = (0..3).find(|&k| oa[k] != ob[k]).expect("edge along one axis");
+        let low = if oa[axis] < ob[axis] { oa } else { ob };
+        let ek = edge_key([g0[0] + low[0], g0[1] + low[1], g0[2] + low[2]], axis);
+        let f = vals[a] / (vals[a] - vals[b]);
+        let mut p = [0f32; 3];
+        let mut col = [0f32; 3];
+        for k in 0..3 {
+            let pa = (g0[k] + oa[k]) as f64 * voxel;
+            let pb = (g0[k] + ob[k]) as f64 * voxel;
+            p[k] = (pa + f as f64 * (pb - pa)) as f32;
+            col[k] = cols[a][k] + f * (cols[b][k] - cols[a][k]);
+        }
+        (ek, p, col)
+    };
+    let row = &TRI_TABLE[case];
+    let mut t = 0;
+    while t + 2 < 16 && row[t] >= 0 {
+        let mut tri = [vertex(row[t] as usize), vertex(row[t + 1] as usize), vertex(row[t + 2] as usize)];
+        let (a, b, c) = (tri[0].1, tri[1].1, tri[2].1);
+        let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+        let n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
+        if n[0] * grad[0] + n[1] * grad[1] + n[2] * grad[2] < 0.0 {
+            tri.swap(1, 2);
+        }
+        tris.push(tri);
+        t += 3;
     }
 }
 
