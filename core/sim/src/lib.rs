@@ -326,73 +326,23 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
     if config.events_format == EventsFormat::H5 {
         return Err(SimError::Config("HDF5 output needs evrecon built with the `hdf5` feature (cargo build --features hdf5; apt install libhdf5-dev)".into()));
     }
-    enum Sink {
-        Raw(Evt3Writer<std::io::BufWriter<std::fs::File>>),
-        Txt(std::io::BufWriter<std::fs::File>),
-        #[cfg(feature = "hdf5-write")]
-        H5(evrecon_core::events::DsecWriter),
-    }
-    let open_file = || -> Result<std::io::BufWriter<std::fs::File>, SimError> {
-        Ok(std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&events_path).map_err(io(&events_path))?))
-    };
-    let mut sink = match config.events_format {
-        EventsFormat::Raw => Sink::Raw(Evt3Writer::new(open_file()?, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
-        EventsFormat::Txt => Sink::Txt(open_file()?),
-        #[cfg(feature = "hdf5-write")]
-        EventsFormat::H5 => Sink::H5(evrecon_core::events::DsecWriter::create(&events_path, cam.width as u16, cam.height as u16).map_err(io(&events_path))?),
-        #[cfg(not(feature = "hdf5-write"))]
-        EventsFormat::H5 => unreachable!("rejected above"),
-    };
-    let write_events = |b: &EventBatch, sink: &mut Sink| -> Result<(), SimError> {
-        match sink {
-            Sink::Raw(wr) => wr.write_batch(b).map_err(io(&events_path)),
-            #[cfg(feature = "hdf5-write")]
-            Sink::H5(wr) => wr.write_batch(b).map_err(io(&events_path)),
-            Sink::Txt(f) => {
-                let mut s = String::with_capacity(b.len() * 24);
-                for i in 0..b.len() {
-                    s.push_str(&format!("{:.6} {} {} {}\n", b.t[i] as f64 * 1e-6, b.x[i], b.y[i], b.p[i]));
-                }
-                f.write_all(s.as_bytes()).map_err(io(&events_path))
-            }
-        }
-    };
+    let mut sink = EventSink::create(config.events_format, &events_path, &cam)?;
 
     let frame_dt_us = (1e6 / config.frame_rate_hz).round() as i64;
     let end_us = (config.duration_s * 1e6).round() as i64;
-    let mut frames_txt = String::new();
-    let mut poses_txt = String::from("# t tx ty tz qx qy qz qw (world-from-camera, t in seconds)\n");
-    let mut frame_index = 0u64;
-    let mut save_frame = |view: &render::View, t_us: i64, pose: &Isometry3<f64>, frame_index: &mut u64| -> Result<(), SimError> {
-        let name = format!("{:06}", *frame_index);
-        let rgb: Vec<u8> = view.rgb.iter().flat_map(|c| c.map(srgb8)).collect();
-        let png = out.join("frames").join(format!("{name}.png"));
-        image::save_buffer(&png, &rgb, w as u32, h as u32, image::ColorType::Rgb8)
-            .map_err(|e| SimError::Io { path: png.clone(), source: std::io::Error::other(e) })?;
-        let npy = out.join("depth").join(format!("{name}.npy"));
-        let mut f = std::io::BufWriter::new(std::fs::File::create(&npy).map_err(io(&npy))?);
-        evrecon_core::sim_folder::write_npy_f32(&mut f, &view.depth, h, w).map_err(io(&npy))?;
-        let mm: Vec<u16> = view.depth.iter().map(|&d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16).collect();
-        let dpng = out.join("depth").join(format!("{name}.png"));
-        image::save_buffer(&dpng, bytemuck::cast_slice(&mm), w as u32, h as u32, image::ColorType::L16)
-            .map_err(|e| SimError::Io { path: dpng.clone(), source: std::io::Error::other(e) })?;
-        frames_txt.push_str(&format!("{t_us} frames/{name}.png\n"));
-        poses_txt.push_str(&evrecon_core::geometry::tum_line(t_us, pose));
-        *frame_index += 1;
-        Ok(())
-    };
+    let mut frames = FrameWriter::new(out, w, h);
 
     let t_of = |t_us: i64| t_us as f64 * 1e-6;
     let pose0 = path.pose(0.0, shake.as_ref());
     let view0 = render::render(&scene, &cam, &rays, &pose0);
     let mut esim = EventSimulator::new(model, w, logs(&view0), 0, config.seed);
-    save_frame(&view0, 0, &pose0, &mut frame_index)?;
+    frames.save(&view0, 0, &pose0)?;
     let (mut t, mut renders, mut events) = (0i64, 1u64, 0u64);
     let min_dt = config.min_render_interval_us.max(1);
     let max_dt = config.max_render_interval_us.unwrap_or(frame_dt_us / 4).max(min_dt);
     let mut dt = max_dt;
     while t < end_us {
-        let next_frame = frame_index as i64 * frame_dt_us;
+        let next_frame = frames.count as i64 * frame_dt_us;
         let mut step = dt.min(end_us - t);
         if next_frame > t && next_frame <= end_us {
             step = step.min(next_frame - t);
@@ -424,32 +374,132 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
         t += step;
         let batch = esim.advance(&l, t);
         events += batch.len() as u64;
-        write_events(&batch, &mut sink)?;
-        if t == frame_index as i64 * frame_dt_us {
-            save_frame(&view, t, &pose, &mut frame_index)?;
+        sink.write(&batch)?;
+        if t == frames.count as i64 * frame_dt_us {
+            frames.save(&view, t, &pose)?;
         }
         progress(t_of(t));
     }
-    match sink {
-        Sink::Raw(wr) => {
-            wr.finish().map_err(io(&events_path))?;
-        }
-        Sink::Txt(mut f) => f.flush().map_err(io(&events_path))?,
-        #[cfg(feature = "hdf5-write")]
-        Sink::H5(wr) => wr.finish().map_err(io(&events_path))?,
-    }
+    sink.finish()?;
     let write = |name: &str, text: &str| -> Result<(), SimError> {
         let p = out.join(name);
         std::fs::write(&p, text).map_err(io(&p))
     };
-    write("frames.txt", &frames_txt)?;
-    write("poses.txt", &poses_txt)?;
+    write("frames.txt", &frames.frames_txt)?;
+    write("poses.txt", &frames.poses_txt)?;
     write("intrinsics.toml", &toml::to_string(&cam).map_err(|e| SimError::Config(e.to_string()))?)?;
     write("scene.toml", &toml::to_string(config).map_err(|e| SimError::Config(e.to_string()))?)?;
     let mesh_path = out.join("mesh.ply");
+    let mesh = ground_truth_mesh(&scene);
+    let mut f = std::io::BufWriter::new(std::fs::File::create(&mesh_path).map_err(io(&mesh_path))?);
+    mesh.write_ply(&mut f).map_err(io(&mesh_path))?;
+    f.flush().map_err(io(&mesh_path))?;
+    Ok(SimSummary { events, renders, frames: frames.count, triangles: scene.mesh.triangles.len() })
+}
+
+/// Where the simulated events go: `events.raw` (EVT3), `events.txt`, or DSEC-layout
+/// `events.h5`.
+struct EventSink {
+    path: PathBuf,
+    writer: EventWriter,
+}
+
+enum EventWriter {
+    Raw(Evt3Writer<std::io::BufWriter<std::fs::File>>),
+    Txt(std::io::BufWriter<std::fs::File>),
+    #[cfg(feature = "hdf5-write")]
+    H5(evrecon_core::events::DsecWriter),
+}
+
+impl EventSink {
+    /// Creates the file (an H5 `format` needs the `hdf5-write` feature: checked by the caller).
+    fn create(format: EventsFormat, path: &Path, cam: &CameraModel) -> Result<Self, SimError> {
+        let open_file = || -> Result<std::io::BufWriter<std::fs::File>, SimError> {
+            Ok(std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(path).map_err(io(path))?))
+        };
+        let writer = match format {
+            EventsFormat::Raw => EventWriter::Raw(Evt3Writer::new(open_file()?, cam.width as u16, cam.height as u16).map_err(io(path))?),
+            EventsFormat::Txt => EventWriter::Txt(open_file()?),
+            #[cfg(feature = "hdf5-write")]
+            EventsFormat::H5 => EventWriter::H5(evrecon_core::events::DsecWriter::create(path, cam.width as u16, cam.height as u16).map_err(io(path))?),
+            #[cfg(not(feature = "hdf5-write"))]
+            EventsFormat::H5 => unreachable!("rejected by the caller"),
+        };
+        Ok(EventSink { path: path.to_path_buf(), writer })
+    }
+
+    fn write(&mut self, b: &EventBatch) -> Result<(), SimError> {
+        match &mut self.writer {
+            EventWriter::Raw(wr) => wr.write_batch(b).map_err(io(&self.path)),
+            #[cfg(feature = "hdf5-write")]
+            EventWriter::H5(wr) => wr.write_batch(b).map_err(io(&self.path)),
+            EventWriter::Txt(f) => {
+                let mut s = String::with_capacity(b.len() * 24);
+                for i in 0..b.len() {
+                    s.push_str(&format!("{:.6} {} {} {}\n", b.t[i] as f64 * 1e-6, b.x[i], b.y[i], b.p[i]));
+                }
+                f.write_all(s.as_bytes()).map_err(io(&self.path))
+            }
+        }
+    }
+
+    fn finish(self) -> Result<(), SimError> {
+        match self.writer {
+            EventWriter::Raw(wr) => {
+                wr.finish().map_err(io(&self.path))?;
+            }
+            EventWriter::Txt(mut f) => f.flush().map_err(io(&self.path))?,
+            #[cfg(feature = "hdf5-write")]
+            EventWriter::H5(wr) => wr.finish().map_err(io(&self.path))?,
+        }
+        Ok(())
+    }
+}
+
+/// Writes the ground-truth frames (RGB PNG, depth as .npy metres and 16-bit PNG millimetres)
+/// and collects frames.txt and poses.txt.
+struct FrameWriter<'a> {
+    out: &'a Path,
+    width: usize,
+    height: usize,
+    frames_txt: String,
+    poses_txt: String,
+    /// Frames written so far.
+    count: u64,
+}
+
+impl<'a> FrameWriter<'a> {
+    fn new(out: &'a Path, width: usize, height: usize) -> Self {
+        let poses_txt = String::from("# t tx ty tz qx qy qz qw (world-from-camera, t in seconds)\n");
+        FrameWriter { out, width, height, frames_txt: String::new(), poses_txt, count: 0 }
+    }
+
+    fn save(&mut self, view: &render::View, t_us: i64, pose: &Isometry3<f64>) -> Result<(), SimError> {
+        let (w, h, out) = (self.width, self.height, self.out);
+        let name = format!("{:06}", self.count);
+        let rgb: Vec<u8> = view.rgb.iter().flat_map(|c| c.map(srgb8)).collect();
+        let png = out.join("frames").join(format!("{name}.png"));
+        image::save_buffer(&png, &rgb, w as u32, h as u32, image::ColorType::Rgb8)
+            .map_err(|e| SimError::Io { path: png.clone(), source: std::io::Error::other(e) })?;
+        let npy = out.join("depth").join(format!("{name}.npy"));
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&npy).map_err(io(&npy))?);
+        evrecon_core::sim_folder::write_npy_f32(&mut f, &view.depth, h, w).map_err(io(&npy))?;
+        let mm: Vec<u16> = view.depth.iter().map(|&d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16).collect();
+        let dpng = out.join("depth").join(format!("{name}.png"));
+        image::save_buffer(&dpng, bytemuck::cast_slice(&mm), w as u32, h as u32, image::ColorType::L16)
+            .map_err(|e| SimError::Io { path: dpng.clone(), source: std::io::Error::other(e) })?;
+        self.frames_txt.push_str(&format!("{t_us} frames/{name}.png\n"));
+        self.poses_txt.push_str(&evrecon_core::geometry::tum_line(t_us, pose));
+        self.count += 1;
+        Ok(())
+    }
+}
+
+/// The scene's mesh for mesh.ply, coloured by material (when it has no colours of its own)
+/// so it reads in a viewer.
+fn ground_truth_mesh(scene: &scene::Scene) -> TriangleMesh {
     let mut mesh = scene.mesh.clone();
     if mesh.colors.is_none() {
-        // Colour the GT mesh by material so it reads in a viewer.
         let mut colors = vec![[200u8; 3]; mesh.vertices.len()];
         for (ti, tri) in mesh.triangles.iter().enumerate() {
             let m = scene.triangle_material[ti];
@@ -461,8 +511,5 @@ pub fn simulate(config: &SimConfig, out: &Path, mut progress: impl FnMut(f64)) -
         }
         mesh.colors = Some(colors);
     }
-    let mut f = std::io::BufWriter::new(std::fs::File::create(&mesh_path).map_err(io(&mesh_path))?);
-    mesh.write_ply(&mut f).map_err(io(&mesh_path))?;
-    f.flush().map_err(io(&mesh_path))?;
-    Ok(SimSummary { events, renders, frames: frame_index, triangles: scene.mesh.triangles.len() })
+    mesh
 }

@@ -146,22 +146,8 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
         (0.0, 0.0)
     };
     let side = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-    // Turning: piecewise-constant yaw rates, 20-70 deg/s, each for 0.3-1 s, some straight.
-    let mut turns: Vec<(f64, f64)> = Vec::new();
-    let mut tt = 0.0;
-    while tt < duration + 1.0 {
-        let len = rng.random_range(0.3..1.0);
-        let rate = if rng.random_bool(0.25) { 0.0 } else { rng.random_range(20f64..70.0).to_radians() * if rng.random_bool(0.5) { 1.0 } else { -1.0 } };
-        turns.push((tt, rate));
-        tt += len;
-    }
-    let (amp_yaw, amp_pitch, amp_roll, amp_travel) = match motion {
-        Motion::Forward => (4f64.to_radians(), 2.5f64.to_radians(), 1.5f64.to_radians(), 4f64.to_radians()),
-        Motion::Sideways => (8f64.to_radians(), 3f64.to_radians(), 2f64.to_radians(), 3f64.to_radians()),
-        Motion::Turning => (0.0, 4f64.to_radians(), 2f64.to_radians(), 0.0),
-        Motion::Handheld => (20f64.to_radians(), 8f64.to_radians(), 5f64.to_radians(), 60f64.to_radians()),
-        Motion::Orbit | Motion::Random => (3f64.to_radians(), 3f64.to_radians(), 1.5f64.to_radians(), 0.0),
-    };
+    let turns = turn_schedule(&mut rng, duration);
+    let (amp_yaw, amp_pitch, amp_roll, amp_travel) = wobble_amplitudes(motion);
     let speed = if motion == Motion::Handheld { speed * 0.5 } else { speed };
     let base_pitch = rng.random_range(-6f64..3.0).to_radians();
     let orbit_dir = side;
@@ -208,23 +194,8 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
             };
             let pitch = base_pitch + amp_pitch * pitch_wave.at(t);
             let pose = Isometry3::from_parts(Translation3::from(p.coords), camera_rotation(view_yaw, pitch, amp_roll * roll_wave.at(t)));
-            // Steer away from the free-space walls: within a margin of one, the direction of
-            // travel turns towards the free space's centre (at most 120 deg/s, so the view
-            // stays smooth); the position is clamped as a last resort.
-            let centre = Point3::from((lo.coords + hi.coords) / 2.0);
-            let mut near = 0.0f64;
-            for k in 0..2 {
-                let margin = (0.25 * (hi[k] - lo[k])).clamp(1e-3, 1.5);
-                let gap = (p[k] - lo[k]).min(hi[k] - p[k]);
-                near = near.max((1.0 - gap / margin).clamp(0.0, 1.0));
-            }
-            if near > 0.0 {
-                let to_c = centre - p;
-                let desired = to_c.y.atan2(to_c.x) - (dir - travel_yaw);
-                let diff = (desired - travel_yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-                let max_turn = near * 120f64.to_radians() * SAMPLE_DT;
-                travel_yaw += diff.clamp(-max_turn, max_turn);
-            }
+            // The position is clamped to the free space as a last resort.
+            travel_yaw += steer_from_walls(p, lo, hi, dir, travel_yaw);
             let mut step = Vector3::new(dir.cos(), dir.sin(), 0.0) * v * SAMPLE_DT;
             step.z = 0.1 * v * SAMPLE_DT * height_wave.at(t);
             p = Point3::from((p + step).coords.zip_zip_map(&lo.coords, &hi.coords, |x, a, b| x.clamp(a, b)));
@@ -236,6 +207,53 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
         samples.push((t, pose));
     }
     Trajectory::Samples(samples)
+}
+
+/// Turning: piecewise-constant yaw rates, 20-70 deg/s, each for 0.3-1 s, some straight, as
+/// `(start time, rate)` until past `duration`.
+fn turn_schedule(rng: &mut ChaCha8Rng, duration: f64) -> Vec<(f64, f64)> {
+    let mut turns: Vec<(f64, f64)> = Vec::new();
+    let mut tt = 0.0;
+    while tt < duration + 1.0 {
+        let len = rng.random_range(0.3..1.0);
+        let rate = if rng.random_bool(0.25) { 0.0 } else { rng.random_range(20f64..70.0).to_radians() * if rng.random_bool(0.5) { 1.0 } else { -1.0 } };
+        turns.push((tt, rate));
+        tt += len;
+    }
+    turns
+}
+
+/// How far `motion` wobbles (radians): yaw, pitch, roll of the view, and of the direction of
+/// travel.
+fn wobble_amplitudes(motion: Motion) -> (f64, f64, f64, f64) {
+    match motion {
+        Motion::Forward => (4f64.to_radians(), 2.5f64.to_radians(), 1.5f64.to_radians(), 4f64.to_radians()),
+        Motion::Sideways => (8f64.to_radians(), 3f64.to_radians(), 2f64.to_radians(), 3f64.to_radians()),
+        Motion::Turning => (0.0, 4f64.to_radians(), 2f64.to_radians(), 0.0),
+        Motion::Handheld => (20f64.to_radians(), 8f64.to_radians(), 5f64.to_radians(), 60f64.to_radians()),
+        Motion::Orbit | Motion::Random => (3f64.to_radians(), 3f64.to_radians(), 1.5f64.to_radians(), 0.0),
+    }
+}
+
+/// Steering away from the free-space walls (`lo`..`hi`) at `p`: within a margin of one, the
+/// direction of travel turns towards the free space's centre, at most 120 deg/s so the view
+/// stays smooth. Returns the change of the travel yaw for one sample.
+fn steer_from_walls(p: Point3<f64>, lo: Point3<f64>, hi: Point3<f64>, dir: f64, travel_yaw: f64) -> f64 {
+    let centre = Point3::from((lo.coords + hi.coords) / 2.0);
+    let mut near = 0.0f64;
+    for k in 0..2 {
+        let margin = (0.25 * (hi[k] - lo[k])).clamp(1e-3, 1.5);
+        let gap = (p[k] - lo[k]).min(hi[k] - p[k]);
+        near = near.max((1.0 - gap / margin).clamp(0.0, 1.0));
+    }
+    if near <= 0.0 {
+        return 0.0;
+    }
+    let to_c = centre - p;
+    let desired = to_c.y.atan2(to_c.x) - (dir - travel_yaw);
+    let diff = (desired - travel_yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    let max_turn = near * 120f64.to_radians() * SAMPLE_DT;
+    diff.clamp(-max_turn, max_turn)
 }
 
 /// The path's camera centres every 20 ms (for placing obstacles clear of it).
