@@ -445,8 +445,8 @@ fn plot_legend(csv: &Path) -> serde_json::Value {
         .into()
 }
 
-/// `evrecon distill`.
-pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
+/// The distillation's loss weights from the flags, each checked.
+fn distill_loss(args: &DistillArgs) -> anyhow::Result<DistillLossConfig> {
     let run = &args.run;
     let geometry = check_geometry(run)?;
     let loss = DistillLossConfig {
@@ -482,6 +482,34 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
             return Err(user_error(format!("{name} {v}: must be a number >= 0")));
         }
     }
+    Ok(loss)
+}
+
+/// The student on the held-out recordings (`--eval`) beside the teacher and the baselines,
+/// printed and as train.json's `eval`.
+fn held_out(student: &Vggt, teacher: &Vggt, config: &VggtConfig, run: &TrainRunArgs, prior: Option<&DepthPrior>) -> anyhow::Result<serde_json::Value> {
+    let held = load_recordings(&run.eval, config, run)?;
+    let s = evaluate(student, &held, run.frames, Input::Events)?;
+    let t = evaluate(teacher, &held, run.frames, Input::Rgb)?;
+    let te = evaluate(teacher, &held, run.frames, Input::Events)?;
+    let zero = evaluate_on(student, &held, run.frames, Input::Events, Ablation::Zero)?;
+    let shuffled = evaluate_on(student, &held, run.frames, Input::Events, Ablation::Shuffle)?;
+    print_eval("student (events)", &s);
+    print_eval("  on all-zero frames", &zero);
+    print_eval("  on shuffled events", &shuffled);
+    print_eval("teacher (RGB)", &t);
+    print_eval("teacher on events", &te);
+    let base = baseline_summary(prior, &held, run.frames);
+    print_baselines(&base);
+    Ok(serde_json::json!({"student_events": s, "teacher_rgb": t, "teacher_events": te,
+        "baselines": {"zero_input": zero, "shuffled_input": shuffled, "trivial": base},
+        "folders": held.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>()}))
+}
+
+/// `evrecon distill`.
+pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
+    let run = &args.run;
+    let loss = distill_loss(&args)?;
     let device = run.device.open()?;
     prepare_out(run)?;
     let teacher = Vggt::load_dir(&args.teacher, &device)?;
@@ -554,22 +582,7 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
         "data": data.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>(), "plot_colours": plot_legend(&run.out.join("losses.csv")),
     });
     if !run.eval.is_empty() {
-        let held = load_recordings(&run.eval, &config, run)?;
-        let s = evaluate(student, &held, run.frames, Input::Events)?;
-        let t = evaluate(&teacher, &held, run.frames, Input::Rgb)?;
-        let te = evaluate(&teacher, &held, run.frames, Input::Events)?;
-        let zero = evaluate_on(student, &held, run.frames, Input::Events, Ablation::Zero)?;
-        let shuffled = evaluate_on(student, &held, run.frames, Input::Events, Ablation::Shuffle)?;
-        print_eval("student (events)", &s);
-        print_eval("  on all-zero frames", &zero);
-        print_eval("  on shuffled events", &shuffled);
-        print_eval("teacher (RGB)", &t);
-        print_eval("teacher on events", &te);
-        let base = baseline_summary(prior.as_ref(), &held, run.frames);
-        print_baselines(&base);
-        summary["eval"] = serde_json::json!({"student_events": s, "teacher_rgb": t, "teacher_events": te,
-            "baselines": {"zero_input": zero, "shuffled_input": shuffled, "trivial": base},
-            "folders": held.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>()});
+        summary["eval"] = held_out(student, &teacher, &config, run, prior.as_ref())?;
     }
     write_json(&run.out.join("train.json"), &summary)
 }

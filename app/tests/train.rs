@@ -37,17 +37,9 @@ fn losses(run: &Path) -> Vec<Vec<f64>> {
     text.lines().skip(1).map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap()).collect()).collect()
 }
 
-#[test]
-fn teacher_then_student_train_resume_and_load() {
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg = tiny_config(tmp.path());
-    let street = samples().join("street");
-    let orbit = samples().join("orbit");
-    let teacher = tmp.path().join("teacher");
-    let common = ["--frames", "4", "--stride", "2", "--lr", "3e-3", "--warmup", "2", "--checkpoint-every", "3", "--threads", "2", "-q"];
-    let mut args = vec!["train-teacher", "--model-config", s(&cfg), "--data", s(&street), "--eval", s(&orbit), "--out", s(&teacher), "--steps", "12"];
-    args.extend(common);
-    ok(evrecon(&args));
+/// A finished train-teacher run's files, its 12 finite, falling losses (returned), and its
+/// held-out report with baselines.
+fn assert_teacher_outputs(teacher: &Path) -> Vec<Vec<f64>> {
     for f in [
         "model/config.json",
         "model/weights.safetensors",
@@ -59,7 +51,7 @@ fn teacher_then_student_train_resume_and_load() {
     ] {
         assert!(teacher.join(f).is_file(), "teacher run lacks {f}");
     }
-    let rows = losses(&teacher);
+    let rows = losses(teacher);
     assert_eq!(rows.len(), 12);
     assert!(rows.iter().all(|r| r.iter().all(|v| v.is_finite())), "non-finite loss: {rows:?}");
     let first3: f64 = rows[..3].iter().map(|r| r[2]).sum();
@@ -71,6 +63,21 @@ fn teacher_then_student_train_resume_and_load() {
     assert!(summary["eval"]["baselines"]["zero_input"]["delta1"].is_number(), "{}", summary["eval"]);
     assert!(teacher.join("model/depth_prior.npy").is_file(), "the teacher's model directory lacks depth_prior.npy");
     assert!(std::fs::read(teacher.join("losses.png")).unwrap().starts_with(b"\x89PNG"));
+    rows
+}
+
+#[test]
+fn teacher_then_student_train_resume_and_load() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(tmp.path());
+    let street = samples().join("street");
+    let orbit = samples().join("orbit");
+    let teacher = tmp.path().join("teacher");
+    let common = ["--frames", "4", "--stride", "2", "--lr", "3e-3", "--warmup", "2", "--checkpoint-every", "3", "--threads", "2", "-q"];
+    let mut args = vec!["train-teacher", "--model-config", s(&cfg), "--data", s(&street), "--eval", s(&orbit), "--out", s(&teacher), "--steps", "12"];
+    args.extend(common);
+    ok(evrecon(&args));
+    let rows = assert_teacher_outputs(&teacher);
 
     // A run stopped after 7 steps and resumed ends with the same bytes as the uninterrupted one.
     let split = tmp.path().join("split");

@@ -302,8 +302,7 @@ impl TsdfVolume {
         let local = |l: [i64; 3]| -> Option<(f32, f32, [f32; 3])> {
             let outside = [(l[0] >= BLOCK) as usize, (l[1] >= BLOCK) as usize, (l[2] >= BLOCK) as usize];
             let b = neighbours[outside[0] | outside[1] << 1 | outside[2] << 2]?;
-            let vi =
-                (((l[2] - outside[2] as i64 * BLOCK) * BLOCK + (l[1] - outside[1] as i64 * BLOCK)) * BLOCK + (l[0] - outside[0] as i64 * BLOCK)) as usize;
+            let vi = (((l[2] - outside[2] as i64 * BLOCK) * BLOCK + (l[1] - outside[1] as i64 * BLOCK)) * BLOCK + (l[0] - outside[0] as i64 * BLOCK)) as usize;
             Some((b.tsdf[vi], b.weight[vi], [b.color[0][vi], b.color[1][vi], b.color[2][vi]]))
         };
         let mut tris = Vec::new();
