@@ -103,6 +103,8 @@ fn is_user_error(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
         evrecon_core::events::EventError,
         evrecon_core::calib::CalibError,
         evrecon_core::sim_folder::FolderError,
+        evrecon_core::frame_store::FrameStoreError,
+        evrecon_recon::loops::LoopError,
         evrecon_model::ModelError,
         evrecon_model::WeightError,
         evrecon_model::train::data::DataError

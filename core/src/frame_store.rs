@@ -52,7 +52,7 @@ pub trait FrameSequence: Sync {
 
     /// Frame `i` (0-based position); borrowed from memory or read from disk. The error says
     /// which file and what failed.
-    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, String>;
+    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, FrameStoreError>;
 
     /// Frame `i` without its pixels (never touches the disk).
     fn header(&self, i: usize) -> FrameHeader;
@@ -63,7 +63,7 @@ impl FrameSequence for [FrameGeometry] {
         <[FrameGeometry]>::len(self)
     }
 
-    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, String> {
+    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, FrameStoreError> {
         Ok(Cow::Borrowed(&self[i]))
     }
 
@@ -77,12 +77,58 @@ impl FrameSequence for Vec<FrameGeometry> {
         self.as_slice().len()
     }
 
-    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, String> {
+    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, FrameStoreError> {
         self.as_slice().frame(i)
     }
 
     fn header(&self, i: usize) -> FrameHeader {
         self.as_slice().header(i)
+    }
+}
+
+/// What went wrong with a [`FrameStore`]'s spill file.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameStoreError {
+    /// The file could not be created, written or read (a full disk, a folder removed under
+    /// the run).
+    #[error("{}: {doing} the frame spill file: {source}", path.display())]
+    Io {
+        /// The spill file.
+        path: PathBuf,
+        /// What was being done: "cannot create", "writing" or "reading".
+        doing: &'static str,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A frame whose depth, confidence and colour arrays differ in length (the producer's bug).
+    #[error("{}: frame {index} has {depths} depths, {confidences} confidences, {colours} colours", path.display())]
+    Mismatched {
+        /// The spill file.
+        path: PathBuf,
+        /// The frame's index.
+        index: usize,
+        /// Its depth values.
+        depths: usize,
+        /// Its confidence values.
+        confidences: usize,
+        /// Its colours.
+        colours: usize,
+    },
+    /// A frame read before [`FrameStore::finish_writing`] (the caller's bug).
+    #[error("{}: frame read before FrameStore::finish_writing", path.display())]
+    NotFlushed {
+        /// The spill file.
+        path: PathBuf,
+    },
+}
+
+impl FrameStoreError {
+    /// Only a spill file that cannot be created where the user asked for the output (no such
+    /// folder, no permission) is the user's to fix; the rest is the machine's or a bug.
+    pub fn is_user_error(&self) -> bool {
+        matches!(self, FrameStoreError::Io { doing: "cannot create", source, .. }
+            if matches!(source.kind(), std::io::ErrorKind::NotFound | std::io::ErrorKind::PermissionDenied | std::io::ErrorKind::ReadOnlyFilesystem))
     }
 }
 
@@ -111,8 +157,8 @@ pub struct FrameStore {
 
 impl FrameStore {
     /// A new store spilling to `path` (created, or truncated).
-    pub fn create(path: &Path) -> Result<Self, String> {
-        let err = |e: std::io::Error| format!("{}: cannot create the frame spill file: {e}", path.display());
+    pub fn create(path: &Path) -> Result<Self, FrameStoreError> {
+        let err = |source: std::io::Error| FrameStoreError::Io { path: path.to_path_buf(), doing: "cannot create", source };
         let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(true).open(path).map_err(err)?;
         let reader = file.try_clone().map_err(err)?;
         Ok(FrameStore {
@@ -126,20 +172,20 @@ impl FrameStore {
     }
 
     /// Appends a frame and, optionally, an image that goes with it.
-    pub fn push(&mut self, frame: &FrameGeometry, image: Option<&[u8]>) -> Result<(), String> {
+    pub fn push(&mut self, frame: &FrameGeometry, image: Option<&[u8]>) -> Result<(), FrameStoreError> {
         // Only what reading it back needs; the values are the producer's to check.
         let pixels = frame.depth.len();
         if frame.confidence.len() != pixels || frame.colors.as_ref().is_some_and(|c| c.len() != pixels) {
-            let colours = frame.colors.as_ref().map_or(0, Vec::len);
-            return Err(format!(
-                "{}: frame {} has {pixels} depths, {} confidences, {colours} colours",
-                self.path.display(),
-                frame.index,
-                frame.confidence.len()
-            ));
+            return Err(FrameStoreError::Mismatched {
+                path: self.path.clone(),
+                index: frame.index,
+                depths: pixels,
+                confidences: frame.confidence.len(),
+                colours: frame.colors.as_ref().map_or(0, Vec::len),
+            });
         }
         let w = self.writer.as_mut().expect("writer lives as long as the store");
-        let io = |e: std::io::Error| format!("{}: writing the frame spill file: {e}", self.path.display());
+        let io = |source: std::io::Error| FrameStoreError::Io { path: self.path.clone(), doing: "writing", source };
         let offset = self.written;
         w.write_all(bytemuck::cast_slice(&frame.depth)).map_err(io)?;
         w.write_all(bytemuck::cast_slice(&frame.confidence)).map_err(io)?;
@@ -161,29 +207,31 @@ impl FrameStore {
         self.slots.sort_by_key(|s| s.header.index);
     }
 
-    fn read(&self, offset: u64, len: usize) -> Result<Vec<u8>, String> {
+    fn read(&self, offset: u64, len: usize) -> Result<Vec<u8>, FrameStoreError> {
         if offset + len as u64 > self.readable {
-            return Err(format!("{}: frame read before FrameStore::finish_writing", self.path.display()));
+            return Err(FrameStoreError::NotFlushed { path: self.path.clone() });
         }
         let mut buf = vec![0u8; len];
         let mut file = self.reader.lock().unwrap_or_else(|p| p.into_inner());
-        file.seek(SeekFrom::Start(offset))
-            .and_then(|_| file.read_exact(&mut buf))
-            .map_err(|e| format!("{}: reading the frame spill file: {e}", self.path.display()))?;
+        file.seek(SeekFrom::Start(offset)).and_then(|_| file.read_exact(&mut buf)).map_err(|source| FrameStoreError::Io {
+            path: self.path.clone(),
+            doing: "reading",
+            source,
+        })?;
         Ok(buf)
     }
 
     /// Flushes what was pushed so that it can be read; call after the last `push`.
-    pub fn finish_writing(&mut self) -> Result<(), String> {
+    pub fn finish_writing(&mut self) -> Result<(), FrameStoreError> {
         if let Some(w) = self.writer.as_mut() {
-            w.flush().map_err(|e| format!("{}: writing the frame spill file: {e}", self.path.display()))?;
+            w.flush().map_err(|source| FrameStoreError::Io { path: self.path.clone(), doing: "writing", source })?;
         }
         self.readable = self.written;
         Ok(())
     }
 
     /// The image stored with frame `i` (empty if none was).
-    pub fn image(&self, i: usize) -> Result<Vec<u8>, String> {
+    pub fn image(&self, i: usize) -> Result<Vec<u8>, FrameStoreError> {
         let s = &self.slots[i];
         let colors = if s.has_colors { 3 * s.pixels } else { 0 };
         self.read(s.offset + (8 * s.pixels + colors) as u64, s.image_len)
@@ -195,7 +243,7 @@ impl FrameSequence for FrameStore {
         self.slots.len()
     }
 
-    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, String> {
+    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, FrameStoreError> {
         let s = &self.slots[i];
         let n = s.pixels;
         let bytes = self.read(s.offset, 8 * n + if s.has_colors { 3 * n } else { 0 })?;
@@ -245,6 +293,21 @@ mod tests {
     }
 
     #[test]
+    fn errors_name_the_file_and_say_whose_they_are() {
+        let missing = Path::new("/nonexistent-evrecon-folder/run/.frames.spill");
+        let e = FrameStore::create(missing).err().expect("no such folder");
+        assert!(e.is_user_error(), "an output folder that does not exist is the user's: {e}");
+        assert!(e.to_string().contains("/nonexistent-evrecon-folder/run/.frames.spill"), "{e}");
+        let dir = tempfile::tempdir().unwrap();
+        let mut store = FrameStore::create(&dir.path().join("frames.spill")).unwrap();
+        store.push(&frame(0, true), None).unwrap();
+        let early = store.frame(0).err().expect("not flushed yet");
+        assert!(matches!(early, FrameStoreError::NotFlushed { .. }) && !early.is_user_error(), "{early}");
+        store.finish_writing().unwrap();
+        assert_eq!(store.frame(0).unwrap().depth, frame(0, true).depth);
+    }
+
+    #[test]
     fn frames_and_images_come_back_in_index_order_and_the_file_goes() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("frames.spill");
@@ -263,7 +326,7 @@ mod tests {
             assert_eq!(store.image(i).unwrap(), vec![i as u8; 5]);
         }
         let bad = FrameGeometry { confidence: vec![1.0; 3], ..frame(3, false) };
-        assert!(store.push(&bad, None).unwrap_err().contains("frames.spill"), "a malformed frame is refused with the file named");
+        assert!(store.push(&bad, None).unwrap_err().to_string().contains("frames.spill"), "a malformed frame is refused with the file named");
         drop(store);
         assert!(!path.exists(), "the spill file is removed with the store");
     }

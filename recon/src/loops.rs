@@ -11,7 +11,7 @@
 
 use std::borrow::Cow;
 
-use evrecon_core::frame_store::{FrameHeader, FrameSequence};
+use evrecon_core::frame_store::{FrameHeader, FrameSequence, FrameStoreError};
 use evrecon_core::geometry::FrameGeometry;
 use nalgebra::{DMatrix, DVector, Point3, Similarity3, Translation3, UnitQuaternion, Vector3};
 
@@ -388,17 +388,40 @@ pub fn optimize_graph(chunks: usize, edges: &[GraphEdge], length: f64, opts: &Lo
     (c, iterations, before, cost)
 }
 
+/// Why loop closure could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum LoopError {
+    /// More chunks than the dense pose-graph solver takes (`[loops] max_chunks`).
+    #[error("loop closure solves graphs of at most {max} chunks (dense normal equations); this sequence has {chunks}: use longer chunks")]
+    TooManyChunks {
+        /// Chunks of the sequence.
+        chunks: usize,
+        /// The most the solver takes.
+        max: usize,
+    },
+    /// A frame could not be read back.
+    #[error(transparent)]
+    Frames(#[from] FrameStoreError),
+}
+
+impl LoopError {
+    /// Too many chunks is the settings' (the user's) to fix; a frame that cannot be read is not.
+    pub fn is_user_error(&self) -> bool {
+        match self {
+            LoopError::TooManyChunks { .. } => true,
+            LoopError::Frames(e) => e.is_user_error(),
+        }
+    }
+}
+
 /// Finds loops in a chained sequence and solves the pose graph. `chunk_of[i]` is frame `i`'s
 /// chunk. Returns one correction per chunk (identity when no loop was accepted) and the report.
-pub fn close_loops<S: FrameSequence + ?Sized>(frames: &S, chunk_of: &[usize], opts: &LoopOptions) -> Result<(Vec<Similarity3<f64>>, LoopReport), String> {
+pub fn close_loops<S: FrameSequence + ?Sized>(frames: &S, chunk_of: &[usize], opts: &LoopOptions) -> Result<(Vec<Similarity3<f64>>, LoopReport), LoopError> {
     let chunks = chunk_of.iter().max().map_or(0, |m| m + 1);
     let headers: Vec<FrameHeader> = (0..frames.len()).map(|i| frames.header(i)).collect();
     let mut report = LoopReport::default();
     if chunks > opts.max_chunks {
-        return Err(format!(
-            "loop closure solves graphs of at most {} chunks (dense normal equations); this sequence has {chunks}: use longer chunks",
-            opts.max_chunks
-        ));
+        return Err(LoopError::TooManyChunks { chunks, max: opts.max_chunks });
     }
     let length = trajectory_extent(&headers).max(1e-9);
     let mut edges: Vec<GraphEdge> = (1..chunks).map(|k| GraphEdge { from: k - 1, to: k, relative: Similarity3::identity(), weight: 1.0 }).collect();
@@ -462,7 +485,7 @@ impl<S: FrameSequence + ?Sized> FrameSequence for CorrectedFrames<'_, S> {
         self.inner.len()
     }
 
-    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, String> {
+    fn frame(&self, i: usize) -> Result<Cow<'_, FrameGeometry>, FrameStoreError> {
         let mut f = self.inner.frame(i)?.into_owned();
         transform_frame(&mut f, &self.corrections[self.chunk_of[i]]);
         Ok(Cow::Owned(f))

@@ -7,7 +7,7 @@
 use std::io::Write;
 use std::path::Path;
 
-use evrecon_core::frame_store::FrameSequence;
+use evrecon_core::frame_store::{FrameSequence, FrameStoreError};
 use evrecon_core::geometry::PointCloud;
 
 use crate::{ExportError, write_atomic};
@@ -51,7 +51,7 @@ pub struct ColmapImage {
 
 /// Builds the model: cameras deduplicated, tracks by reprojection with a depth check.
 /// `names[i]` is frame i's image file name.
-pub fn build_model<S: FrameSequence + ?Sized>(frames: &S, names: &[String], cloud: &PointCloud) -> Result<ColmapModel, String> {
+pub fn build_model<S: FrameSequence + ?Sized>(frames: &S, names: &[String], cloud: &PointCloud) -> Result<ColmapModel, FrameStoreError> {
     let mut model = ColmapModel::default();
     let mut camera_of = Vec::with_capacity(frames.len());
     for i in 0..frames.len() {

@@ -72,7 +72,7 @@ fn log_all<S: FrameSequence + ?Sized>(
         rec.log_static("world/trajectory", &LineStrips3D::new([strip])).map_err(err)?;
     }
     for i in 0..frames.len() {
-        let f = frames.frame(i)?;
+        let f = frames.frame(i).map_err(|e| e.to_string())?;
         rec.set_time_sequence("frame", f.index as i64);
         rec.set_duration_secs("event_time", f.t_us as f64 * 1e-6);
         let wfc = f.world_from_cam();

@@ -110,10 +110,8 @@ impl ImageSource {
             let name = format!("{:06}.png", f.index);
             let path = dir.join(&name);
             match self {
-                ImageSource::Stored => {
-                    image::save_buffer(&path, &frames.image(k).map_err(anyhow::Error::msg)?, f.camera.width, f.camera.height, image::ColorType::Rgb8)
-                        .with_context(|| format!("writing {}", path.display()))?
-                }
+                ImageSource::Stored => image::save_buffer(&path, &frames.image(k)?, f.camera.width, f.camera.height, image::ColorType::Rgb8)
+                    .with_context(|| format!("writing {}", path.display()))?,
                 ImageSource::Files(files) => {
                     std::fs::copy(&files[k], &path).with_context(|| format!("copying {} to {}", files[k].display(), path.display()))?;
                 }
@@ -275,7 +273,7 @@ impl<'p> Reconstruction<'p> {
     /// messages and the report), writing every output into `dir` (an empty folder: the caller
     /// stages it and puts it into place). Returns the report, also written as report.json.
     pub fn run(mut self, input: &Path, geometry: GeometryInput, dir: &Path, export: ExportOptions) -> anyhow::Result<Report> {
-        let mut store = FrameStore::create(&dir.join(".frames.spill")).map_err(user_error)?;
+        let mut store = FrameStore::create(&dir.join(".frames.spill"))?;
         let origin = geometry.describe();
         let model = match &geometry {
             GeometryInput::Network { about, .. } => Some(about.clone()),
@@ -352,7 +350,7 @@ impl Reconstruction<'_> {
             if let Some(g) = &scale {
                 evrecon_recon::align::transform_frame(&mut f, g);
             }
-            store.push(&f, image).map_err(anyhow::Error::msg)
+            Ok(store.push(&f, image)?)
         };
         let run = match geometry {
             GeometryInput::GroundTruth(sim) => {
@@ -403,7 +401,7 @@ impl Reconstruction<'_> {
                 }
             }
         };
-        store.finish_writing().map_err(anyhow::Error::msg)?;
+        store.finish_writing()?;
         store.sort_by_index();
         if store.is_empty() {
             return Err(user_error(format!("{}: no frames in the selected time range", input.display())));
@@ -423,7 +421,7 @@ impl Reconstruction<'_> {
             return Ok((None, None));
         }
         let chunk_of = chunk_of_frames(store.len(), s.chunk - s.overlap, chunks);
-        let (corrections, report) = close_loops(store, &chunk_of, &s.loops).map_err(user_error)?;
+        let (corrections, report) = close_loops(store, &chunk_of, &s.loops)?;
         let accepted = report.edges.iter().filter(|e| e.accepted).count();
         info!(candidates = report.edges.len(), accepted, "loop closure");
         if accepted == 0 {
@@ -452,11 +450,11 @@ impl Reconstruction<'_> {
         let frame_step = (frames.len() * per_frame).div_ceil(1_000_000).max(1);
         let mut sample = Vec::new();
         for i in (0..frames.len()).step_by(frame_step) {
-            extent_sample(&*frames.frame(i).map_err(anyhow::Error::msg)?, &mut sample);
+            extent_sample(&*frames.frame(i)?, &mut sample);
         }
         let mut fusion = Fusion::new(fusion_opts, robust_extent(sample.into_iter()));
         for i in 0..frames.len() {
-            fusion.push(frames.frame(i).map_err(anyhow::Error::msg)?.into_owned());
+            fusion.push(frames.frame(i)?.into_owned());
             bar.set_position(fusion.report().frames as u64);
         }
         let (cloud, fusion) = fusion.finish();
@@ -489,10 +487,7 @@ impl Reconstruction<'_> {
         let mut vol = TsdfVolume::new(voxel, s.tsdf.clone());
         let bar = self.progress.stage("mesh", Some(frames.len() as u64));
         for start in (0..frames.len()).step_by(16) {
-            let batch = (start..(start + 16).min(frames.len()))
-                .map(|i| frames.frame(i).map(|f| f.into_owned()))
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(anyhow::Error::msg)?;
+            let batch = (start..(start + 16).min(frames.len())).map(|i| frames.frame(i).map(|f| f.into_owned())).collect::<Result<Vec<_>, _>>()?;
             vol.integrate_batch(&batch);
             bar.set_position((start + batch.len()) as u64);
         }
@@ -540,13 +535,13 @@ impl Reconstruction<'_> {
         let content = GlbContent { cloud: Some(cloud), mesh, cameras: &headers, frustum_size: 0.03 * extent, max_points: s.max_points };
         write_glb(&dir.join("scene.glb"), &content)?;
         outputs.push("scene.glb".into());
-        evrecon_export::preview::write_preview(&dir.join("preview.png"), cloud, Some(&*frames.frame(0).map_err(anyhow::Error::msg)?), 960, 540)?;
+        evrecon_export::preview::write_preview(&dir.join("preview.png"), cloud, Some(&*frames.frame(0)?), 960, 540)?;
         outputs.push("preview.png".into());
         let colmap = dir.join("colmap");
         std::fs::create_dir_all(colmap.join("images")).with_context(|| format!("creating {}", colmap.display()))?;
         let names = images.write(&colmap.join("images"), store)?;
         let colmap_cloud = subsample(cloud, 200_000);
-        write_model(&colmap, &build_model(frames, &names, &colmap_cloud).map_err(anyhow::Error::msg)?, ColmapFormat::Text)?;
+        write_model(&colmap, &build_model(frames, &names, &colmap_cloud)?, ColmapFormat::Text)?;
         outputs.push("colmap/".into());
         write_predictions(&dir.join("predictions.safetensors"), frames, if s.geometry == GeometrySource::Gt { "ground-truth" } else { "model" })?;
         outputs.push("predictions.safetensors".into());
