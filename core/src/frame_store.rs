@@ -301,7 +301,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut store = FrameStore::create(&dir.path().join("frames.spill")).unwrap();
         store.push(&frame(0, true), None).unwrap();
-        let early = store.frame(0).err().expect("not flushed yet");
+        let early = store.frame(0).expect_err("not flushed yet");
         assert!(matches!(early, FrameStoreError::NotFlushed { .. }) && !early.is_user_error(), "{early}");
         store.finish_writing().unwrap();
         assert_eq!(store.frame(0).unwrap().depth, frame(0, true).depth);
