@@ -216,21 +216,36 @@ pub fn rotation_from_matrix(r: &Matrix3<f64>, tolerance: f64) -> Option<UnitQuat
     Some(UnitQuaternion::from_rotation_matrix(&rot))
 }
 
+/// A TUM pose file's line that is not a pose (`line` 0: the file as a whole).
+#[derive(Debug, thiserror::Error)]
+#[error("line {line}: {why}")]
+pub struct TumError {
+    /// The line (1-based; 0 for the file as a whole).
+    pub line: usize,
+    /// What is wrong with it.
+    pub why: String,
+}
+
 /// Parses TUM text into `(t_us, world_from_cam)` rows (comments and blank lines skipped).
-pub fn parse_tum(text: &str) -> Result<Vec<(i64, Isometry3<f64>)>, String> {
+pub fn parse_tum(text: &str) -> Result<Vec<(i64, Isometry3<f64>)>, TumError> {
     let mut out = Vec::new();
     for (n, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let v: Vec<f64> = line.split_whitespace().map(str::parse).collect::<Result<_, _>>().map_err(|e| format!("line {}: {e}", n + 1))?;
+        let at = |why: String| TumError { line: n + 1, why };
+        let v: Vec<f64> = line.split_whitespace().map(str::parse).collect::<Result<_, _>>().map_err(|e: std::num::ParseFloatError| at(e.to_string()))?;
         if v.len() != 8 || v.iter().any(|x| !x.is_finite()) {
-            return Err(format!("line {}: expected 8 finite numbers `t tx ty tz qx qy qz qw`, got {:?}", n + 1, line));
+            return Err(at(format!("expected 8 finite numbers `t tx ty tz qx qy qz qw`, got {line:?}")));
+        }
+        // Times beyond what microseconds in an i64 hold (about 292,000 years).
+        if v[0].abs() > 9.2e12 {
+            return Err(at(format!("time {} s is out of range", v[0])));
         }
         let q = nalgebra::Quaternion::new(v[7], v[4], v[5], v[6]);
         if q.norm() < 1e-6 {
-            return Err(format!("line {}: zero quaternion", n + 1));
+            return Err(at("zero quaternion".into()));
         }
         let pose = Isometry3::from_parts(nalgebra::Translation3::new(v[1], v[2], v[3]), nalgebra::UnitQuaternion::from_quaternion(q));
         out.push(((v[0] * 1e6).round() as i64, pose));

@@ -23,7 +23,7 @@ use evrecon_core::events::{EventBatch, Evt3Writer};
 use evrecon_core::mesh::TriangleMesh;
 use motion::Motion;
 use scene::{Material, Pattern, SceneBuilder};
-use trajectory::{Shake, Trajectory};
+use trajectory::{CameraPath, Shake};
 use world::Family;
 
 /// Which scene to simulate.
@@ -208,11 +208,11 @@ impl SceneKind {
 }
 
 /// Builds the scene and the camera path of a config.
-pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError> {
+pub fn build(config: &SimConfig) -> Result<(scene::Scene, CameraPath), SimError> {
     let given = match &config.trajectory_file {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(io(p))?;
-            Some(Trajectory::from_tum(&text).map_err(|e| SimError::Config(format!("{}: {e}", p.display())))?)
+            Some(CameraPath::from_tum(&text).map_err(|e| SimError::Config(format!("{}: {e}", p.display())))?)
         }
         None => None,
     };
@@ -225,13 +225,13 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError>
         let scene = w.builder.build([0.85, 0.9, 1.0]).map_err(SimError::Config)?;
         return Ok((scene, w.path));
     }
-    let (builder, default_path): (SceneBuilder, Trajectory) = match &config.scene {
+    let (builder, default_path): (SceneBuilder, CameraPath) = match &config.scene {
         SceneKind::StreetV1 => {
-            (scene::street(config.seed), Trajectory::Forward { speed: 6.0, height: 1.5, sway: 0.4, phase: (config.seed % 628) as f64 / 100.0 })
+            (scene::street(config.seed), CameraPath::Forward { speed: 6.0, height: 1.5, sway: 0.4, phase: (config.seed % 628) as f64 / 100.0 })
         }
         SceneKind::OrbitV1 => (
             scene::orbit(config.seed),
-            Trajectory::Orbit { radius: 3.2, height: 1.6, target: [0.0, 0.0, 0.4], period: 8.0, phase: (config.seed % 628) as f64 / 100.0 },
+            CameraPath::Orbit { radius: 3.2, height: 1.6, target: [0.0, 0.0, 0.4], period: 8.0, phase: (config.seed % 628) as f64 / 100.0 },
         ),
         SceneKind::Mesh(path) => {
             let mesh = TriangleMesh::read(path).map_err(|e| SimError::Config(e.to_string()))?;
@@ -247,7 +247,7 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError>
             let mut b = SceneBuilder::default();
             b.mesh(&mesh, Material { color: [0.9, 0.85, 0.8], pattern: Pattern::Noise { scale: (size / 20.0) as f32 }, seed: config.seed as u32 });
             let path = match config.motion {
-                None => Trajectory::Orbit { radius: 1.6 * size, height: center[2] + 0.6 * size, target: center, period: 10.0, phase: 0.0 },
+                None => CameraPath::Orbit { radius: 1.6 * size, height: center[2] + 0.6 * size, target: center, period: 10.0, phase: 0.0 },
                 Some(Motion::Orbit) => {
                     let target = nalgebra::Point3::from(center);
                     // The orbit's own circle is the free space (it is not clamped in x, y).
@@ -280,7 +280,7 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, Trajectory), SimError>
             );
             let start = trajectory::look_at(nalgebra::Point3::new(-1.0, 0.0, 0.0), nalgebra::Point3::new(-1.0, 1.0, 0.0));
             let end = trajectory::look_at(nalgebra::Point3::new(1.0, 0.0, 0.0), nalgebra::Point3::new(1.0, 1.0, 0.0));
-            (b, Trajectory::Samples(vec![(0.0, start), (config.duration_s.max(1e-3), end)]))
+            (b, CameraPath::Samples(vec![(0.0, start), (config.duration_s.max(1e-3), end)]))
         }
         SceneKind::Street | SceneKind::Orbit | SceneKind::Room | SceneKind::Clutter | SceneKind::Random => unreachable!("procedural families handled above"),
     };

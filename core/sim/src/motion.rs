@@ -1,6 +1,6 @@
 //! Seeded camera motions for the procedural scenes: smooth 6-DoF paths whose speed varies
 //! along the way, with yaw turns, look-arounds and stops, kept inside the free space a scene
-//! gives. Paths are sampled densely once and then interpolated (`Trajectory::Samples`), so a
+//! gives. Paths are sampled densely once and then interpolated (`CameraPath::Samples`), so a
 //! motion is as cheap to evaluate as a TUM file.
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::trajectory::Trajectory;
+use super::trajectory::CameraPath;
 
 /// How the camera moves (`simulate --motion`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -128,7 +128,7 @@ const SAMPLE_DT: f64 = 0.005;
 
 /// Builds a path of `motion` (not `Random`: resolve it first) in `stage`, `duration` seconds
 /// long, deterministic from `seed`.
-pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Trajectory {
+pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> CameraPath {
     let duration = if duration.is_finite() { duration.clamp(0.0, 3600.0) } else { 0.0 };
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d6f_7469_6f6e);
     let wave = |rng: &mut ChaCha8Rng, hz: f64| Wave::new(rng, hz);
@@ -206,7 +206,7 @@ pub fn generate(motion: Motion, stage: &Stage, duration: f64, seed: u64) -> Traj
         };
         samples.push((t, pose));
     }
-    Trajectory::Samples(samples)
+    CameraPath::Samples(samples)
 }
 
 /// Turning: piecewise-constant yaw rates, 20-70 deg/s, each for 0.3-1 s, some straight, as
@@ -257,7 +257,7 @@ fn steer_from_walls(p: Point3<f64>, lo: Point3<f64>, hi: Point3<f64>, dir: f64, 
 }
 
 /// The path's camera centres every 20 ms (for placing obstacles clear of it).
-pub fn centres(path: &Trajectory, duration: f64) -> Vec<Point3<f64>> {
+pub fn centres(path: &CameraPath, duration: f64) -> Vec<Point3<f64>> {
     let n = (duration / 0.02).ceil() as usize + 1;
     (0..=n).map(|i| Point3::from(path.pose(i as f64 * 0.02, None).translation.vector)).collect()
 }
@@ -283,7 +283,7 @@ mod tests {
         for motion in Motion::CONCRETE {
             for seed in 0..6 {
                 let s = stage();
-                let Trajectory::Samples(poses) = generate(motion, &s, 2.0, seed) else { panic!("samples") };
+                let CameraPath::Samples(poses) = generate(motion, &s, 2.0, seed) else { panic!("samples") };
                 for w in poses.windows(2) {
                     let (a, b) = (&w[0].1, &w[1].1);
                     let dp = (b.translation.vector - a.translation.vector).norm();

@@ -1,13 +1,15 @@
-//! Camera trajectories: world-from-camera poses over time (world z up; camera OpenCV axes:
+//! Camera paths (what the simulator's camera does; `evrecon_core::geometry::Trajectory` is a
+//! recorded list of poses): world-from-camera poses over time (world z up; camera OpenCV axes:
 //! x right, y down, z forward).
 
+use evrecon_core::geometry::{TumError, parse_tum};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// A camera path.
 #[derive(Clone, Debug)]
-pub enum Trajectory {
+pub enum CameraPath {
     /// Drive along +y at `speed` m/s, `height` above the ground, with a gentle sway.
     Forward {
         /// Metres per second.
@@ -78,23 +80,23 @@ pub fn look_at(eye: Point3<f64>, target: Point3<f64>) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::from(eye.coords), UnitQuaternion::from_rotation_matrix(&r))
 }
 
-impl Trajectory {
+impl CameraPath {
     /// The world-from-camera pose at `t` seconds.
     pub fn pose(&self, t: f64, shake: Option<&Shake>) -> Isometry3<f64> {
         let base = match self {
-            Trajectory::Forward { speed, height, sway, phase } => {
+            CameraPath::Forward { speed, height, sway, phase } => {
                 let y = speed * t;
                 let x = sway * (0.6 * t + phase).sin();
                 let eye = Point3::new(x, y, *height);
                 let target = Point3::new(x + 0.3 * sway * (0.6 * t + phase).cos(), y + 10.0, *height * 0.9);
                 look_at(eye, target)
             }
-            Trajectory::Orbit { radius, height, target, period, phase } => {
+            CameraPath::Orbit { radius, height, target, period, phase } => {
                 let a = phase + std::f64::consts::TAU * t / period;
                 let eye = Point3::new(radius * a.cos(), radius * a.sin(), *height);
                 look_at(eye, Point3::from(*target))
             }
-            Trajectory::Samples(s) => {
+            CameraPath::Samples(s) => {
                 let i = s.partition_point(|(ts, _)| *ts <= t);
                 if i == 0 {
                     s[0].1
@@ -117,27 +119,35 @@ impl Trajectory {
         }
     }
 
-    /// Reads a TUM trajectory (`t tx ty tz qx qy qz qw`, world-from-camera, t in seconds).
-    pub fn from_tum(text: &str) -> Result<Trajectory, String> {
-        let mut s = Vec::new();
-        for (i, line) in text.lines().enumerate() {
-            let l = line.trim();
-            if l.is_empty() || l.starts_with('#') {
-                continue;
-            }
-            let v: Vec<f64> = l.split_whitespace().map(|x| x.parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("line {}: {e}", i + 1))?;
-            if v.len() != 8 {
-                return Err(format!("line {}: {} values, TUM poses have 8 (t tx ty tz qx qy qz qw)", i + 1, v.len()));
-            }
-            let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(v[7], v[4], v[5], v[6]));
-            s.push((v[0], Isometry3::from_parts(Translation3::new(v[1], v[2], v[3]), q)));
+    /// Reads a TUM trajectory (`t tx ty tz qx qy qz qw`, world-from-camera, t in seconds),
+    /// with the checks of the one TUM reader, [`evrecon_core::geometry::parse_tum`].
+    pub fn from_tum(text: &str) -> Result<CameraPath, TumError> {
+        let poses = parse_tum(text)?;
+        if poses.is_empty() {
+            return Err(TumError { line: 0, why: "no poses".into() });
         }
-        if s.is_empty() {
-            return Err("no poses".into());
+        if let Some(k) = (1..poses.len()).find(|&k| poses[k].0 < poses[k - 1].0) {
+            return Err(TumError { line: 0, why: format!("pose times are not ascending (pose {} of {})", k + 1, poses.len()) });
         }
-        if s.windows(2).any(|w| w[1].0 < w[0].0) {
-            return Err("pose times are not ascending".into());
+        Ok(CameraPath::Samples(poses.into_iter().map(|(t_us, pose)| (t_us as f64 * 1e-6, pose)).collect()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tum_paths_are_read_with_the_checks_of_the_one_reader() {
+        let good = "# t tx ty tz qx qy qz qw\n0 0 0 0 0 0 0 1\n0.5 1 0 0 0 0 0 1\n";
+        let CameraPath::Samples(poses) = CameraPath::from_tum(good).unwrap() else { panic!("a TUM file is samples") };
+        assert_eq!(poses.len(), 2);
+        assert!((poses[1].0 - 0.5).abs() < 1e-9 && (poses[1].1.translation.x - 1.0).abs() < 1e-12);
+        // A zero quaternion and a NaN were accepted before this reader and the checked one
+        // were one.
+        for (bad, line) in [("0 0 0 0 0 0 0 0\n", 1), ("0 0 0 0 0 0 0 1\n1 NaN 0 0 0 0 0 1\n", 2), ("1 0 0 0 0 0 0 1\n0 0 0 0 0 0 0 1\n", 0), ("", 0)] {
+            let e = CameraPath::from_tum(bad).expect_err(bad);
+            assert_eq!(e.line, line, "{bad:?}: {e}");
         }
-        Ok(Trajectory::Samples(s))
     }
 }

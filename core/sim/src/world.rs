@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::motion::{self, Motion, Stage};
 use super::scene::{Material, Pattern, SceneBuilder};
-use super::trajectory::Trajectory;
+use super::trajectory::CameraPath;
 
 /// A procedural scene family.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -172,11 +172,11 @@ pub struct World {
     /// The scene, ready to build.
     pub builder: SceneBuilder,
     /// The camera path.
-    pub path: Trajectory,
+    pub path: CameraPath,
 }
 
 /// Lays out a family for a seed, with the given motion or an explicit trajectory.
-pub fn build(family: Family, seed: u64, duration: f64, motion: Option<Motion>, trajectory: Option<Trajectory>) -> World {
+pub fn build(family: Family, seed: u64, duration: f64, motion: Option<Motion>, trajectory: Option<CameraPath>) -> World {
     let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ family as u64);
     let mut b = SceneBuilder::default();
     let stage = match family {
