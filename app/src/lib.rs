@@ -1,7 +1,7 @@
 //! evrecon as a library: the reconstruction pipeline that `evrecon reconstruct` runs, stage by
 //! stage ([`Reconstruction`]), with its typed [`Settings`], the evaluation against ground
-//! truth and its baselines ([`evaluation`]), and the error for input the user can fix
-//! ([`UserError`]). The `evrecon` binary on top only parses flags, opens the inputs,
+//! truth and its baselines ([`evaluation`]), what training runs share ([`training`]), and the
+//! error for input the user can fix ([`UserError`]). The `evrecon` binary on top only parses flags, opens the inputs,
 //! draws progress and picks exit codes; a second front end (bindings, a service) calls this.
 //!
 //! ```no_run
@@ -21,6 +21,7 @@
 pub mod error;
 pub mod evaluation;
 pub mod pipeline;
+pub mod training;
 
 pub use error::{UserError, user_error};
 pub use pipeline::{Reconstruction, Settings};
