@@ -101,13 +101,12 @@ fn is_user_error(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
     ask!(
         UserError,
         evrecon_core::events::EventError,
-        evrecon_core::calib::CalibError,
-        evrecon_core::sim_folder::FolderError,
+        // Mesh, calibration, simulator-folder, training-data and export errors: one type.
+        evrecon_core::file_error::FileError,
         evrecon_core::frame_store::FrameStoreError,
         evrecon_recon::loops::LoopError,
         evrecon_model::ModelError,
-        evrecon_model::WeightError,
-        evrecon_model::train::data::DataError
+        evrecon_model::WeightError
     );
     None
 }

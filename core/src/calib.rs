@@ -3,7 +3,7 @@
 //! the sensor-to-model-input pixel map (undistortion + resize + centre crop) used to bin
 //! events straight into network-sized frames with consistent intrinsics.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use nalgebra::{Matrix3, Point2};
 
@@ -139,22 +139,9 @@ pub struct CameraModel {
     pub distortion: Distortion,
 }
 
-/// A calibration file that could not be used.
-#[derive(Debug, thiserror::Error)]
-#[error("{path}: {why}")]
-pub struct CalibError {
-    /// The file.
-    pub path: PathBuf,
-    /// What is wrong and what to do.
-    pub why: String,
-}
-
-impl CalibError {
-    /// Whether the user can fix it (exit code 2): always, a calibration file that cannot be used is theirs.
-    pub fn is_user_error(&self) -> bool {
-        true
-    }
-}
+/// A calibration file that could not be used (always the user's: made with
+/// [`FileError::input`](crate::file_error::FileError::input)).
+pub type CalibError = crate::file_error::FileError;
 
 impl CameraModel {
     /// Camera-frame point of pixel (u, v) at depth d, ignoring distortion (depth maps are of
@@ -190,7 +177,7 @@ impl CameraModel {
 
     /// Checks the intrinsics are usable and match a sensor.
     pub fn validate(&self, path: &Path, sensor: Option<(u32, u32)>) -> Result<(), CalibError> {
-        let bad = |why: String| CalibError { path: path.to_path_buf(), why };
+        let bad = |why: String| CalibError::input(path, why);
         let all = [self.fx, self.fy, self.cx, self.cy];
         if all.iter().any(|v| !v.is_finite()) || self.fx <= 0.0 || self.fy <= 0.0 {
             return Err(bad(format!("intrinsics fx={} fy={} cx={} cy={} are not positive finite numbers", self.fx, self.fy, self.cx, self.cy)));
@@ -214,7 +201,7 @@ impl CameraModel {
     /// camchain yaml (`cam0`), COLMAP `cameras.txt` (its one camera, or several that agree),
     /// or our TOML (`width height fx fy cx cy` + `[distortion]`).
     pub fn from_file(path: &Path, sensor: Option<(u32, u32)>) -> Result<CameraModel, CalibError> {
-        let bad = |why: String| CalibError { path: path.to_path_buf(), why };
+        let bad = |why: String| CalibError::input(path, why);
         let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         let model = match ext.as_str() {

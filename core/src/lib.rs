@@ -9,6 +9,7 @@
 pub mod atomic;
 pub mod calib;
 pub mod events;
+pub mod file_error;
 pub mod frame_store;
 pub mod geometry;
 pub mod mesh;

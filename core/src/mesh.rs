@@ -18,14 +18,7 @@ pub struct TriangleMesh {
 }
 
 /// A mesh file that could not be read or written.
-#[derive(Debug, thiserror::Error)]
-#[error("{path}: {why}")]
-pub struct MeshError {
-    /// The file.
-    pub path: std::path::PathBuf,
-    /// What is wrong.
-    pub why: String,
-}
+pub type MeshError = crate::file_error::FileError;
 
 impl TriangleMesh {
     /// Appends another mesh.
@@ -144,14 +137,14 @@ impl TriangleMesh {
     pub fn read(path: &Path) -> Result<TriangleMesh, MeshError> {
         let mesh = Self::read_vertices(path)?;
         if mesh.triangles.is_empty() {
-            return Err(MeshError { path: path.to_path_buf(), why: "the mesh has no triangles".into() });
+            return Err(MeshError::input(path, "the mesh has no triangles"));
         }
         Ok(mesh)
     }
 
     /// Like [`Self::read`] but a file without faces (a point cloud) is fine.
     pub fn read_vertices(path: &Path) -> Result<TriangleMesh, MeshError> {
-        let err = |why: String| MeshError { path: path.to_path_buf(), why };
+        let err = |why: String| MeshError::input(path, why);
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         let mesh = match ext.as_str() {
             "ply" => {

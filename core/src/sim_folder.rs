@@ -30,25 +30,11 @@ pub struct SimFrame {
     pub cam_from_world: nalgebra::Isometry3<f64>,
 }
 
-/// A simulator folder that could not be read.
-#[derive(Debug, thiserror::Error)]
-#[error("{path}: {why}")]
-pub struct FolderError {
-    /// The file at fault.
-    pub path: PathBuf,
-    /// What is wrong.
-    pub why: String,
-}
-
-impl FolderError {
-    /// Whether the user can fix it (exit code 2): always, a simulator folder that cannot be read is theirs.
-    pub fn is_user_error(&self) -> bool {
-        true
-    }
-}
+/// A simulator folder that could not be read (the user's input).
+pub type FolderError = crate::file_error::FileError;
 
 fn err(path: &Path, why: impl std::fmt::Display) -> FolderError {
-    FolderError { path: path.to_path_buf(), why: why.to_string() }
+    FolderError::input(path, why)
 }
 
 impl SimFolder {

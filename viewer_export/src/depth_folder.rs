@@ -28,33 +28,33 @@ const MAX_DEPTH_VALUES: u64 = 1 << 28;
 pub fn read_depth_folder(dir: &Path) -> Result<Vec<FrameGeometry>, ExportError> {
     let depth_dir = if dir.join("depth").is_dir() { dir.join("depth") } else { dir.to_path_buf() };
     let mut files: Vec<PathBuf> = std::fs::read_dir(&depth_dir)
-        .map_err(|e| ExportError::new(&depth_dir, e))?
+        .map_err(|e| ExportError::input(&depth_dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.is_file() && matches!(extension(p).as_str(), "npy" | "png"))
         .collect();
     files.sort_by(|a, b| natural_order(&a.file_name().unwrap_or_default().to_string_lossy(), &b.file_name().unwrap_or_default().to_string_lossy()));
     if files.is_empty() {
-        return Err(ExportError::new(&depth_dir, "holds no depth maps (.npy in metres or 16-bit .png in millimetres, one per frame)"));
+        return Err(ExportError::input(&depth_dir, "holds no depth maps (.npy in metres or 16-bit .png in millimetres, one per frame)"));
     }
     let poses_path = pose_file(dir)?;
-    let text = std::fs::read_to_string(&poses_path).map_err(|e| ExportError::new(&poses_path, e))?;
-    let poses = parse_tum(&text).map_err(|e| ExportError::new(&poses_path, e))?;
+    let text = std::fs::read_to_string(&poses_path).map_err(|e| ExportError::input(&poses_path, e))?;
+    let poses = parse_tum(&text).map_err(|e| ExportError::input(&poses_path, e))?;
     if poses.len() != files.len() {
-        return Err(ExportError::new(
+        return Err(ExportError::input(
             &poses_path,
             format!("holds {} poses for {} depth maps in {}: one TUM line per depth map, in name order", poses.len(), files.len(), depth_dir.display()),
         ));
     }
     if let Some(k) = (1..poses.len()).find(|&k| poses[k].0 <= poses[k - 1].0) {
-        return Err(ExportError::new(&poses_path, format!("times are not increasing at lines {} and {} (data lines)", k, k + 1)));
+        return Err(ExportError::input(&poses_path, format!("times are not increasing at lines {} and {} (data lines)", k, k + 1)));
     }
     let intrinsics = [dir.join("intrinsics.toml"), dir.join("cameras.txt")]
         .into_iter()
         .find(|p| p.is_file())
-        .ok_or_else(|| ExportError::new(dir, "has no intrinsics.toml (evrecon camera TOML) or cameras.txt (COLMAP) beside the depth maps"))?;
-    let camera = CameraModel::from_file(&intrinsics, None).map_err(|e| ExportError::new(&intrinsics, e.why))?;
+        .ok_or_else(|| ExportError::input(dir, "has no intrinsics.toml (evrecon camera TOML) or cameras.txt (COLMAP) beside the depth maps"))?;
+    let camera = CameraModel::from_file(&intrinsics, None).map_err(|e| ExportError::input(&intrinsics, e.why))?;
     if camera.distortion != Distortion::None {
-        return Err(ExportError::new(
+        return Err(ExportError::input(
             &intrinsics,
             "has lens distortion: depth maps are read as pinhole images (undistort them, or give the undistorted camera)",
         ));
@@ -66,7 +66,7 @@ pub fn read_depth_folder(dir: &Path) -> Result<Vec<FrameGeometry>, ExportError> 
         .map(|(index, (file, (t_us, world_from_cam)))| {
             let ((w, h), depth) = read_depth(file)?;
             if (w, h) != (camera.width as usize, camera.height as usize) {
-                return Err(ExportError::new(file, format!("is {w}x{h}, the intrinsics ({}) {}x{}", intrinsics.display(), camera.width, camera.height)));
+                return Err(ExportError::input(file, format!("is {w}x{h}, the intrinsics ({}) {}x{}", intrinsics.display(), camera.width, camera.height)));
             }
             let confidence = depth.iter().map(|d| if d.is_finite() && *d > 0.0 { 1.0 } else { 0.0 }).collect();
             Ok(FrameGeometry { index, t_us: *t_us, camera, cam_from_world: world_from_cam.inverse(), depth, confidence, colors: None })
@@ -82,14 +82,14 @@ fn pose_file(dir: &Path) -> Result<PathBuf, ExportError> {
         }
     }
     let tum: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| ExportError::new(dir, e))?
+        .map_err(|e| ExportError::input(dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.is_file() && extension(p) == "tum")
         .collect();
     match tum.as_slice() {
         [one] => Ok(one.clone()),
-        [] => Err(ExportError::new(dir, "has no poses.txt, groundtruth.txt or .tum file (TUM `t tx ty tz qx qy qz qw`, world-from-camera)")),
-        _ => Err(ExportError::new(dir, format!("has {} .tum files: name the one to use poses.txt", tum.len()))),
+        [] => Err(ExportError::input(dir, "has no poses.txt, groundtruth.txt or .tum file (TUM `t tx ty tz qx qy qz qw`, world-from-camera)")),
+        _ => Err(ExportError::input(dir, format!("has {} .tum files: name the one to use poses.txt", tum.len()))),
     }
 }
 
@@ -99,7 +99,7 @@ fn extension(p: &Path) -> String {
 
 /// One depth map: its size and depth in metres.
 fn read_depth(file: &Path) -> Result<((usize, usize), Vec<f32>), ExportError> {
-    let err = |why: String| ExportError::new(file, why);
+    let err = |why: String| ExportError::input(file, why);
     if extension(file) == "png" {
         let image = image::ImageReader::open(file).map_err(|e| err(e.to_string()))?.decode().map_err(|e| err(format!("not a readable PNG: {e}")))?;
         let image::DynamicImage::ImageLuma16(gray) = image else {

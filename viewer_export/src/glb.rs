@@ -162,7 +162,7 @@ fn frustum_lines(cameras: &[FrameHeader], size: f64) -> (Vec<[f32; 3]>, Vec<u32>
 
 /// Writes a GLB file (streamed into the file: no second copy of the binary chunk).
 pub fn write_glb(path: &Path, content: &GlbContent) -> Result<(), ExportError> {
-    let (json_bytes, bin) = build(content).map_err(|e| ExportError::new(path, e))?;
+    let (json_bytes, bin) = build(content).map_err(|e| ExportError::output(path, e))?;
     let glb = gltf::binary::Glb {
         header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
         json: Cow::Borrowed(&json_bytes),

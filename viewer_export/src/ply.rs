@@ -51,7 +51,7 @@ fn write_header(out: &mut impl Write, h: &Header) -> std::io::Result<()> {
 pub fn write_point_cloud(path: &Path, cloud: &PointCloud, encoding: PlyEncoding) -> Result<(), ExportError> {
     let n = cloud.len();
     if [cloud.colors.len(), cloud.normals.len(), cloud.confidence.len(), cloud.views.len(), cloud.frame.len()].iter().any(|&l| l != n) {
-        return Err(ExportError::new(path, "point cloud fields differ in length"));
+        return Err(ExportError::output(path, "point cloud fields differ in length"));
     }
     use ScalarType::*;
     let props = vec![
@@ -103,7 +103,7 @@ pub fn write_point_cloud(path: &Path, cloud: &PointCloud, encoding: PlyEncoding)
 
 /// Writes a triangle mesh: `x y z nx ny nz [red green blue]`, faces as `list uchar int`.
 pub fn write_mesh(path: &Path, mesh: &TriangleMesh, encoding: PlyEncoding) -> Result<(), ExportError> {
-    mesh.validate().map_err(|e| ExportError::new(path, e))?;
+    mesh.validate().map_err(|e| ExportError::output(path, e))?;
     use ScalarType::*;
     let mut props = vec![("x", scalar(Float)), ("y", scalar(Float)), ("z", scalar(Float)), ("nx", scalar(Float)), ("ny", scalar(Float)), ("nz", scalar(Float))];
     if mesh.colors.is_some() {

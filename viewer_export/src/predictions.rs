@@ -28,19 +28,19 @@ const FORMAT: &str = "evrecon-predictions-1";
 /// `safetensors_prefix`; the tests read it back with the `safetensors` crate.
 pub fn write_predictions<S: FrameSequence + ?Sized>(path: &Path, frames: &S, source: &str) -> Result<(), ExportError> {
     if frames.is_empty() {
-        return Err(ExportError::new(path, "no frames to write"));
+        return Err(ExportError::output(path, "no frames to write"));
     }
     let first = frames.header(0).camera;
     let (w, h) = (first.width as usize, first.height as usize);
     if let Some(f) = (0..frames.len()).map(|i| frames.header(i)).find(|f| f.camera.width as usize != w || f.camera.height as usize != h) {
-        return Err(ExportError::new(path, format!("frame {} is {}x{}, the others {w}x{h}", f.index, f.camera.width, f.camera.height)));
+        return Err(ExportError::output(path, format!("frame {} is {}x{}, the others {w}x{h}", f.index, f.camera.width, f.camera.height)));
     }
     let n = frames.len();
     // Colours (the event frame or RGB image each pixel was coloured with) when every frame
     // has them, so that re-fusing gives the same coloured cloud and COLMAP images.
     let mut has_colors = true;
     for i in 0..n {
-        has_colors &= frames.frame(i).map_err(|e| ExportError::new(path, e))?.colors.is_some();
+        has_colors &= frames.frame(i).map_err(|e| ExportError::output(path, e))?.colors.is_some();
     }
     // Data order: the pixel tensors, the per-frame ones, then the colours (last, so that every
     // wider value stays aligned).
@@ -59,7 +59,7 @@ pub fn write_predictions<S: FrameSequence + ?Sized>(path: &Path, frames: &S, sou
     }
     let info = serde_json::json!({ "format": FORMAT, "source": source }).to_string();
     let metadata = std::collections::BTreeMap::from([("evrecon".to_string(), info)]);
-    let prefix = safetensors_prefix(&metadata, &layout).map_err(|e| ExportError::new(path, e))?;
+    let prefix = safetensors_prefix(&metadata, &layout).map_err(|e| ExportError::output(path, e))?;
     write_atomic(path, |out| {
         use std::io::Write;
         let read = |i: usize| frames.frame(i).map_err(std::io::Error::other);
@@ -118,7 +118,7 @@ pub fn write_predictions<S: FrameSequence + ?Sized>(path: &Path, frames: &S, sou
 
 /// Reads a predictions file back (with its colours when it stores them).
 pub fn read_predictions(path: &Path) -> Result<(Vec<FrameGeometry>, String), ExportError> {
-    let err = |why: String| ExportError::new(path, why);
+    let err = |why: String| ExportError::input(path, why);
     let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
     let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| err(format!("not a safetensors file: {e}")))?;
     let info: serde_json::Value = meta.metadata().as_ref().and_then(|m| m.get("evrecon")).and_then(|v| serde_json::from_str(v).ok()).unwrap_or_default();
@@ -204,7 +204,7 @@ const MAX_NPZ_VALUES: u64 = 1 << 30;
 /// With `world_points` [S,H,W,3] and `world_points_conf` [S,H,W] in the file, each frame's point
 /// map and its confidence come back too (for `--poses point-map`).
 pub fn read_vggt_npz(path: &Path, frame_times: Option<&[i64]>) -> Result<(Vec<FrameGeometry>, Option<Vec<PointMapData>>), ExportError> {
-    let err = |why: String| ExportError::new(path, why);
+    let err = |why: String| ExportError::input(path, why);
     let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
     let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file)).map_err(|e| err(format!("not an .npz (zip) archive: {e}")))?;
     let mut member = |name: &str, required: bool| -> Result<Option<(Vec<usize>, Vec<f32>)>, ExportError> {

@@ -65,7 +65,7 @@ pub fn render_preview(cloud: &PointCloud, first: Option<&FrameGeometry>, width: 
 pub fn write_preview(path: &Path, cloud: &PointCloud, first: Option<&FrameGeometry>, width: u32, height: u32) -> Result<(), ExportError> {
     let rgb = render_preview(cloud, first, width, height);
     let mut png = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut png).write_image(&rgb, width, height, image::ExtendedColorType::Rgb8).map_err(|e| ExportError::new(path, e))?;
+    image::codecs::png::PngEncoder::new(&mut png).write_image(&rgb, width, height, image::ExtendedColorType::Rgb8).map_err(|e| ExportError::output(path, e))?;
     write_atomic(path, |w| std::io::Write::write_all(w, &png))
 }
 

@@ -28,7 +28,8 @@ pub fn write_rrd<S: FrameSequence + ?Sized>(
     mesh: Option<&TriangleMesh>,
     point_radius: f32,
 ) -> Result<(), ExportError> {
-    evrecon_core::atomic::create_with(path, |tmp| log_all(tmp, frames, cloud, mesh, point_radius).map_err(RrdFailure)).map_err(|e| ExportError::new(path, e.0))
+    evrecon_core::atomic::create_with(path, |tmp| log_all(tmp, frames, cloud, mesh, point_radius).map_err(RrdFailure))
+        .map_err(|e| ExportError::output(path, e.0))
 }
 
 /// What went wrong in rerun's writer (or in the rename after it).

@@ -37,25 +37,11 @@ pub struct TrainingRecording {
     pub frames: Vec<TrainingFrame>,
 }
 
-/// A data problem, naming the file.
-#[derive(Debug, thiserror::Error)]
-#[error("{path}: {why}")]
-pub struct DataError {
-    /// The file or folder at fault.
-    pub path: PathBuf,
-    /// What is wrong.
-    pub why: String,
-}
-
-impl DataError {
-    /// Whether the user can fix it (exit code 2): always, training data that cannot be read is theirs.
-    pub fn is_user_error(&self) -> bool {
-        true
-    }
-}
+/// Training data that cannot be read, naming the file (the user's input).
+pub type DataError = evrecon_core::file_error::FileError;
 
 fn data_err(path: &Path, why: impl std::fmt::Display) -> DataError {
-    DataError { path: path.to_path_buf(), why: why.to_string() }
+    DataError::input(path, why)
 }
 
 /// Resizes and centre-crops an RGB image with [`InputMapping::cover`]'s geometry (bicubic,
