@@ -109,31 +109,20 @@ impl SimFolder {
     }
 }
 
-/// Reads a little-endian f32 `.npy` of shape (h, w), as [`super::write_npy_f32`] writes it.
+/// Reads a `.npy` of shape (h, w) (as [`write_npy_f32`] writes it; any numeric dtype, as f32)
+/// through the one npy reader, [`crate::events::read_float_array`].
 pub fn read_npy_f32(path: &Path, h: usize, w: usize) -> Result<Vec<f32>, FolderError> {
-    let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
-    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        return Err(err(path, "not a .npy file (bad magic)"));
+    let file = std::fs::File::open(path).map_err(|e| err(path, e))?;
+    let mut r = std::io::BufReader::new(file);
+    let (shape, values) = crate::events::read_float_array(&mut r, "depth", (h * w) as u64).map_err(|e| err(path, e))?;
+    if shape != [h, w] {
+        return Err(err(path, format!("expected shape ({h}, {w}), the file holds {shape:?}")));
     }
-    let (hlen, start) = match bytes[6] {
-        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
-        v => return Err(err(path, format!("unsupported .npy version {v}"))),
-    };
-    let header = bytes.get(start..start + hlen).ok_or_else(|| err(path, "truncated header"))?;
-    let header = String::from_utf8_lossy(header);
-    if !header.contains("'<f4'") || header.contains("'fortran_order': True") {
-        return Err(err(path, format!("expected a C-order little-endian float32 array, header {}", header.trim())));
+    let mut rest = [0u8; 1];
+    if std::io::Read::read(&mut r, &mut rest).map_err(|e| err(path, e))? != 0 {
+        return Err(err(path, format!("bytes after the ({h}, {w}) array: a cut or concatenated file")));
     }
-    let shape = format!("({h}, {w})");
-    if !header.contains(&shape) {
-        return Err(err(path, format!("expected shape {shape}, header {}", header.trim())));
-    }
-    let data = &bytes[start + hlen..];
-    if data.len() != h * w * 4 {
-        return Err(err(path, format!("holds {} data bytes, shape {shape} needs {}", data.len(), h * w * 4)));
-    }
-    Ok(data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    Ok(values)
 }
 
 /// Writes a little-endian f32 `.npy` of shape (h, w).

@@ -6,7 +6,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-use super::{ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo, io_error};
+use super::{ChunkReader, Clock32, DecodeStats, Decoder, EventBatch, EventError, Format, Geometry, Result, StreamInfo, io_error};
 
 #[derive(Clone, Copy, Debug)]
 enum Chip {
@@ -84,8 +84,7 @@ pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
         Box::new(Aedat2Decoder {
             input: ChunkReader::new(file, path, header_len),
             chip,
-            wraps: 0,
-            last_raw: None,
+            clock: Clock32::default(),
             stats: DecodeStats::default(),
             path: path.to_path_buf(),
         }),
@@ -95,8 +94,7 @@ pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
 struct Aedat2Decoder {
     input: ChunkReader,
     chip: Chip,
-    wraps: i64,
-    last_raw: Option<u32>,
+    clock: Clock32,
     stats: DecodeStats,
     path: PathBuf,
 }
@@ -121,14 +119,7 @@ impl Decoder for Aedat2Decoder {
             for r in bytes.chunks_exact(8).take(n) {
                 let a = u32::from_be_bytes([r[0], r[1], r[2], r[3]]);
                 let raw_t = u32::from_be_bytes([r[4], r[5], r[6], r[7]]);
-                if let Some(last) = self.last_raw
-                    && raw_t < last
-                    && last - raw_t > 1 << 31
-                {
-                    self.wraps += 1;
-                }
-                self.last_raw = Some(raw_t);
-                let t = raw_t as i64 + (self.wraps << 32);
+                let t = self.clock.unwrap(raw_t);
                 match self.chip {
                     Chip::Davis { width, height } => {
                         if a >> 31 != 0 {

@@ -7,7 +7,7 @@ use std::io::{Seek, SeekFrom};
 use std::path::Path;
 
 use super::raw_header::read_percent_header;
-use super::{ChunkReader, DecodeStats, Decoder, EventBatch, EventError, Format, Result, StreamInfo, io_error};
+use super::{ChunkReader, Clock32, DecodeStats, Decoder, EventBatch, EventError, Format, Result, StreamInfo, io_error};
 
 pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
     let header = read_percent_header(path, Format::Dat)?;
@@ -37,15 +37,14 @@ pub(crate) fn open(path: &Path) -> Result<(StreamInfo, Box<dyn Decoder>)> {
     file.seek(SeekFrom::Start(offset)).map_err(io_error(path))?;
     let info = StreamInfo { path: path.to_path_buf(), format: Format::Dat, geometry, metadata: header.entries };
     let decoder =
-        DatDecoder { input: ChunkReader::new(file, path, offset), ev_size, wraps: 0, last_raw: None, stats: DecodeStats::default(), path: path.to_path_buf() };
+        DatDecoder { input: ChunkReader::new(file, path, offset), ev_size, clock: Clock32::default(), stats: DecodeStats::default(), path: path.to_path_buf() };
     Ok((info, Box::new(decoder)))
 }
 
 struct DatDecoder {
     input: ChunkReader,
     ev_size: usize,
-    wraps: i64,
-    last_raw: Option<u32>,
+    clock: Clock32,
     stats: DecodeStats,
     path: std::path::PathBuf,
 }
@@ -70,15 +69,7 @@ impl Decoder for DatDecoder {
             for r in bytes.chunks_exact(self.ev_size).take(n) {
                 let t = u32::from_le_bytes([r[0], r[1], r[2], r[3]]);
                 let w = u32::from_le_bytes([r[4], r[5], r[6], r[7]]);
-                // The 32-bit clock wraps after ~71.6 min; unwrap it so time keeps increasing.
-                if let Some(last) = self.last_raw
-                    && t < last
-                    && last - t > 1 << 31
-                {
-                    self.wraps += 1;
-                }
-                self.last_raw = Some(t);
-                let t = t as i64 + (self.wraps << 32);
+                let t = self.clock.unwrap(t);
                 out.push(t, (w & 0x3FFF) as u16, ((w >> 14) & 0x3FFF) as u16, ((w >> 28) & 1) as u8);
             }
             self.input.consume(n * self.ev_size);

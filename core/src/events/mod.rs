@@ -38,6 +38,28 @@ use std::path::{Path, PathBuf};
 pub use evt3::Evt3Writer;
 pub use text::{ColumnOrder, TextOptions, TimeUnit};
 
+/// A 32-bit microsecond clock (DAT, AEDAT2) unwrapped so that time keeps increasing: it wraps
+/// after ~71.6 min, seen as a step back of more than half its range.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Clock32 {
+    last: Option<u32>,
+    wraps: i64,
+}
+
+impl Clock32 {
+    /// The time of a raw reading, with the wraps so far added.
+    pub(crate) fn unwrap(&mut self, raw: u32) -> i64 {
+        if let Some(last) = self.last
+            && raw < last
+            && last - raw > 1 << 31
+        {
+            self.wraps += 1;
+        }
+        self.last = Some(raw);
+        raw as i64 + (self.wraps << 32)
+    }
+}
+
 /// Default number of events per batch handed out by a reader.
 pub const DEFAULT_BATCH_EVENTS: usize = 1 << 16;
 
@@ -802,6 +824,16 @@ pub(crate) fn io_error(path: &Path) -> impl Fn(std::io::Error) -> EventError + '
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_32_bit_clock_keeps_increasing_across_its_wrap() {
+        let mut c = Clock32::default();
+        let times: Vec<i64> = [10, u32::MAX - 5, 3, 9, 1 << 30].iter().map(|&r| c.unwrap(r)).collect();
+        assert_eq!(times, vec![10, (u32::MAX - 5) as i64, (1 << 32) + 3, (1 << 32) + 9, (1 << 32) + (1 << 30)]);
+        // A small step back (events out of order within a packet) is not a wrap.
+        let mut c = Clock32::default();
+        assert_eq!([1000, 990].map(|r| c.unwrap(r)), [1000, 990]);
+    }
 
     /// The exit code follows this: a missing or unreadable file is the user's to fix, a read
     /// that fails on a file that is there is not, and a bad file always is.
