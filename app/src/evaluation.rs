@@ -272,8 +272,7 @@ pub fn baselines(pred_dir: &Path, sim: &SimFolder, options: &EvalOptions, rerun:
         .map(|s| Path::new(s).join(DEPTH_PRIOR_FILE))
         .filter(|p| p.is_file())
         .map(|p| DepthPrior::read(&p).map(|prior| (prior, p)))
-        .transpose()
-        .map_err(user_error)?;
+        .transpose()?;
     let (preds, source): (Vec<Vec<f32>>, String) = match &model_prior {
         Some((prior, path)) => (vec![prior.predict(gw, gh); pairs.len()], format!("the training set's ({})", path.display())),
         None => {

@@ -186,7 +186,7 @@ fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
         "best_stages_s": stages[best_run], "relative_l2_vs_f32": against_f32,
     });
     if let Some(path) = &args.json {
-        evrecon_core::tensor_file::write_atomic(path, serde_json::to_string(&result)?.as_bytes()).map_err(anyhow::Error::msg)?;
+        evrecon_core::tensor_file::write_atomic(path, serde_json::to_string(&result)?.as_bytes())?;
     }
     if !quiet {
         println!("{}", serde_json::to_string_pretty(&result)?);

@@ -68,5 +68,5 @@ pub fn write_loss_plot(path: &Path, series: &[(String, Vec<(f64, f64)>)]) -> any
     }
     let mut bytes = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)?;
-    evrecon_core::tensor_file::write_atomic(path, &bytes).map_err(anyhow::Error::msg)
+    Ok(evrecon_core::tensor_file::write_atomic(path, &bytes)?)
 }

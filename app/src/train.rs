@@ -165,7 +165,7 @@ fn print_baselines(b: &serde_json::Value) {
 }
 
 fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
-    evrecon_core::tensor_file::write_atomic(path, serde_json::to_string_pretty(value)?.as_bytes()).map_err(anyhow::Error::msg)
+    Ok(evrecon_core::tensor_file::write_atomic(path, serde_json::to_string_pretty(value)?.as_bytes())?)
 }
 
 /// `evrecon train-teacher`.
@@ -212,7 +212,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
     write_model_dir(&run.out.join("model"), &config, &model.weights(dtype)?)?;
     let prior = training_prior(&data);
     if let Some(p) = &prior {
-        p.write(&run.out.join("model").join(DEPTH_PRIOR_FILE)).map_err(anyhow::Error::msg)?;
+        p.write(&run.out.join("model").join(DEPTH_PRIOR_FILE))?;
     }
     let mut summary = serde_json::json!({
         "command": "train-teacher", "parameters": params, "steps": run.steps, "frames": run.frames, "seconds_this_session": seconds,
@@ -354,7 +354,7 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     let prior = training_prior(&data);
     let write_prior = |dir: &Path| -> anyhow::Result<()> {
         match &prior {
-            Some(p) => p.write(&dir.join(DEPTH_PRIOR_FILE)).map_err(anyhow::Error::msg),
+            Some(p) => Ok(p.write(&dir.join(DEPTH_PRIOR_FILE))?),
             None => Ok(()),
         }
     };

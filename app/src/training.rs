@@ -63,7 +63,7 @@ pub fn load_recordings(paths: &[PathBuf], config: &VggtConfig, window_ms: f64, r
 /// Writes `config.json` + `weights.safetensors` (f16 with `half`) into `dir`.
 pub fn write_model_dir(dir: &Path, config: &VggtConfig, weights: &std::collections::HashMap<String, Tensor>) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    evrecon_core::tensor_file::write_atomic(&dir.join(CONFIG_FILE), serde_json::to_string_pretty(config)?.as_bytes()).map_err(anyhow::Error::msg)?;
+    evrecon_core::tensor_file::write_atomic(&dir.join(CONFIG_FILE), serde_json::to_string_pretty(config)?.as_bytes())?;
     evrecon_model::weights::write_safetensors_atomic(&dir.join(WEIGHTS_FILE), weights).map_err(anyhow::Error::msg)
 }
 

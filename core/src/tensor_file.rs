@@ -143,8 +143,8 @@ pub fn safetensors_prefix(metadata: &BTreeMap<String, String>, tensors: &[(&str,
 
 /// Writes `bytes` to `path` through a temporary name beside it, so a crash never leaves a
 /// half-written file under the final name. The error names the file.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    crate::atomic::write_bytes(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), crate::file_error::FileError> {
+    crate::atomic::write_bytes(path, bytes).map_err(|e| crate::file_error::FileError::output(path, e))
 }
 
 #[cfg(test)]

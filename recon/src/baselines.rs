@@ -5,6 +5,7 @@
 
 use std::path::Path;
 
+use evrecon_core::file_error::FileError;
 use nalgebra::Isometry3;
 
 use crate::metrics::trajectory_metrics;
@@ -113,27 +114,26 @@ impl DepthPrior {
     }
 
     /// Writes the mean map as an `[H, W]` float32 `.npy` (numpy reads it), atomically.
-    pub fn write(&self, path: &Path) -> Result<(), String> {
+    pub fn write(&self, path: &Path) -> Result<(), FileError> {
         let mut bytes = Vec::new();
-        evrecon_core::sim_folder::write_npy_f32(&mut bytes, &self.mean_map(), self.height, self.width).map_err(|e| e.to_string())?;
+        evrecon_core::sim_folder::write_npy_f32(&mut bytes, &self.mean_map(), self.height, self.width).map_err(|e| FileError::output(path, e))?;
         evrecon_core::tensor_file::write_atomic(path, &bytes)
     }
 
     /// Reads a prior written by [`DepthPrior::write`] (one frame's weight per pixel).
-    pub fn read(path: &Path) -> Result<DepthPrior, String> {
-        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let header = bytes.get(10..bytes.len().min(10 + 256)).map(String::from_utf8_lossy).unwrap_or_default();
-        let shape = header
-            .split("'shape': (")
-            .nth(1)
-            .and_then(|r| r.split(')').next())
-            .map(|s| s.split(',').filter_map(|v| v.trim().parse::<usize>().ok()).collect::<Vec<_>>())
-            .filter(|s| s.len() == 2 && s[0] > 0 && s[1] > 0 && s[0].checked_mul(s[1]).is_some_and(|n| n <= 1 << 24))
-            .ok_or_else(|| format!("{}: not a 2-D float32 .npy depth prior", path.display()))?;
-        let (h, w) = (shape[0], shape[1]);
-        let map = evrecon_core::sim_folder::read_npy_f32(path, h, w).map_err(|e| e.to_string())?;
+    pub fn read(path: &Path) -> Result<DepthPrior, FileError> {
+        let file = std::fs::File::open(path).map_err(|e| FileError::input(path, e))?;
+        // Through the one npy reader; a prior is at most 2^24 pixels.
+        let (shape, map) =
+            evrecon_core::events::read_float_array(&mut std::io::BufReader::new(file), "depth prior", 1 << 24).map_err(|e| FileError::input(path, e))?;
+        let [h, w] = shape[..] else {
+            return Err(FileError::input(path, format!("a depth prior is a 2-D array, this one has shape {shape:?}")));
+        };
+        if h == 0 || w == 0 {
+            return Err(FileError::input(path, format!("an empty depth prior ({h} x {w})")));
+        }
         if map.iter().any(|v| !v.is_finite() || *v < 0.0) {
-            return Err(format!("{}: a depth prior holds negative or non-finite values", path.display()));
+            return Err(FileError::input(path, "a depth prior holds negative or non-finite values"));
         }
         let count: Vec<u32> = map.iter().map(|&v| (v > 0.0) as u32).collect();
         Ok(DepthPrior { width: w, height: h, sum: map.iter().map(|&v| v as f64).collect(), count, frames: 1 })

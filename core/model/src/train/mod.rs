@@ -183,6 +183,7 @@ impl LoraTrainer {
             &dir.join("adapter_config.json"),
             serde_json::to_string_pretty(&cfg).expect("a JSON value serialises").as_bytes(),
         )
+        .map_err(|e| e.to_string())
     }
 }
 
@@ -619,6 +620,7 @@ pub fn save_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &AdamW, extra: s
     crate::weights::write_safetensors_atomic(&dir.join(CHECKPOINT_TENSORS), &tensors)?;
     let state = serde_json::json!({"step": opt.step, "run": extra});
     evrecon_core::tensor_file::write_atomic(&dir.join(CHECKPOINT_STATE), serde_json::to_string_pretty(&state).expect("a JSON value serialises").as_bytes())
+        .map_err(|e| e.to_string())
 }
 
 /// Restores variables and optimizer state saved by [`save_checkpoint`]; returns the step.
