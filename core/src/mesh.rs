@@ -149,8 +149,12 @@ impl TriangleMesh {
         let mesh = match ext.as_str() {
             "ply" => {
                 let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
-                let mut r = std::io::BufReader::new(file);
-                let ply = ply_rs_bw::parser::Parser::<DefaultElement>::new().read_ply(&mut r).map_err(|e| err(format!("not a readable PLY: {e}")))?;
+                let size = file.metadata().map_err(|e| err(e.to_string()))?.len();
+                let parser = ply_rs_bw::parser::Parser::<DefaultElement>::new();
+                let mut r = ply_rs_bw::parser::Reader::new(std::io::BufReader::new(file));
+                let header = parser.read_header(&mut r).map_err(|e| err(format!("not a readable PLY: {e}")))?;
+                check_ply_counts(&header, size).map_err(err)?;
+                let payload = parser.read_payload(&mut r, &header).map_err(|e| err(format!("not a readable PLY: {e}")))?;
                 let num = |p: Option<&Property>| -> Option<f32> {
                     Some(match p? {
                         Property::Float(v) => *v,
@@ -164,7 +168,7 @@ impl TriangleMesh {
                         _ => return None,
                     })
                 };
-                let verts = ply.payload.get("vertex").ok_or_else(|| err("no vertex element".into()))?;
+                let verts = payload.get("vertex").ok_or_else(|| err("no vertex element".into()))?;
                 let mut vertices = Vec::with_capacity(verts.len());
                 let mut colors = Vec::new();
                 for v in verts {
@@ -176,7 +180,7 @@ impl TriangleMesh {
                     }
                 }
                 let mut triangles = Vec::new();
-                for f in ply.payload.get("face").map(|f| f.as_slice()).unwrap_or(&[]) {
+                for f in payload.get("face").map(|f| f.as_slice()).unwrap_or(&[]) {
                     let idx: Vec<u32> = match f.get("vertex_indices").or_else(|| f.get("vertex_index")) {
                         Some(Property::ListInt(v)) => v.iter().map(|&i| i.max(0) as u32).collect(),
                         Some(Property::ListUInt(v)) => v.clone(),
@@ -237,6 +241,40 @@ impl TriangleMesh {
         mesh.validate().map_err(err)?;
         Ok(mesh)
     }
+}
+/// The header's element counts against the file's size: each record takes at least its
+/// scalars' bytes (binary) or a character per property and a line end (ASCII). A header that
+/// declares more records than that (the fuzzer's: 4 billion records of an element without
+/// properties, read as 0 bytes each for minutes) is refused before the payload is read.
+fn check_ply_counts(header: &ply_rs_bw::ply::Header, file_size: u64) -> Result<(), String> {
+    let bytes = |t: &ScalarType| -> u64 {
+        match t {
+            ScalarType::Char | ScalarType::UChar => 1,
+            ScalarType::Short | ScalarType::UShort => 2,
+            ScalarType::Int | ScalarType::UInt | ScalarType::Float => 4,
+            ScalarType::Double => 8,
+        }
+    };
+    let mut total: u64 = 0;
+    for (name, e) in header.elements.iter() {
+        let record = match header.encoding {
+            Encoding::Ascii => e.properties.len() as u64 + 1,
+            Encoding::BinaryBigEndian | Encoding::BinaryLittleEndian => e
+                .properties
+                .iter()
+                .map(|(_, p)| match &p.data_type {
+                    PropertyType::Scalar(t) => bytes(t),
+                    PropertyType::List(count, _) => bytes(count),
+                })
+                .sum::<u64>()
+                .max(1),
+        };
+        total = total.saturating_add((e.count as u64).saturating_mul(record));
+        if total > file_size {
+            return Err(format!("the header declares {} `{name}` records, more than the file's {file_size} bytes can hold", e.count));
+        }
+    }
+    Ok(())
 }
 
 /// Every TRIANGLES primitive of a glTF 2.0 / GLB file's default scene, with node transforms
@@ -393,6 +431,29 @@ fn transform_point(m: &[[f32; 4]; 4], p: [f32; 3]) -> [f32; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_ply_header_declaring_more_records_than_the_file_holds_is_refused_at_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("absurd.ply");
+        let header = "ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n\
+                      element junk 4000000000\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n";
+        let mut bytes = header.as_bytes().to_vec();
+        for v in [[0f32, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]] {
+            bytes.extend(v.iter().flat_map(|c| c.to_le_bytes()));
+        }
+        bytes.push(3);
+        bytes.extend([0i32, 1, 2].iter().flat_map(|i| i.to_le_bytes()));
+        std::fs::write(&path, &bytes).unwrap();
+        let e = TriangleMesh::read(&path).unwrap_err().to_string();
+        assert!(e.contains("4000000000 `junk` records") && e.contains("absurd.ply"), "{e}");
+        // The same file without the absurd element reads.
+        let fine = header.replace("element junk 4000000000\n", "");
+        let mut good = fine.into_bytes();
+        good.extend(&bytes[header.len()..]);
+        std::fs::write(&path, &good).unwrap();
+        assert_eq!(TriangleMesh::read(&path).unwrap().triangles, vec![[0, 1, 2]]);
+    }
 
     #[test]
     fn ply_round_trip() {
