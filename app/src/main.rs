@@ -1,5 +1,6 @@
-//! `evrecon`: event-camera recordings to 3D. This binary only parses flags, wires the library
-//! stages together and prints; the work lives in evrecon-core / -recon / -export.
+//! `evrecon`: event-camera recordings to 3D. This binary only parses flags, opens the inputs,
+//! draws progress and picks exit codes; the work lives in the `evrecon` library (the pipeline,
+//! evaluation, training: `app/src/lib.rs`) and in evrecon-core / -recon / -export / -model.
 
 mod batch;
 mod cli;
