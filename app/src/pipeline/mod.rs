@@ -34,7 +34,7 @@ use serde::Serialize;
 use tracing::info;
 
 pub use files::{FilesRun, frame_image, from_prediction_files, is_chunk_input, read_frame_times};
-pub use network::{EventInput, NetworkRun, damage_warnings, predict_chunk, run_network};
+pub use network::{EventInput, damage_warnings, predict_chunk, run_network};
 pub use poses::{ChunkPoses, choose_poses, settle_pose_source};
 use progress::Progress;
 pub use settings::{GeometrySource, InputAblation, MAX_THREADS, PointsSource, Settings};
@@ -388,17 +388,7 @@ impl Reconstruction<'_> {
                 }
             }
             GeometryInput::Network { model, events, .. } => {
-                let run = run_network(s, *events, model, self.progress, &mut self.clock, &mut self.warnings, &mut |f, image| keep(f, Some(image)))?;
-                FramesRun {
-                    links: run.links,
-                    poses: run.poses,
-                    events: run.events,
-                    events_outside_frame: run.cropped,
-                    chunks: run.chunks,
-                    sensor: Some(run.sensor),
-                    network_input: Some(run.net_size),
-                    images: ImageSource::Stored,
-                }
+                run_network(s, *events, model, self.progress, &mut self.clock, &mut self.warnings, &mut |f, image| keep(f, Some(image)))?
             }
         };
         store.finish_writing()?;

@@ -13,12 +13,12 @@ use evrecon_core::repr::{EventFrame, FrameBuilder, GapPolicy, PixelMap, WindowSc
 use evrecon_export::predictions::PointMapData;
 use evrecon_model::Vggt;
 use evrecon_model::geometry::PredictedCamera;
-use evrecon_recon::align::{ChunkChainer, LinkReport};
+use evrecon_recon::align::ChunkChainer;
 
-use super::Stopwatch;
-use super::poses::{ChunkPoses, choose_poses, settle_pose_source};
+use super::poses::{choose_poses, settle_pose_source};
 use super::progress::Progress;
 use super::settings::{InputAblation, PointsSource, Settings};
+use super::{FramesRun, ImageSource, Stopwatch};
 use crate::error::user_error;
 
 /// A recording opened for the network: its events, the camera model that maps its pixels
@@ -51,24 +51,6 @@ impl EventInput {
     }
 }
 
-/// What the network stage made, for the report.
-pub struct NetworkRun {
-    /// The checks of every link between consecutive chunks.
-    pub links: Vec<LinkReport>,
-    /// Where each chunk's cameras came from.
-    pub poses: Vec<ChunkPoses>,
-    /// Events read.
-    pub events: u64,
-    /// Events the crop to the network's input cut off.
-    pub cropped: u64,
-    /// Network chunks run.
-    pub chunks: usize,
-    /// The sensor size.
-    pub sensor: [u32; 2],
-    /// The network's input size.
-    pub net_size: [u32; 2],
-}
-
 /// Streams the recording through windows, event frames and network chunks, chaining the
 /// chunks as they come; each frame, once aligned, goes to `keep` with the event frame image
 /// it was predicted from.
@@ -80,7 +62,7 @@ pub fn run_network(
     clock: &mut Stopwatch,
     warnings: &mut Vec<String>,
     keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
-) -> anyhow::Result<NetworkRun> {
+) -> anyhow::Result<FramesRun> {
     let representation = s.repr;
     if representation.channels() != 3 {
         return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", representation.name())));
@@ -169,7 +151,16 @@ pub fn run_network(
     emit(chainer.finish(), &mut images)?;
     let cropped = builder.dropped_outside;
     warnings.extend(damage_warnings(&windows));
-    Ok(NetworkRun { links, poses: pose_reports, events, cropped, chunks, sensor: [sensor.0, sensor.1], net_size: [width, height] })
+    Ok(FramesRun {
+        links,
+        poses: pose_reports,
+        events,
+        events_outside_frame: cropped,
+        chunks,
+        sensor: Some([sensor.0, sensor.1]),
+        network_input: Some([width, height]),
+        images: ImageSource::Stored,
+    })
 }
 
 /// One network pass over a chunk of event frames: per frame, depth, confidence and camera
