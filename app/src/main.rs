@@ -10,7 +10,6 @@ mod frames;
 mod inspect;
 mod model_cmd;
 mod output;
-mod plot;
 mod progress;
 mod reconstruct;
 mod simulate;
@@ -80,36 +79,10 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-/// The exit code of a failed run: 2 where the first error in the chain that knows says it is
-/// the user's to fix (`is_user_error`), else internal.
+/// The exit code of a failed run: 2 where the error says it is the user's to fix
+/// ([`evrecon::error::is_user_error`]), else internal.
 fn exit_code(err: &anyhow::Error) -> u8 {
-    match err.chain().find_map(is_user_error) {
-        Some(true) => EXIT_BAD_INPUT,
-        _ => EXIT_INTERNAL,
-    }
-}
-
-/// What an error of one of evrecon's own types says about who can fix it; `None` for errors
-/// of other crates (I/O, candle, serde), which say nothing.
-fn is_user_error(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
-    macro_rules! ask {
-        ($($error:ty),+) => {
-            $(if let Some(e) = cause.downcast_ref::<$error>() {
-                return Some(e.is_user_error());
-            })+
-        };
-    }
-    ask!(
-        UserError,
-        evrecon_core::events::EventError,
-        // Mesh, calibration, simulator-folder, training-data and export errors: one type.
-        evrecon_core::file_error::FileError,
-        evrecon_core::frame_store::FrameStoreError,
-        evrecon_recon::loops::LoopError,
-        evrecon_model::ModelError,
-        evrecon_model::WeightError
-    );
-    None
+    if evrecon::error::is_user_error(err) { EXIT_BAD_INPUT } else { EXIT_INTERNAL }
 }
 
 fn chain(err: &anyhow::Error) -> String {

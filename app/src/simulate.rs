@@ -66,10 +66,8 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
     };
     let staged = StagedDir::create(&args.out, args.force)?;
     let bar = progress::counter(quiet, "ms simulated");
-    let summary = sim::simulate(&config, staged.path(), |t| bar.set_position((t * 1000.0) as u64)).map_err(|e| match e {
-        sim::SimError::Config(m) => user_error(m),
-        other => anyhow::Error::new(other),
-    })?;
+    // Bad settings exit 2 and a failed write 1: the error says which (`SimError::is_user_error`).
+    let summary = sim::simulate(&config, staged.path(), |t| bar.set_position((t * 1000.0) as u64))?;
     bar.finish_and_clear();
     let out = staged.commit()?;
     if !quiet {

@@ -8,6 +8,7 @@
 
 pub mod atomic;
 pub mod calib;
+pub mod error;
 pub mod events;
 pub mod file_error;
 pub mod frame_store;
@@ -16,3 +17,5 @@ pub mod mesh;
 pub mod repr;
 pub mod sim_folder;
 pub mod tensor_file;
+
+pub use error::Error;

@@ -4,6 +4,7 @@
 
 pub mod align;
 pub mod baselines;
+pub mod error;
 pub mod fusion;
 pub mod loops;
 pub mod metrics;
@@ -11,3 +12,5 @@ pub mod poses;
 pub mod settings;
 pub mod tracking;
 pub mod tsdf;
+
+pub use error::Error;

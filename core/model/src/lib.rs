@@ -30,7 +30,8 @@ use aggregator::{Aggregator, AggregatorOutput};
 use camera_head::CameraHead;
 use dpt::DptHead;
 
-/// What went wrong running the network.
+/// evrecon-model's error: what went wrong loading, running or training the network. Every
+/// fallible function of the crate returns it (or [`WeightError`], one of its variants).
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     /// Loading failed.
@@ -39,6 +40,14 @@ pub enum ModelError {
     /// The input cannot be run.
     #[error("bad network input: {0}")]
     Input(String),
+    /// A file (an image, a checkpoint, training data, a model written out) that cannot be
+    /// read, used or written.
+    #[error(transparent)]
+    File(#[from] evrecon_core::file_error::FileError),
+    /// Saved state (a checkpoint's parameters or optimizer moments) that does not fit the
+    /// model it is restored into.
+    #[error("{0}")]
+    Mismatch(String),
     /// The config is inconsistent.
     #[error("{path}: {why}")]
     Config {
@@ -58,8 +67,21 @@ impl ModelError {
     pub fn is_user_error(&self) -> bool {
         match self {
             ModelError::Weights(e) => e.is_user_error(),
-            ModelError::Input(_) | ModelError::Config { .. } | ModelError::Candle(_) => true,
+            ModelError::File(e) => e.is_user_error(),
+            ModelError::Input(_) | ModelError::Mismatch(_) | ModelError::Config { .. } | ModelError::Candle(_) => true,
         }
+    }
+
+    /// What `cause`, if it is one of this crate's errors or evrecon-core's, says about who
+    /// can fix it (see [`evrecon_core::Error::user_fault`]); `None` for other crates' errors.
+    pub fn user_fault(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
+        if let Some(e) = cause.downcast_ref::<ModelError>() {
+            return Some(e.is_user_error());
+        }
+        if let Some(e) = cause.downcast_ref::<WeightError>() {
+            return Some(e.is_user_error());
+        }
+        evrecon_core::Error::user_fault(cause)
     }
 }
 

@@ -9,6 +9,9 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
+use evrecon_core::file_error::FileError;
+
+use crate::ModelError;
 
 use super::dino::cubic;
 
@@ -135,8 +138,8 @@ pub fn composite_over_white(rgba: &[u8], width: usize, height: usize) -> Rgb8 {
 
 /// Opens an image file the way the reference does (RGBA composited over white, everything
 /// else converted to RGB).
-pub fn open_rgb(path: &Path) -> Result<Rgb8, String> {
-    let img = image::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+pub fn open_rgb(path: &Path) -> Result<Rgb8, FileError> {
+    let img = image::open(path).map_err(|e| FileError::input(path, e))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     Ok(match img {
         image::DynamicImage::ImageRgba8(b) => composite_over_white(b.as_raw(), w, h),
@@ -180,9 +183,9 @@ fn prepare(img: &Rgb8, mode: Mode) -> (usize, usize, Vec<f32>) {
 
 /// `load_and_preprocess_images(paths, mode)`: [N, 3, H, W] f32; images of different sizes
 /// are white-padded (centred) to the largest height and width.
-pub fn load_and_preprocess(paths: &[impl AsRef<Path>], mode: Mode, device: &Device) -> Result<Tensor, String> {
+pub fn load_and_preprocess(paths: &[impl AsRef<Path>], mode: Mode, device: &Device) -> Result<Tensor, ModelError> {
     if paths.is_empty() {
-        return Err("no images given".into());
+        return Err(ModelError::Input("no images given".into()));
     }
     let mut prepared = Vec::with_capacity(paths.len());
     for p in paths {
@@ -202,5 +205,5 @@ pub fn load_and_preprocess(paths: &[impl AsRef<Path>], mode: Mode, device: &Devi
         }
         all.extend(out);
     }
-    Tensor::from_vec(all, (paths.len(), 3, mh, mw), device).map_err(|e| e.to_string())
+    Ok(Tensor::from_vec(all, (paths.len(), 3, mh, mw), device)?)
 }

@@ -12,6 +12,7 @@ use std::sync::{Mutex, PoisonError};
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::VarBuilder;
 use candle_nn::var_builder::SimpleBackend;
+use evrecon_core::file_error::FileError;
 
 /// What went wrong loading a model.
 #[derive(Debug, thiserror::Error)]
@@ -529,6 +530,6 @@ impl Checkpoint {
 
 /// Saves named tensors as safetensors (candle's writer: entries in a fixed order, so the
 /// same tensors give the same bytes), atomically like [`evrecon_core::tensor_file::write_atomic`].
-pub fn write_safetensors_atomic(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>) -> Result<(), String> {
-    evrecon_core::atomic::create_with(path, |tmp| candle_core::safetensors::save(tensors, tmp)).map_err(|e| format!("{}: {e}", path.display()))
+pub fn write_safetensors_atomic(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>) -> Result<(), FileError> {
+    evrecon_core::atomic::create_with(path, |tmp| candle_core::safetensors::save(tensors, tmp)).map_err(|e| FileError::output(path, e))
 }

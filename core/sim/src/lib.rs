@@ -173,7 +173,7 @@ pub struct SimSummary {
     pub triangles: usize,
 }
 
-/// What went wrong simulating.
+/// evrecon-sim's error: what went wrong simulating.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     /// Bad settings or inputs.
@@ -187,6 +187,23 @@ pub enum SimError {
         /// The error.
         source: std::io::Error,
     },
+}
+
+impl SimError {
+    /// Whether the user can fix it (exit code 2 in the CLI): bad settings or inputs are
+    /// theirs, an output that cannot be written is the machine's.
+    pub fn is_user_error(&self) -> bool {
+        matches!(self, SimError::Config(_))
+    }
+
+    /// What `cause`, if it is this crate's error or evrecon-core's, says about who can fix
+    /// it; `None` for other crates' errors.
+    pub fn user_fault(cause: &(dyn std::error::Error + 'static)) -> Option<bool> {
+        match cause.downcast_ref::<SimError>() {
+            Some(e) => Some(e.is_user_error()),
+            None => evrecon_core::Error::user_fault(cause),
+        }
+    }
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> SimError + '_ {
@@ -222,7 +239,7 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, CameraPath), SimError>
             (m, _) => m,
         };
         let w = world::build(family, config.seed, config.duration_s, motion, given);
-        let scene = w.builder.build([0.85, 0.9, 1.0]).map_err(SimError::Config)?;
+        let scene = w.builder.build([0.85, 0.9, 1.0])?;
         return Ok((scene, w.path));
     }
     let (builder, default_path): (SceneBuilder, CameraPath) = match &config.scene {
@@ -287,7 +304,7 @@ pub fn build(config: &SimConfig) -> Result<(scene::Scene, CameraPath), SimError>
     if config.motion.is_some() && !matches!(config.scene, SceneKind::Mesh(_)) {
         return Err(SimError::Config("--motion applies to the procedural families (street, orbit, room, clutter, random) and meshes".into()));
     }
-    let scene = builder.build([0.85, 0.9, 1.0]).map_err(SimError::Config)?;
+    let scene = builder.build([0.85, 0.9, 1.0])?;
     Ok((scene, given.unwrap_or(default_path)))
 }
 

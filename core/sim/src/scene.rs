@@ -247,8 +247,8 @@ impl SceneBuilder {
     }
 
     /// Finishes the scene (builds the BVH).
-    pub fn build(self, sky: [f32; 3]) -> Result<Scene, String> {
-        self.mesh.validate()?;
+    pub fn build(self, sky: [f32; 3]) -> Result<Scene, crate::SimError> {
+        self.mesh.validate().map_err(crate::SimError::Config)?;
         let bvh = Bvh::new(&self.mesh.vertices, &self.mesh.triangles);
         Ok(Scene { mesh: self.mesh, materials: self.materials, triangle_material: self.triangle_material, sky, point_sampled: self.point_sampled, bvh })
     }

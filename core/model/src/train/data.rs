@@ -101,7 +101,7 @@ impl TrainingRecording {
         for f in sim.frames.iter().skip(1) {
             // The window that ends at this frame.
             let Some(ev) = event_frames.iter().find(|e| e.t_end_us == f.t_us) else { continue };
-            let rgb = open_rgb(&f.rgb).map_err(|e| data_err(&f.rgb, e))?;
+            let rgb = open_rgb(&f.rgb)?;
             let depth = read_npy_f32(&f.depth, sh as usize, sw as usize).map_err(|e| data_err(&e.path, e.why))?;
             frames.push(TrainingFrame {
                 rgb: map_rgb(&rgb, &mapping),

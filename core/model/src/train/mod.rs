@@ -14,6 +14,7 @@ use std::path::Path;
 
 use candle_core::{D, DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use evrecon_core::file_error::FileError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -169,21 +170,17 @@ impl LoraTrainer {
 
     /// Writes `adapter_model.safetensors` (PEFT key layout, `base_model.model.` prefix) and
     /// `adapter_config.json` into `dir`.
-    pub fn save(&self, dir: &Path, dtype: DType) -> std::result::Result<(), String> {
-        let tensors: HashMap<String, Tensor> = self
-            .vars
-            .iter()
-            .map(|(k, v)| Ok((format!("base_model.model.{k}"), v.as_tensor().detach().to_dtype(dtype)?)))
-            .collect::<Result<_>>()
-            .map_err(|e| e.to_string())?;
+    pub fn save(&self, dir: &Path, dtype: DType) -> std::result::Result<(), super::ModelError> {
+        let tensors: HashMap<String, Tensor> =
+            self.vars.iter().map(|(k, v)| Ok((format!("base_model.model.{k}"), v.as_tensor().detach().to_dtype(dtype)?))).collect::<Result<_>>()?;
         let targets = ["qkv", "proj", "fc1", "fc2"];
         let cfg = serde_json::json!({"peft_type": "LORA", "r": self.r, "lora_alpha": self.alpha, "target_modules": targets, "bias": "none"});
         crate::weights::write_safetensors_atomic(&dir.join(super::ADAPTER_FILE), &tensors)?;
         evrecon_core::tensor_file::write_atomic(
             &dir.join("adapter_config.json"),
             serde_json::to_string_pretty(&cfg).expect("a JSON value serialises").as_bytes(),
-        )
-        .map_err(|e| e.to_string())
+        )?;
+        Ok(())
     }
 }
 
@@ -542,13 +539,13 @@ impl<'a> Trainer<'a> {
         task: Task<'a>,
         data: &'a [data::TrainingRecording],
         options: TrainOptions,
-    ) -> std::result::Result<Self, String> {
+    ) -> std::result::Result<Self, super::ModelError> {
         let sequences: Vec<(usize, usize)> =
             data.iter().enumerate().flat_map(|(r, rec)| rec.sequence_starts(options.frames, options.stride).into_iter().map(move |s| (r, s))).collect();
         if sequences.is_empty() {
-            return Err(format!("no recording has {} frames for a training sequence", options.frames));
+            return Err(super::ModelError::Input(format!("no recording has {} frames for a training sequence", options.frames)));
         }
-        let opt = AdamW::new(vars, options.optimizer).map_err(|e| e.to_string())?;
+        let opt = AdamW::new(vars, options.optimizer)?;
         Ok(Trainer { model, opt, task, data, sequences, options })
     }
 
@@ -611,35 +608,35 @@ pub const CHECKPOINT_STATE: &str = "checkpoint.json";
 
 /// Writes the variables and the optimizer state to `dir` (atomically, file by file; the JSON
 /// with the step goes last so a checkpoint is complete when it exists).
-pub fn save_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &AdamW, extra: serde_json::Value) -> std::result::Result<(), String> {
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+pub fn save_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &AdamW, extra: serde_json::Value) -> std::result::Result<(), super::ModelError> {
+    std::fs::create_dir_all(dir).map_err(|e| FileError::output(dir, e))?;
     let mut tensors = opt.state();
     for (k, v) in vars {
         tensors.insert(format!("param.{k}"), v.as_tensor().detach());
     }
     crate::weights::write_safetensors_atomic(&dir.join(CHECKPOINT_TENSORS), &tensors)?;
     let state = serde_json::json!({"step": opt.step, "run": extra});
-    evrecon_core::tensor_file::write_atomic(&dir.join(CHECKPOINT_STATE), serde_json::to_string_pretty(&state).expect("a JSON value serialises").as_bytes())
-        .map_err(|e| e.to_string())
+    evrecon_core::tensor_file::write_atomic(&dir.join(CHECKPOINT_STATE), serde_json::to_string_pretty(&state).expect("a JSON value serialises").as_bytes())?;
+    Ok(())
 }
 
 /// Restores variables and optimizer state saved by [`save_checkpoint`]; returns the step.
-pub fn load_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &mut AdamW) -> std::result::Result<usize, String> {
+pub fn load_checkpoint(dir: &Path, vars: &[(String, Var)], opt: &mut AdamW) -> std::result::Result<usize, super::ModelError> {
     let state_path = dir.join(CHECKPOINT_STATE);
-    let text = std::fs::read_to_string(&state_path).map_err(|e| format!("{}: {e} (not a training checkpoint?)", state_path.display()))?;
-    let state: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", state_path.display()))?;
-    let step = state["step"].as_u64().ok_or_else(|| format!("{}: no step", state_path.display()))? as usize;
+    let text = std::fs::read_to_string(&state_path).map_err(|e| FileError::input(&state_path, format!("{e} (not a training checkpoint?)")))?;
+    let state: serde_json::Value = serde_json::from_str(&text).map_err(|e| FileError::input(&state_path, e))?;
+    let step = state["step"].as_u64().ok_or_else(|| FileError::input(&state_path, "no step"))? as usize;
     let path = dir.join(CHECKPOINT_TENSORS);
     let dev = vars.first().map(|(_, v)| v.device().clone()).unwrap_or(Device::Cpu);
-    let tensors = candle_core::safetensors::load(&path, &dev).map_err(|e| format!("{}: {e}", path.display()))?;
+    let tensors = candle_core::safetensors::load(&path, &dev).map_err(|e| FileError::input(&path, e))?;
     for (k, v) in vars {
-        let t = tensors.get(&format!("param.{k}")).ok_or_else(|| format!("{}: no parameter {k} (a checkpoint of another model?)", path.display()))?;
+        let t = tensors.get(&format!("param.{k}")).ok_or_else(|| FileError::input(&path, format!("no parameter {k} (a checkpoint of another model?)")))?;
         if t.dims() != v.dims() {
-            return Err(format!("{}: parameter {k} has shape {:?}, the model {:?}", path.display(), t.dims(), v.dims()));
+            return Err(FileError::input(&path, format!("parameter {k} has shape {:?}, the model {:?}", t.dims(), v.dims())).into());
         }
-        v.set(&t.to_dtype(v.dtype()).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+        v.set(&t.to_dtype(v.dtype())?)?;
     }
-    opt.restore(&tensors, step).map_err(|e| format!("{}: {e}", path.display()))?;
+    opt.restore(&tensors, step).map_err(|e| FileError::input(&path, e))?;
     Ok(step)
 }
 

@@ -101,15 +101,16 @@ impl AdamW {
 
     /// Restores moments saved by [`AdamW::state`] and the step count; every variable must
     /// have both moments with its shape.
-    pub fn restore(&mut self, state: &HashMap<String, Tensor>, step: usize) -> std::result::Result<(), String> {
+    pub fn restore(&mut self, state: &HashMap<String, Tensor>, step: usize) -> std::result::Result<(), crate::ModelError> {
+        use crate::ModelError::Mismatch;
         for (i, (name, var)) in self.vars.iter().enumerate() {
             for (prefix, slot) in [(M_PREFIX, &mut self.m[i]), (V_PREFIX, &mut self.v[i])] {
                 let key = format!("{prefix}{name}");
-                let t = state.get(&key).ok_or_else(|| format!("the checkpoint has no optimizer state {key}"))?;
+                let t = state.get(&key).ok_or_else(|| Mismatch(format!("the checkpoint has no optimizer state {key}")))?;
                 if t.dims() != var.dims() {
-                    return Err(format!("optimizer state {key} has shape {:?}, the variable {:?}", t.dims(), var.dims()));
+                    return Err(Mismatch(format!("optimizer state {key} has shape {:?}, the variable {:?}", t.dims(), var.dims())));
                 }
-                *slot = t.to_dtype(var.dtype()).map_err(|e| e.to_string())?;
+                *slot = t.to_dtype(var.dtype())?;
             }
         }
         self.step = step;

@@ -1,6 +1,10 @@
-//! What training runs share besides the step loop: the simulator folders it learns from, the
-//! held-out evaluation (depth after per-sequence median scaling, ATE) on the model's input or a
-//! baseline made from it, the trivial baselines beside it, and writing a model directory.
+//! What training runs share: the simulator folders they learn from, the step loop with its
+//! log, plot and resumable checkpoints ([`run`]), the held-out evaluation (depth after
+//! per-sequence median scaling, ATE) on the model's input or a baseline made from it, the
+//! trivial baselines beside it, and writing a model directory.
+
+pub mod plot;
+pub mod run;
 
 use std::path::{Path, PathBuf};
 
@@ -64,7 +68,7 @@ pub fn load_recordings(paths: &[PathBuf], config: &VggtConfig, window_ms: f64, r
 pub fn write_model_dir(dir: &Path, config: &VggtConfig, weights: &std::collections::HashMap<String, Tensor>) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     evrecon_core::tensor_file::write_atomic(&dir.join(CONFIG_FILE), serde_json::to_string_pretty(config)?.as_bytes())?;
-    evrecon_model::weights::write_safetensors_atomic(&dir.join(WEIGHTS_FILE), weights).map_err(anyhow::Error::msg)
+    Ok(evrecon_model::weights::write_safetensors_atomic(&dir.join(WEIGHTS_FILE), weights)?)
 }
 
 /// Which input a model is evaluated on.
