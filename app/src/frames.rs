@@ -2,7 +2,6 @@
 
 use anyhow::Context;
 use evrecon_core::calib::{CameraModel, InputMapping};
-use evrecon_core::events::Geometry;
 use evrecon_core::repr::{FrameBuilder, PixelMap, WindowSchedule, Windows};
 use evrecon_core::tensor_file::FrameTensorWriter;
 use tracing::{info, warn};
@@ -47,13 +46,7 @@ pub fn frames(args: FramesArgs, quiet: bool) -> anyhow::Result<()> {
         Some(p) => Some(CameraModel::from_file(p, Some(sensor))?),
         None => None,
     };
-    let (width, height) = match &args.resolution {
-        Some(r) => {
-            let g = Geometry::parse(r).ok_or_else(|| user_error(format!("--resolution {r:?} is not WIDTHxHEIGHT")))?;
-            (g.width as u32, g.height as u32)
-        }
-        None => sensor,
-    };
+    let (width, height) = args.resolution.map_or(sensor, |g| (g.width as u32, g.height as u32));
     let mapping = InputMapping::cover(sensor.0, sensor.1, width, height);
     let map = if camera.is_none() && (width, height) == sensor {
         PixelMap::identity(sensor.0 as usize, sensor.1 as usize)

@@ -1,7 +1,5 @@
 //! `evrecon simulate`: a synthetic recording with ground truth.
 
-use evrecon_core::events::Geometry;
-use evrecon_sim::motion::Motion;
 use evrecon_sim::{self as sim, EventsFormat, SceneKind, SimConfig};
 
 use crate::cli::SimulateArgs;
@@ -27,16 +25,11 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
             SceneKind::Mesh(p)
         }
     };
-    let motion = match &args.motion {
-        None => None,
-        Some(m) => Some(Motion::parse(m).ok_or_else(|| user_error(format!("--motion {m:?}: use forward, sideways, turning, handheld, orbit or random")))?),
-    };
     let mut config = SimConfig::new(scene, args.seed, args.duration);
     if args.randomize_sensor {
         config = config.randomize_sensor();
     }
-    if let Some(r) = crate::cli::renamed(&args.sensor, &args.resolution_renamed, "--sensor", "--resolution")? {
-        let g = Geometry::parse(&r).ok_or_else(|| user_error(format!("--sensor {r:?} is not WIDTHxHEIGHT")))?;
+    if let Some(g) = crate::cli::renamed(&args.sensor, &args.resolution_renamed, "--sensor", "--resolution")? {
         config = config.with_resolution(g.width as u32, g.height as u32);
     }
     if let Some(c) = args.contrast {
@@ -49,21 +42,16 @@ pub fn simulate(args: SimulateArgs, quiet: bool) -> anyhow::Result<()> {
     if !(args.shake_deg >= 0.0 && args.shake_deg <= 10.0) {
         return Err(user_error(format!("--shake-deg {} must be in [0, 10]", args.shake_deg)));
     }
-    config.motion = motion;
+    config.motion = args.motion;
     config.frame_rate_hz = args.fps;
     config.trajectory_file = args.trajectory.clone();
     config.shake_rad = args.shake_deg.to_radians();
-    config.events_format = match args.events_format.as_str() {
-        "raw" => EventsFormat::Raw,
-        "txt" => EventsFormat::Txt,
-        "h5" if cfg!(feature = "hdf5") => EventsFormat::H5,
-        "h5" => {
-            return Err(user_error(
-                "--events-format h5 needs evrecon built with the `hdf5` feature (cargo build --features hdf5, with apt libhdf5-dev); use raw or txt",
-            ));
-        }
-        f => return Err(user_error(format!("--events-format {f:?}: use raw, txt or h5"))),
-    };
+    if args.events_format == EventsFormat::H5 && !cfg!(feature = "hdf5") {
+        return Err(user_error(
+            "--events-format h5 needs evrecon built with the `hdf5` feature (cargo build --features hdf5, with apt libhdf5-dev); use raw or txt",
+        ));
+    }
+    config.events_format = args.events_format;
     let staged = StagedDir::create(&args.out, args.force)?;
     let bar = progress::counter(quiet, "ms simulated");
     // Bad settings exit 2 and a failed write 1: the error says which (`SimError::is_user_error`).

@@ -124,6 +124,39 @@ fn simulate_refuses_bad_flags() {
     assert!(!dir.path().join("s").exists());
 }
 
+/// Flags with a fixed set of values (formats, sizes, column orders, motions, ...) are typed:
+/// a value outside the set is refused while the flags are parsed, with the flag and the
+/// values it takes named, before any file is opened or written.
+#[test]
+fn typed_flags_refuse_values_outside_their_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = samples().join("street");
+    let out = dir.path().join("o");
+    let cases: [(&[&str], &str, &str); 7] = [
+        (&["inspect", "--columns", "yxpt"], "--columns", "txyp"),
+        (&["inspect", "--time-unit", "hours"], "--time-unit", "us"),
+        (&["inspect", "--sensor", "0x480"], "--sensor", "WIDTHxHEIGHT"),
+        (&["frames", "--resolution", "504"], "--resolution", "WIDTHxHEIGHT"),
+        (&["reconstruct", "--format", "mp4"], "--format", "evt3"),
+        (&["simulate", "--motion", "warp"], "--motion", "handheld"),
+        (&["simulate", "--events-format", "csv"], "--events-format", "raw"),
+    ];
+    for (args, flag, hint) in cases {
+        let mut c = bin();
+        c.args(args);
+        if args[0] != "simulate" {
+            c.arg(&rec);
+        }
+        if args[0] != "inspect" {
+            c.arg("--out").arg(&out);
+        }
+        let r = c.output().unwrap();
+        let said = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(2), "{args:?}: {said}");
+        assert!(said.contains(flag) && said.contains(hint), "{args:?}: {said}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
+}
 /// The staging folders (`.NAME.partial-PID`) of `parent`.
 fn staging_folders(parent: &std::path::Path) -> Vec<String> {
     std::fs::read_dir(parent).unwrap().filter_map(|e| e.ok()?.file_name().into_string().ok()).filter(|n| n.contains(".partial-")).collect()

@@ -79,8 +79,9 @@ fn the_frames_stage_applies_the_scale_to_every_camera() {
 #[test]
 fn bad_settings_are_errors_that_name_the_setting() {
     let origin = "run.toml";
-    let cases: [(Settings, &str); 4] = [
+    let cases: [(Settings, &str); 5] = [
         (Settings { chunk: 1, ..Settings::default() }, "--chunk 1"),
+        (Settings { resolution: Some("504 by 252".into()), ..Settings::default() }, "--resolution \"504 by 252\""),
         (Settings { window_ms: 0.0, ..Settings::default() }, "--window-ms 0"),
         (Settings { threads: Some(0), ..Settings::default() }, "--threads 0"),
         (Settings { tsdf: evrecon_recon::tsdf::TsdfOptions { voxel: Some(0.0), ..Default::default() }, ..Settings::default() }, "voxel"),

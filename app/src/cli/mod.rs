@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
+use evrecon_core::events::{ColumnOrder, Format, Geometry, MAX_SENSOR_SIDE, TimeUnit};
 
 mod model;
 mod reconstruct;
@@ -76,21 +77,21 @@ pub struct InputArgs {
     pub file: PathBuf,
     /// Force the format instead of detecting it: evt3, evt2, dat, aedat4, aedat2, dsec, mvsec,
     /// monash, text, nmnist, npy, npz.
-    #[arg(long)]
-    pub format: Option<String>,
+    #[arg(long, value_parser = parse_format)]
+    pub format: Option<Format>,
     /// Sensor size WIDTHxHEIGHT, for files that do not store it (or to override the header).
-    #[arg(long)]
-    pub sensor: Option<String>,
+    #[arg(long, value_parser = parse_size)]
+    pub sensor: Option<Geometry>,
     /// The old name of --sensor here (before `reconstruct --geometry` meant model or gt):
     /// accepted with a warning, since scripts use it.
-    #[arg(long = "geometry", hide = true)]
-    pub geometry_renamed: Option<String>,
+    #[arg(long = "geometry", hide = true, value_parser = parse_size)]
+    pub geometry_renamed: Option<Geometry>,
     /// Column order of text files: auto (from a header row, else t x y p), txyp, xytp, xypt.
-    #[arg(long, default_value = "auto")]
-    pub columns: String,
+    #[arg(long, default_value = "auto", value_parser = parse_columns)]
+    pub columns: ColumnOrder,
     /// Time unit of text files: auto (seconds if the value has a decimal point), s, us, ns.
-    #[arg(long, default_value = "auto")]
-    pub time_unit: String,
+    #[arg(long, default_value = "auto", value_parser = parse_time_unit)]
+    pub time_unit: TimeUnit,
     #[command(flatten)]
     pub read_policy: ReadPolicyArgs,
 }
@@ -147,24 +148,11 @@ impl ReadPolicyArgs {
 impl InputArgs {
     /// The library's open options for these flags.
     pub fn open_options(&self) -> anyhow::Result<evrecon_core::events::OpenOptions> {
-        use evrecon_core::events::{ColumnOrder, Format, Geometry, OpenOptions, TextOptions, TimeUnit};
-        let names = || Format::ALL.map(|f| f.name()).join(", ");
-        let format = match &self.format {
-            Some(f) => Some(Format::from_name(f).ok_or_else(|| crate::user_error(format!("unknown --format {f:?}; use one of {}", names())))?),
-            None => None,
-        };
-        let geometry = match renamed(&self.sensor, &self.geometry_renamed, "--sensor", "--geometry")? {
-            Some(g) => Some(Geometry::parse(&g).ok_or_else(|| crate::user_error(format!("--sensor {g:?} is not WIDTHxHEIGHT")))?),
-            None => None,
-        };
-        let columns =
-            ColumnOrder::from_name(&self.columns).ok_or_else(|| crate::user_error(format!("--columns {:?}: use auto, txyp, xytp or xypt", self.columns)))?;
-        let time_unit =
-            TimeUnit::from_name(&self.time_unit).ok_or_else(|| crate::user_error(format!("--time-unit {:?}: use auto, s, us or ns", self.time_unit)))?;
+        use evrecon_core::events::{OpenOptions, TextOptions};
         Ok(OpenOptions {
-            format,
-            geometry,
-            text: TextOptions { columns, time_unit },
+            format: self.format,
+            geometry: renamed(&self.sensor, &self.geometry_renamed, "--sensor", "--geometry")?,
+            text: TextOptions { columns: self.columns, time_unit: self.time_unit },
             max_forward_gap_us: self.read_policy.max_forward_gap_us(),
             strict: self.read_policy.strict,
             ..OpenOptions::default()
@@ -180,7 +168,7 @@ impl InputArgs {
             let inner = InputArgs {
                 file: sim.events_file()?,
                 sensor: renamed(&self.sensor, &self.geometry_renamed, "--sensor", "--geometry")?
-                    .or_else(|| Some(format!("{}x{}", sim.camera.width, sim.camera.height))),
+                    .or(Geometry::checked(sim.camera.width.into(), sim.camera.height.into())),
                 geometry_renamed: None,
                 ..self.clone()
             };
@@ -188,4 +176,24 @@ impl InputArgs {
         }
         Ok(evrecon_core::events::open_with(&self.file, &self.open_options()?)?)
     }
+}
+
+/// `--format`: a format's name or alias.
+pub(crate) fn parse_format(name: &str) -> Result<Format, String> {
+    Format::from_name(name).ok_or_else(|| format!("{name:?}: use one of {}", Format::ALL.map(|f| f.name()).join(", ")))
+}
+
+/// A size flag, `WIDTHxHEIGHT` (`--sensor`, `frames --resolution`).
+pub(crate) fn parse_size(s: &str) -> Result<Geometry, String> {
+    Geometry::parse(s).ok_or_else(|| format!("{s:?} is not WIDTHxHEIGHT (two sides from 1 to {MAX_SENSOR_SIDE})"))
+}
+
+/// `--columns`.
+pub(crate) fn parse_columns(s: &str) -> Result<ColumnOrder, String> {
+    ColumnOrder::from_name(s).ok_or_else(|| format!("{s:?}: use auto, txyp, xytp or xypt"))
+}
+
+/// `--time-unit`.
+pub(crate) fn parse_time_unit(s: &str) -> Result<TimeUnit, String> {
+    TimeUnit::from_name(s).ok_or_else(|| format!("{s:?}: use auto, s, us or ns"))
 }

@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
 
+use evrecon_model::preprocess::Mode;
+
 use super::renamed;
 
 /// `evrecon model ...`.
@@ -110,8 +112,8 @@ pub struct ModelPreprocessArgs {
     #[arg(long, required = true, num_args = 1..)]
     pub images: Vec<PathBuf>,
     /// crop (width 518, centre-crop tall images) or pad (long side 518, white padding).
-    #[arg(long, default_value = "crop")]
-    pub mode: String,
+    #[arg(long, default_value = "crop", value_parser = parse_mode)]
+    pub mode: Mode,
     /// Output safetensors file.
     #[arg(long, short)]
     pub out: PathBuf,
@@ -128,5 +130,14 @@ impl ModelBenchArgs {
     /// The architecture timed: --model-config (or its old name), else `vggt-1b`.
     pub fn architecture(&self) -> anyhow::Result<String> {
         Ok(renamed(&self.model_config, &self.config_renamed, "--model-config", "--config")?.unwrap_or_else(|| "vggt-1b".into()))
+    }
+}
+
+/// `model preprocess --mode`.
+fn parse_mode(name: &str) -> Result<Mode, String> {
+    match name {
+        "crop" => Ok(Mode::Crop),
+        "pad" => Ok(Mode::Pad),
+        other => Err(format!("{other:?}: use crop or pad")),
     }
 }

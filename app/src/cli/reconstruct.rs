@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use evrecon_core::events::{ColumnOrder, Format, Geometry, TimeUnit};
 use evrecon_core::repr::Representation;
 
 use evrecon::pipeline::{GeometrySource, PointsSource};
@@ -57,17 +58,17 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub calib: Option<PathBuf>,
     /// Force the recording's format (as `inspect --format`).
-    #[arg(long)]
-    pub format: Option<String>,
+    #[arg(long, value_parser = super::parse_format)]
+    pub format: Option<Format>,
     /// Sensor size WIDTHxHEIGHT for files that do not store it.
-    #[arg(long)]
-    pub sensor: Option<String>,
+    #[arg(long, value_parser = super::parse_size)]
+    pub sensor: Option<Geometry>,
     /// Column order of text files (as `inspect --columns`): auto, txyp, xytp, xypt.
-    #[arg(long, default_value = "auto")]
-    pub columns: String,
+    #[arg(long, default_value = "auto", value_parser = super::parse_columns)]
+    pub columns: ColumnOrder,
     /// Time unit of text files (as `inspect --time-unit`): auto, s, us, ns.
-    #[arg(long, default_value = "auto")]
-    pub time_unit: String,
+    #[arg(long, default_value = "auto", value_parser = super::parse_time_unit)]
+    pub time_unit: TimeUnit,
     #[command(flatten)]
     pub read_policy: ReadPolicyArgs,
     /// Window length in milliseconds [50].

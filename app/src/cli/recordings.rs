@@ -3,7 +3,10 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use evrecon_core::events::Geometry;
 use evrecon_core::repr::Representation;
+use evrecon_sim::EventsFormat;
+use evrecon_sim::motion::Motion;
 
 use super::InputArgs;
 
@@ -38,8 +41,8 @@ pub struct FramesArgs {
     pub calib: Option<PathBuf>,
     /// Frame size WIDTHxHEIGHT (e.g. 504x252, multiples of 14 for the network): the sensor is
     /// resized to cover it and centre-cropped. Default: the sensor size.
-    #[arg(long)]
-    pub resolution: Option<String>,
+    #[arg(long, value_parser = super::parse_size)]
+    pub resolution: Option<Geometry>,
     /// Windows ending at these timestamps (a text file, one time in microseconds per line,
     /// first column), instead of back-to-back windows.
     #[arg(long)]
@@ -70,8 +73,8 @@ pub struct SimulateArgs {
     /// Camera motion in a procedural scene: forward, sideways, turning, handheld, orbit or
     /// random (drawn from the seed); default: the family's own (street forward, orbit orbit,
     /// room handheld, clutter sideways; random: drawn).
-    #[arg(long)]
-    pub motion: Option<String>,
+    #[arg(long, value_parser = parse_motion)]
+    pub motion: Option<Motion>,
     /// Seed of layout, textures, trajectory noise and sensor noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -83,12 +86,12 @@ pub struct SimulateArgs {
     pub out: PathBuf,
     /// Sensor size WIDTHxHEIGHT (intrinsics scale with it); default 346x260, or drawn with
     /// --randomize-sensor.
-    #[arg(long)]
-    pub sensor: Option<String>,
+    #[arg(long, value_parser = super::parse_size)]
+    pub sensor: Option<Geometry>,
     /// The old name of --sensor here (elsewhere --resolution is the network's input size):
     /// accepted with a warning.
-    #[arg(long = "resolution", hide = true)]
-    pub resolution_renamed: Option<String>,
+    #[arg(long = "resolution", hide = true, value_parser = super::parse_size)]
+    pub resolution_renamed: Option<Geometry>,
     /// Draw the sensor from the seed: resolution (240x180, 346x260, 640x480), field of view
     /// (55-100 deg), contrast thresholds (0.1-0.5), threshold spread, refractory period and
     /// noise rates. --sensor and --contrast, when given, still win.
@@ -98,8 +101,8 @@ pub struct SimulateArgs {
     #[arg(long, default_value_t = 20.0)]
     pub fps: f64,
     /// Event file: raw (EVT 3.0), txt (t x y p, seconds) or h5 (DSEC layout; needs the `hdf5` build feature).
-    #[arg(long, default_value = "raw")]
-    pub events_format: String,
+    #[arg(long, default_value = "raw", value_parser = parse_events_format)]
+    pub events_format: EventsFormat,
     /// Follow a TUM pose file (t tx ty tz qx qy qz qw, world-from-camera) instead of the
     /// scene's default path.
     #[arg(long)]
@@ -113,4 +116,19 @@ pub struct SimulateArgs {
     /// Replace the output folder if it exists.
     #[arg(long)]
     pub force: bool,
+}
+
+/// `--motion`.
+fn parse_motion(name: &str) -> Result<Motion, String> {
+    Motion::parse(name).ok_or_else(|| format!("{name:?}: use forward, sideways, turning, handheld, orbit or random"))
+}
+
+/// `--events-format`.
+fn parse_events_format(name: &str) -> Result<EventsFormat, String> {
+    match name {
+        "raw" => Ok(EventsFormat::Raw),
+        "txt" => Ok(EventsFormat::Txt),
+        "h5" => Ok(EventsFormat::H5),
+        other => Err(format!("{other:?}: use raw, txt or h5")),
+    }
 }

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use evrecon_model::geometry::encoding_to_matrices;
-use evrecon_model::preprocess::{Mode, load_and_preprocess};
+use evrecon_model::preprocess::load_and_preprocess;
 use evrecon_model::{Checkpoint, LoraAdapter, LoraMode, Vggt, VggtConfig};
 
 mod bench;
@@ -97,12 +97,7 @@ fn run(args: ModelRunArgs, quiet: bool) -> anyhow::Result<()> {
 }
 
 fn preprocess(args: ModelPreprocessArgs, quiet: bool) -> anyhow::Result<()> {
-    let mode = match args.mode.as_str() {
-        "crop" => Mode::Crop,
-        "pad" => Mode::Pad,
-        m => return Err(user_error(format!("--mode {m:?}: use crop or pad"))),
-    };
-    let images = load_and_preprocess(&args.images, mode, &Device::Cpu)?;
+    let images = load_and_preprocess(&args.images, args.mode, &Device::Cpu)?;
     let dims = images.dims().to_vec();
     save_tensors(&HashMap::from([("images".to_string(), images)]), &args.out)?;
     if !quiet {

@@ -178,6 +178,11 @@ impl Settings {
         if let Some(n) = s.threads.filter(|n| *n > MAX_THREADS) {
             return fail(format!("--threads {n}: at most {MAX_THREADS} (leave it out for all cores)"));
         }
+        if let Some(r) = &s.resolution
+            && evrecon_core::events::Geometry::parse(r).is_none()
+        {
+            return fail(format!("--resolution {r:?} (resolution in a settings file): not WIDTHxHEIGHT"));
+        }
         if s.max_points == Some(0) {
             return fail("--max-points 0: give at least 1 (leave it out for no cap)".into());
         }

@@ -123,11 +123,11 @@ fn model_source(args: &ReconstructArgs, s: &Settings, model_dir: Option<PathBuf>
 fn open_events(args: &ReconstructArgs, input: &Path, sim: Option<&SimFolder>) -> anyhow::Result<EventInput> {
     let recording = InputArgs {
         file: input.to_path_buf(),
-        format: args.format.clone(),
-        sensor: args.sensor.clone(),
+        format: args.format,
+        sensor: args.sensor,
         geometry_renamed: None,
-        columns: args.columns.clone(),
-        time_unit: args.time_unit.clone(),
+        columns: args.columns,
+        time_unit: args.time_unit,
         read_policy: args.read_policy.clone(),
     };
     EventInput::new(recording.open()?, args.calib.as_deref(), sim.map(|s| s.camera), args.read_policy.policy()?)
