@@ -271,19 +271,15 @@ fn tracking_on_the_depth_repairs_corrupted_cameras() {
 }
 
 /// The same with 3 % multiplicative depth noise per pixel, independent from pixel to pixel, and
-/// a 5 % scale jitter per frame (frame 0 exact): the issue asks F >= 0.6 at 10 cm. Not met yet.
-/// 2026-12-22: icp ATE 0.071 of a 3.0 m path (within the 5 %), F 0.021; before the
-/// noise-adaptive smoothing and the inverse-consistent scale of `evrecon_recon::tracking`, ATE
-/// 0.309 and F 0.005. Exact cameras with this noise give F 0.85, so the fusion is not what
-/// fails. The orbit's view is mostly one ground plane, along whose normal moving and scaling
-/// look the same, and 3 % per-pixel noise (9 cm at 3 m) outweighs the few boxes that tell them
-/// apart: from the exact poses the fit still moves frame 1 by 5 cm and 0.3 degrees, and from
-/// the corrupted start different starts end centimetres apart. (Until 2026-12-21 this test's
-/// noise came from a Weyl sequence, neighbours 0.618 apart modulo 1: the new tracking passes
-/// that, ATE 0.004 and F 0.87, which is why the noise is now a real hash.) Run it with
-/// `--ignored`.
+/// a 5 % scale jitter per frame (frame 0 exact): the issue asks F >= 0.6 at 10 cm.
+/// 2026-12-22: icp ATE 0.033 of a 3.0 m path, F 0.650. Before the errors-in-variables
+/// correction of `evrecon_recon::tracking` (the source's own noise taken out of the cost, which
+/// plain least squares lowered by shrinking the frame and sliding it along the ground's normal),
+/// F 0.021; exact cameras with this noise give 0.85. The noise is a fixed hash of (frame,
+/// pixel), the same bytes every run (a Weyl sequence, neighbours 0.618 apart modulo 1, was
+/// far easier). `cargo run --release -p evrecon-recon --example track_noise` prints the same
+/// corruption's per-frame errors.
 #[test]
-#[ignore = "issue 15 open: tracking does not survive depth noise with scale jitter yet"]
 fn tracking_survives_noisy_depth_with_scale_jitter() {
     let noise = |k: usize, p: usize, d: f32| -> f32 {
         // A fixed hash of (frame, pixel) as the noise, independent from pixel to pixel

@@ -5,8 +5,10 @@
 //! back to frame 0, which anchors the chunk) by projective point-to-plane ICP on a depth
 //! pyramid, coarse to fine, with Huber weights whose threshold follows the residuals' spread.
 //! Noisy depth (a network's, a few per cent per pixel) is smoothed per level as far as its
-//! estimated noise needs, and the per-frame scale is made inverse-consistent, since least
-//! squares on noisy points shrinks it a little every frame.
+//! estimated noise needs; the fit's normal equations take the source's own noise out of the
+//! cost (errors in variables: plain least squares shrinks a noisy frame and slides it along a
+//! plane's normal to make up), and the per-frame scale is made inverse-consistent for what
+//! bias is left.
 //! Written here rather than taken from a crate: the Rust ICP crates match point to point over a
 //! k-d tree, which slides along walls and knows no depth-map projection, confidence weights,
 //! free scale or degeneracy test.
@@ -69,6 +71,8 @@ struct Level {
     /// Block-averaged depth (0: none).
     depth: Vec<f32>,
     confidence: Vec<f32>,
+    /// The depth's relative noise per pixel after averaging and smoothing (a sigma).
+    noise: f64,
 }
 
 impl Level {
@@ -110,7 +114,7 @@ impl Level {
                 }
             }
         }
-        Level { camera, depth, confidence }
+        Level { camera, depth, confidence, noise: 0.0 }
     }
 
     /// The level with its depth smoothed: the mean inverse depth over a `(2 radius + 1)^2`
@@ -260,7 +264,7 @@ impl Pyramid {
                 .map(|f| {
                     let window = noise / (f as f64 * f as f64 * spacing * NOISE_PER_SPACING);
                     let radius = ((window - 1.0) / 2.0).ceil().clamp(0.0, MAX_SMOOTHING_RADIUS as f64) as usize;
-                    Level::of(frame, f).smoothed(radius)
+                    Level { noise: noise / (f * (2 * radius + 1)) as f64, ..Level::of(frame, f).smoothed(radius) }
                 })
                 .collect(),
         )
@@ -287,9 +291,11 @@ struct Fit {
 /// camera centre), the residual, the reference depth and the source confidence.
 type Pair = (SVector<f64, 7>, f64, f64, f64);
 
-/// Fits `source` (camera points of one level) from `start` onto the same level of `references`.
+/// Fits `source` (camera points of one level, with relative depth noise `source_noise`) from
+/// `start` onto the same level of `references`.
 fn fit_level(
     source: &[(Point3<f64>, f64)],
+    source_noise: f64,
     references: &[Reference],
     level: usize,
     start: Similarity3<f64>,
@@ -372,6 +378,20 @@ fn fit_level(
         }
         let mid = depths.len() / 2;
         let length = *depths.select_nth_unstable_by(mid, f64::total_cmp).1;
+        if opts.free_scale {
+            // The corrected score of errors in variables. A source point's own depth noise
+            // (relative sigma `source_noise`) moves it along its ray from the camera centre, so
+            // it enters the residual as eps J_s, scaled with the frame: its expected share of
+            // the cost, sigma^2 sum w J_s^2 (1 + ds)^2, is what plain least squares lowers by
+            // shrinking the frame, and a translation along a plane's normal makes up for the
+            // shrinking at no cost. On a ground plane with 3 % depth noise the fit slid 10 %
+            // smaller (and 30 cm away) in one coarse level; with that share taken out of the
+            // cost it stays. (The same share's rotation terms, taken out as well, made the
+            // noisy-orbit test's F-score 0.39 instead of 0.65: left in.)
+            let q = source_noise * source_noise * h[(6, 6)];
+            g[6] -= q;
+            h[(6, 6)] -= q;
+        }
         // No prior pulls the scale toward the previous frame's: even at 0.1 % of the data's
         // weight one biased a real 5 % per-frame depth scale change by 3 cm (the jitter test).
         let Some((step, degenerate)) = solve(&h, &g, length, opts) else { return last };
@@ -431,7 +451,7 @@ fn fit_frame(frame: &Pyramid, references: &[Reference], start: Similarity3<f64>,
     for level in (0..levels).rev() {
         let iterations = opts.iterations.get(levels - 1 - level).or(opts.iterations.last()).copied().unwrap_or(10);
         let source = frame.0[level].points(opts.max_points);
-        if let Some(f) = fit_level(&source, references, level, estimate, iterations, opts) {
+        if let Some(f) = fit_level(&source, frame.0[level].noise, references, level, estimate, iterations, opts) {
             estimate = f.world_from_cam;
             fit = Some(f);
         }
@@ -524,7 +544,7 @@ pub fn track_frames(frames: &mut [FrameGeometry], opts: &TrackOptions) -> TrackR
         let best = starts
             .iter()
             .enumerate()
-            .filter_map(|(i, s)| fit_level(&source, &references, coarsest, *s, coarse_iterations, opts).map(|f| (i, f)))
+            .filter_map(|(i, s)| fit_level(&source, pyramid.0[coarsest].noise, &references, coarsest, *s, coarse_iterations, opts).map(|f| (i, f)))
             .max_by(|a, b| a.1.inlier_ratio.total_cmp(&b.1.inlier_ratio).then(b.0.cmp(&a.0)));
         let mut fit = best.and_then(|(i, _)| fit_frame(&pyramid, &references, starts[i], opts).map(|f| (i, f)));
         if let Some((i, f)) = &fit

@@ -21,6 +21,7 @@ use crate::user_error;
 pub use distill::distill;
 pub use teacher::train_teacher;
 
+/// The trainer's options from the flags every training command shares.
 pub(crate) fn options(run: &TrainRunArgs) -> TrainOptions {
     TrainOptions {
         steps: run.steps,
@@ -46,6 +47,8 @@ pub(crate) fn check_geometry(run: &TrainRunArgs) -> anyhow::Result<f64> {
     Ok(geometry)
 }
 
+/// Checks `--out` against `--resume` and `--threads`, creates the run folder and sizes the
+/// thread pool.
 pub(crate) fn prepare_out(run: &TrainRunArgs) -> anyhow::Result<()> {
     let ckpt = run.out.join("checkpoint").join(train::CHECKPOINT_STATE);
     if ckpt.exists() && !run.resume {
@@ -80,6 +83,7 @@ pub(crate) fn run_loop(trainer: &mut Trainer, vars: &[(String, Var)], run: &Trai
     }
 }
 
+/// One line of the held-out report.
 pub(crate) fn print_eval(name: &str, e: &EvalSummary) {
     println!(
         "{name:<22} seqs {:>3}  abs@10 {:.3}  abs@20 {:.3}  abs@30 {:.3}  d1 {:.3}  d2 {:.3}  d3 {:.3}  absrel {:.3}  ATE {}",
@@ -95,6 +99,7 @@ pub(crate) fn print_eval(name: &str, e: &EvalSummary) {
     );
 }
 
+/// The trivial baselines' line of the held-out report.
 pub(crate) fn print_baselines(b: &serde_json::Value) {
     let f = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.3}"));
     println!(
@@ -107,6 +112,7 @@ pub(crate) fn print_baselines(b: &serde_json::Value) {
     );
 }
 
+/// Writes `train.json` (atomically).
 pub(crate) fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     Ok(evrecon_core::tensor_file::write_atomic(path, serde_json::to_string_pretty(value)?.as_bytes())?)
 }
