@@ -491,3 +491,50 @@ fn sensor_resolution(file: &hdf5_reader::Hdf5File) -> Option<Geometry> {
         _ => None,
     }
 }
+
+#[cfg(all(test, feature = "hdf5-write"))]
+mod tests {
+    use super::SLICE_ROWS;
+    use crate::events::{DsecWriter, EventBatch, open};
+
+    /// Events `0..n` of a made-up recording: a pixel, a time and a polarity from the index.
+    fn event(i: u64) -> (i64, u16, u16, u8) {
+        (1_000 + (i / 3) as i64, (i * 7 % 640) as u16, (i * 13 % 480) as u16, (i % 2) as u8)
+    }
+
+    /// A file of several read slices (2^20 rows, the shared recordings have fewer) comes back
+    /// event for event, also after seeking back through `ms_to_idx` into the middle of one.
+    #[test]
+    fn every_slice_comes_back_in_order_and_after_a_seek() {
+        let n = 2 * SLICE_ROWS + 12_345;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("events.h5");
+        let mut w = DsecWriter::create(&path, 640, 480).unwrap();
+        let mut batch = EventBatch::default();
+        for i in 0..n {
+            let (t, x, y, p) = event(i);
+            batch.push(t, x, y, p);
+            if batch.len() == 100_000 {
+                w.write_batch(&batch).unwrap();
+                batch.clear();
+            }
+        }
+        w.write_batch(&batch).unwrap();
+        w.finish().unwrap();
+        let check_from = |stream: &mut crate::events::EventStream, first: u64| {
+            let (mut i, mut got) = (first, EventBatch::default());
+            while stream.next_batch(&mut got).unwrap() {
+                for k in 0..got.len() {
+                    assert_eq!((got.t[k], got.x[k], got.y[k], got.p[k]), event(i), "event {i}");
+                    i += 1;
+                }
+            }
+            assert_eq!(i, n, "events read");
+        };
+        let mut stream = open(&path).unwrap();
+        check_from(&mut stream, 0);
+        // Back to the first event at 1,000 + 400,000 us, through the index, mid-slice.
+        assert!(stream.seek(401_000).unwrap());
+        check_from(&mut stream, 1_200_000);
+    }
+}
