@@ -333,3 +333,27 @@ impl Vggt {
         Ok(Predictions { pose_enc_list, depth: depth_map, depth_conf, world_points, world_points_conf, aggregated: agg, timings })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A checkpoint that is not there is the user's; one that cannot be written is the
+    /// machine's; both say so through the crate's `user_fault`, bare or wrapped.
+    #[test]
+    fn model_errors_say_whose_they_are() {
+        let dir = tempfile::tempdir().unwrap();
+        let vars: Vec<(String, candle_core::Var)> = Vec::new();
+        let mut opt = train::optim::AdamW::new(Vec::new(), Default::default()).unwrap();
+        let missing = train::load_checkpoint(&dir.path().join("nowhere"), &vars, &mut opt).unwrap_err();
+        assert!(missing.to_string().contains("nowhere") && missing.to_string().contains("not a training checkpoint"), "{missing}");
+        assert_eq!(ModelError::user_fault(&missing), Some(true));
+        let blocked = dir.path().join("a-file");
+        std::fs::write(&blocked, b"not a folder").unwrap();
+        let unwritable = train::save_checkpoint(&blocked.join("checkpoint"), &vars, &opt, serde_json::Value::Null).unwrap_err();
+        assert_eq!(ModelError::user_fault(&unwritable), Some(false), "{unwritable}");
+        let weights = WeightError::File { path: "w.safetensors".into(), why: "truncated".into() };
+        assert_eq!(ModelError::user_fault(&weights), Some(true));
+        assert_eq!(ModelError::user_fault(&std::fmt::Error), None);
+    }
+}
