@@ -465,6 +465,24 @@ trait Decoder: Send {
     }
 }
 
+/// Whether a batch needs nothing of the per-event pass: times non-decreasing from
+/// `max_t` on, no step longer than `max_gap_us`, every pixel inside `w x h`. Written without
+/// a running maximum or an early exit so that it vectorises (the per-event loop it replaces
+/// was a tenth of reading a DSEC file); a batch it calls unclean goes through the exact pass.
+fn batch_is_clean(batch: &EventBatch, max_t: i64, max_gap_us: i64, w: u16, h: u16) -> bool {
+    let t = &batch.t;
+    if max_gap_us < 0 {
+        return false;
+    }
+    // For b >= a the wrapping difference as u64 is the exact difference, however far apart.
+    let gap = max_gap_us as u64;
+    let step_bad = |a: i64, b: i64| (b < a) | (b.wrapping_sub(a) as u64 > gap);
+    let first_ok = max_t == i64::MIN || !step_bad(max_t, t[0]);
+    let steps_bad = t[1..].iter().zip(&t[..t.len() - 1]).fold(false, |bad, (&b, &a)| bad | step_bad(a, b));
+    let pixels_bad = batch.x.iter().zip(&batch.y).fold(false, |bad, (&x, &y)| bad | (x >= w) | (y >= h));
+    first_ok && !steps_bad && !pixels_bad
+}
+
 /// A decoded recording: its [`StreamInfo`] and its events, batch by batch, in time order.
 pub struct EventStream {
     info: StreamInfo,
@@ -568,22 +586,8 @@ impl EventStream {
             None => (u16::MAX, u16::MAX),
         };
         let n = out.len();
-        let mut max_t = self.max_t;
-        let mut clean = self.seek_to.is_none();
-        if clean {
-            for i in 0..n {
-                let t = out.t[i];
-                let jump = max_t != i64::MIN && t.saturating_sub(max_t) > self.max_gap_us;
-                let ok = t >= max_t && !jump && out.x[i] < w && out.y[i] < h;
-                max_t = max_t.max(t);
-                if !ok {
-                    clean = false;
-                    break;
-                }
-            }
-        }
-        if clean {
-            self.max_t = max_t;
+        if self.seek_to.is_none() && n > 0 && batch_is_clean(out, self.max_t, self.max_gap_us, w, h) {
+            self.max_t = out.t[n - 1];
             self.emitted += n as u64;
             return Ok(());
         }
@@ -824,6 +828,54 @@ pub(crate) fn io_error(path: &Path) -> impl Fn(std::io::Error) -> EventError + '
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The vectorised check agrees with the per-event rule it replaced (running maximum,
+    /// early exit) on batches with steps back, long jumps, extreme times and pixels outside.
+    #[test]
+    fn the_batch_check_agrees_with_the_per_event_rule() {
+        let reference = |b: &EventBatch, mut max_t: i64, gap: i64, w: u16, h: u16| {
+            (0..b.len()).all(|i| {
+                let t = b.t[i];
+                let jump = max_t != i64::MIN && t.saturating_sub(max_t) > gap;
+                let ok = t >= max_t && !jump && b.x[i] < w && b.y[i] < h;
+                max_t = max_t.max(t);
+                ok
+            })
+        };
+        let mut s = 99u64;
+        let mut next = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s >> 33
+        };
+        let (mut clean, mut unclean) = (0, 0);
+        for case in 0..4000 {
+            let mut b = EventBatch::default();
+            let mut t = [i64::MIN + 5, -1000, 0, i64::MAX - 40][case % 4];
+            for _ in 0..1 + next() % 40 {
+                t = match next() % 50 {
+                    0 => t.saturating_sub(1),
+                    1 => t.saturating_add(2_000),
+                    2 => i64::MAX,
+                    3 => i64::MIN,
+                    _ => t.saturating_add((next() % 3) as i64),
+                };
+                b.push(t, (next() % 101) as u16, (next() % 81) as u16, 1);
+            }
+            let max_t = [i64::MIN, b.t[0].saturating_sub(1), b.t[0], b.t[0].saturating_add(1), i64::MIN + 1][case % 5];
+            let gap = [1_000, 0, i64::MAX][case % 3];
+            let want = reference(&b, max_t, gap, 100, 80);
+            let fast = batch_is_clean(&b, max_t, gap, 100, 80);
+            assert!(want || !fast, "case {case}: called clean, but is not: {b:?} from {max_t}");
+            // Sent to the exact pass too, where the rule lets them through: a step of more than
+            // i64::MAX without a gap limit, and a step from an event at i64::MIN (the rule's
+            // "no event yet").
+            if gap != i64::MAX && !b.t.contains(&i64::MIN) {
+                assert_eq!(fast, want, "case {case}: {b:?} from {max_t}");
+            }
+            if want { clean += 1 } else { unclean += 1 }
+        }
+        assert!(clean > 500 && unclean > 500, "{clean} clean, {unclean} unclean cases");
+    }
 
     #[test]
     fn a_32_bit_clock_keeps_increasing_across_its_wrap() {
