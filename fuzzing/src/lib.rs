@@ -93,7 +93,7 @@ fn scratch_path(file_name: &str) -> PathBuf {
 
 /// Decodes the whole file in batches, as `inspect` and `reconstruct` do.
 fn stream(path: &Path, format: Option<Format>) {
-    let Ok(mut s) = events::open_with(path, &OpenOptions { format, batch_events: 4096, ..OpenOptions::default() }) else { return };
+    let Ok(mut s) = events::open_with(path, &OpenOptions { format, batch_events: Some(4096), ..OpenOptions::default() }) else { return };
     let mut batch = EventBatch::default();
     while let Ok(true) = s.next_batch(&mut batch) {}
 }

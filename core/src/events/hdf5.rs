@@ -372,6 +372,13 @@ impl Decoder for Hdf5Decoder {
                 return Ok(false);
             }
         }
+        if self.buffered_pos == 0 && out.is_empty() && self.buffered.len() <= max {
+            // The whole slice fits the batch: hand it over (the batch's old buffers come back
+            // for the next slice) instead of copying 13 bytes an event.
+            std::mem::swap(out, &mut self.buffered);
+            self.buffered.clear();
+            return Ok(true);
+        }
         let end = (self.buffered_pos + max.max(1)).min(self.buffered.len());
         out.extend_from(&self.buffered, self.buffered_pos..end);
         self.buffered_pos = end;
@@ -380,6 +387,10 @@ impl Decoder for Hdf5Decoder {
 
     fn stats(&self) -> DecodeStats {
         self.stats
+    }
+
+    fn natural_batch(&self) -> usize {
+        SLICE_ROWS as usize
     }
 
     /// DSEC: `ms_to_idx[ms]` is the first event with `t >= ms * 1000` (file clock), so seeking

@@ -418,8 +418,9 @@ pub struct OpenOptions {
     pub geometry: Option<Geometry>,
     /// Options for text files.
     pub text: TextOptions,
-    /// Events per batch.
-    pub batch_events: usize,
+    /// Events per batch at most; `None` takes the format's own size: 65,536 events, or an
+    /// HDF5 reader's slice of 2^20 rows, which it then hands over without a copy.
+    pub batch_events: Option<usize>,
     /// Backward time steps up to this many microseconds are kept and counted (EVT3 streams
     /// interleave slightly out-of-order TIME_LOW words); larger steps are an error.
     pub time_jitter_tolerance_us: i64,
@@ -441,7 +442,7 @@ impl Default for OpenOptions {
             format: None,
             geometry: None,
             text: TextOptions::default(),
-            batch_events: DEFAULT_BATCH_EVENTS,
+            batch_events: None,
             time_jitter_tolerance_us: 1000,
             max_forward_gap_us: DEFAULT_MAX_FORWARD_GAP_US,
             strict: false,
@@ -457,6 +458,11 @@ trait Decoder: Send {
 
     /// Counters of skipped data so far.
     fn stats(&self) -> DecodeStats;
+
+    /// The batch size this decoder works in, used when the caller asks for none.
+    fn natural_batch(&self) -> usize {
+        DEFAULT_BATCH_EVENTS
+    }
 
     /// Moves near (at or before) the first event with `t >= t_us` if the format has an index;
     /// returns `Ok(false)` if it has none (the stream then scans forward).
@@ -679,10 +685,11 @@ pub fn open_with(path: impl AsRef<Path>, options: &OpenOptions) -> Result<EventS
     if let Some(g) = options.geometry {
         info.geometry = Some(g);
     }
+    let batch_events = options.batch_events.unwrap_or_else(|| decoder.natural_batch()).max(1);
     Ok(EventStream {
         info,
         decoder,
-        batch_events: options.batch_events.max(1),
+        batch_events,
         tolerance_us: options.time_jitter_tolerance_us.max(0),
         max_gap_us: options.max_forward_gap_us.max(1),
         max_t: i64::MIN,
