@@ -153,6 +153,16 @@ fn broken_hdf5_is_an_error() {
     assert!(e.contains("cut.h5"), "{e}");
 }
 
+/// The fuzzer's MVSEC finding: 8.6 KB whose events dataset claims 2^31 + 80 rows with a
+/// maximum of 80. It used to decode a slice of phantom fill-value rows (2.8 s under
+/// AddressSanitizer, past libFuzzer's time-out); now it is refused at open, as libhdf5 does.
+#[test]
+fn a_dataspace_larger_than_its_maximum_is_refused_at_open() {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fuzz/regressions/mvsec/timeout-dataspace-larger-than-its-maximum.h5");
+    let e = events::open_with(&p, &OpenOptions { format: Some(Format::Mvsec), ..Default::default() }).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(e.contains("timeout-dataspace-larger-than-its-maximum.h5") && e.contains("dimension 0 has size 2147483728 but its maximum is 80"), "{e}");
+}
+
 #[test]
 fn evt3_writer_round_trips() {
     let dir = tempfile::tempdir().unwrap();

@@ -269,7 +269,9 @@ struct Hdf5Decoder {
 pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn Decoder>)> {
     let file = open_file(path)?;
     let dataset = |name: &str| -> Result<Dataset> {
-        file.dataset(name).map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: name.into(), why: e.to_string() })
+        let ds = file.dataset(name).map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: name.into(), why: e.to_string() })?;
+        check_dataspace(&ds).map_err(|why| EventError::Hdf5 { path: path.to_path_buf(), dataset: format!("/{name}"), why })?;
+        Ok(ds)
     };
     let mut metadata = Vec::new();
     let geometry;
@@ -489,6 +491,21 @@ impl Hdf5Decoder {
         }
         self.pos = end;
         Ok(true)
+    }
+}
+
+/// A dataspace whose size exceeds its own maximum is corrupt (libhdf5 refuses to open it); the
+/// fuzzer found one claiming 2^31 rows in an 8 KB file, whose phantom rows were decoded as fill
+/// values before the stream's checks could stop it.
+fn check_dataspace(ds: &Dataset) -> std::result::Result<(), String> {
+    let Some(max) = ds.max_dims() else { return Ok(()) };
+    let shape = ds.shape();
+    if max.len() != shape.len() {
+        return Err(format!("dataspace of rank {} has {} maximum dimensions: the file is corrupt", shape.len(), max.len()));
+    }
+    match shape.iter().zip(max).position(|(&n, &m)| m != u64::MAX && n > m) {
+        Some(k) => Err(format!("dimension {k} has size {} but its maximum is {}: the file is corrupt", shape[k], max[k])),
+        None => Ok(()),
     }
 }
 
