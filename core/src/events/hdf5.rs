@@ -270,7 +270,7 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
     let file = open_file(path)?;
     let dataset = |name: &str| -> Result<Dataset> {
         let ds = file.dataset(name).map_err(|e| EventError::Hdf5 { path: path.to_path_buf(), dataset: name.into(), why: e.to_string() })?;
-        check_dataspace(&ds).map_err(|why| EventError::Hdf5 { path: path.to_path_buf(), dataset: format!("/{name}"), why })?;
+        check_dataspace(&ds).map_err(|why| EventError::Hdf5 { path: path.to_path_buf(), dataset: name.into(), why })?;
         Ok(ds)
     };
     let mut metadata = Vec::new();
@@ -375,10 +375,9 @@ impl Decoder for Hdf5Decoder {
             }
         }
         if self.buffered_pos == 0 && out.is_empty() && self.buffered.len() <= max {
-            // The whole slice fits the batch: hand it over (the batch's old buffers come back
-            // for the next slice) instead of copying 13 bytes an event.
+            // The whole slice fits the batch: hand it over (the batch's emptied buffers come
+            // back for the next slice) instead of copying 13 bytes an event.
             std::mem::swap(out, &mut self.buffered);
-            self.buffered.clear();
             return Ok(true);
         }
         let end = (self.buffered_pos + max.max(1)).min(self.buffered.len());
