@@ -163,6 +163,47 @@ fn a_dataspace_larger_than_its_maximum_is_refused_at_open() {
     assert!(e.contains("timeout-dataspace-larger-than-its-maximum.h5") && e.contains("dimension 0 has size 2147483728 but its maximum is 80"), "{e}");
 }
 
+/// A DSEC-layout file whose datasets were grown to 10 million rows but hold only their first
+/// 1,024 (what libhdf5 leaves when a writer extends its datasets before writing and is killed;
+/// the mvsec fuzzer's second time-out was such a file, 8.6 KB claiming 10 million rows): the
+/// stored events are read and the rows without storage are reported as the cut, not decoded
+/// as millions of fill-value events; with `strict` the cut is an error.
+#[cfg(feature = "hdf5-write")]
+#[test]
+fn hdf5_rows_without_storage_are_a_cut_not_phantom_events() {
+    use hdf5_metno as hdf5;
+    const STORED: usize = 1024;
+    const CLAIMED: usize = 10_000_000;
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("grown.h5");
+    {
+        let file = hdf5::File::create(&p).unwrap();
+        let g = file.create_group("events").unwrap();
+        macro_rules! column {
+            ($name:literal, $t:ty, $f:expr) => {{
+                let values: Vec<$t> = (0..STORED).map($f).collect();
+                let ds = g.new_dataset::<$t>().chunk(256).shape(0..).create($name).unwrap();
+                ds.resize(CLAIMED).unwrap();
+                ds.write_slice(&values, 0..STORED).unwrap();
+            }};
+        }
+        column!("x", u16, |i| (i % 640) as u16);
+        column!("y", u16, |i| (i % 480) as u16);
+        column!("p", u8, |i| (i % 2) as u8);
+        column!("t", u32, |i| 10 * i as u32);
+    }
+    assert!(std::fs::metadata(&p).unwrap().len() < 100_000);
+    let mut stream = events::open(&p).unwrap();
+    let got = stream.read_all().unwrap();
+    assert_eq!(got.len(), STORED);
+    assert_eq!(*got.t.last().unwrap(), 10 * (STORED as i64 - 1));
+    let cut = stream.truncation().unwrap_or_default().to_string();
+    assert!(cut.contains("claims 10000000 rows but only the first 1024 have storage"), "{cut}");
+    let strict = events::open_with(&p, &OpenOptions { strict: true, ..Default::default() }).and_then(|mut s| s.read_all());
+    let e = err_text(strict);
+    assert!(e.contains("grown.h5") && e.contains("only the first 1024 have storage"), "{e}");
+}
+
 #[test]
 fn evt3_writer_round_trips() {
     let dir = tempfile::tempdir().unwrap();

@@ -264,6 +264,9 @@ struct Hdf5Decoder {
     /// The slice read last, and how much of it has been handed out.
     buffered: EventBatch,
     buffered_pos: usize,
+    /// Rows the dataspace claims beyond `len` that have no storage behind them (a file cut
+    /// off mid-write, or a corrupt dataspace): reported as a cut once the stored rows are read.
+    rows_without_storage: u64,
 }
 
 pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn Decoder>)> {
@@ -335,15 +338,19 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
         }
         _ => unreachable!("hdf5::open called for {format}"),
     };
-    let len = cols[0].dataset.shape().first().copied().unwrap_or(0);
+    let claimed = cols[0].dataset.shape().first().copied().unwrap_or(0);
     for c in &cols[1..] {
         let n = c.dataset.shape().first().copied().unwrap_or(0);
-        if n != len {
-            return Err(EventError::Hdf5 { path: path.to_path_buf(), dataset: c.name.clone(), why: format!("{n} rows but {} has {len}", cols[0].name) });
+        if n != claimed {
+            return Err(EventError::Hdf5 { path: path.to_path_buf(), dataset: c.name.clone(), why: format!("{n} rows but {} has {claimed}", cols[0].name) });
         }
     }
+    let len = rows_with_storage(path, &cols, claimed)?;
     let t_seconds = cols[0].is_float();
     metadata.push(("events".into(), len.to_string()));
+    if len < claimed {
+        metadata.push(("rows_without_storage".into(), (claimed - len).to_string()));
+    }
     let info = StreamInfo { path: path.to_path_buf(), format, geometry, metadata };
     Ok((
         info,
@@ -359,8 +366,66 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
             stats: DecodeStats::default(),
             buffered: EventBatch::default(),
             buffered_pos: 0,
+            rows_without_storage: claimed - len,
         }),
     ))
+}
+
+/// Stored bytes may stand for this many times their size in rows before the chunks are
+/// counted: real event data compresses 2-10x (DSEC's Blosc zstd: about 3x), so only a file
+/// that claims far more than it holds pays for the count.
+const MAX_PLAIN_COMPRESSION: u64 = 64;
+
+/// The rows of the event columns that have storage behind them, `claimed` for every file
+/// that could hold its rows. HDF5 reads chunks that were never written as fill values, so a
+/// dataspace claiming 10 million rows in an 8 KB file (the mvsec fuzzer's second time-out)
+/// would otherwise be decoded as millions of phantom events before any check saw them; the
+/// work has to be bounded by the file, not by its header.
+fn rows_with_storage(path: &Path, cols: &[Column; 4], claimed: u64) -> Result<u64> {
+    let file_bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(u64::MAX);
+    let mut datasets: Vec<&Column> = Vec::new();
+    for c in cols {
+        if !datasets.iter().any(|d| d.dataset.address() == c.dataset.address()) {
+            datasets.push(c);
+        }
+    }
+    let row_bytes: u64 = datasets
+        .iter()
+        .map(|c| c.dataset.shape().iter().skip(1).product::<u64>().saturating_mul(dtype_size(c.dataset.dtype()).max(1) as u64))
+        .fold(0u64, u64::saturating_add);
+    if claimed.saturating_mul(row_bytes) <= file_bytes.saturating_mul(MAX_PLAIN_COMPRESSION) {
+        return Ok(claimed);
+    }
+    let mut rows = claimed;
+    for c in datasets {
+        let hdf5_error = |why: String| EventError::Hdf5 { path: path.to_path_buf(), dataset: c.name.clone(), why };
+        let Some(chunk) = c.dataset.chunks() else {
+            return Err(hdf5_error(format!(
+                "{claimed} rows of {row_bytes} bytes stored uncompressed do not fit a file of {file_bytes} bytes: the dataspace is corrupt"
+            )));
+        };
+        let chunk_rows = chunk.first().copied().unwrap_or(1).max(1) as u64;
+        let mut starts = Vec::new();
+        for stored in c.dataset.iter_chunks().map_err(|e| hdf5_error(e.to_string()))? {
+            let stored = stored.map_err(|e| hdf5_error(e.to_string()))?;
+            if let [first, rest @ ..] = stored.offsets()
+                && rest.iter().all(|&o| o == 0)
+            {
+                starts.push(*first);
+            }
+        }
+        starts.sort_unstable();
+        starts.dedup();
+        let mut prefix = 0;
+        for s in starts {
+            if s != prefix {
+                break;
+            }
+            prefix = (s + chunk_rows).min(claimed);
+        }
+        rows = rows.min(prefix);
+    }
+    Ok(rows)
 }
 
 impl Decoder for Hdf5Decoder {
@@ -415,6 +480,18 @@ impl Hdf5Decoder {
     fn fill(&mut self) -> Result<bool> {
         let out = &mut self.buffered;
         if self.pos >= self.len {
+            if self.rows_without_storage > 0 {
+                let missing = std::mem::take(&mut self.rows_without_storage);
+                return Err(EventError::Truncated {
+                    path: self.path.clone(),
+                    format: self.format,
+                    why: format!(
+                        "the events' dataspace claims {} rows but only the first {} have storage in the file (cut off mid-write?); the {missing} rows after them were not read",
+                        self.len + missing,
+                        self.len
+                    ),
+                });
+            }
             return Ok(false);
         }
         let end = (self.pos + SLICE_ROWS).min(self.len);
