@@ -163,6 +163,16 @@ fn a_dataspace_larger_than_its_maximum_is_refused_at_open() {
     assert!(e.contains("timeout-dataspace-larger-than-its-maximum.h5") && e.contains("dimension 0 has size 2147483728 but its maximum is 80"), "{e}");
 }
 
+/// The fuzzer's third MVSEC finding: a 3.8 KB file whose events dataset holds 80 fixed-length
+/// strings of 1.9 GB each. The HDF5 reader allocated them (155 GB) before any conversion to a
+/// number could fail; now a column that is not a number is refused at open.
+#[test]
+fn an_event_column_that_is_not_a_number_is_refused_at_open() {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fuzz/regressions/mvsec/oom-a-column-of-1.9-gb-strings.h5");
+    let e = err_text(decode_as(&p, Format::Mvsec));
+    assert!(e.contains("oom-a-column-of-1.9-gb-strings.h5") && e.contains("event columns hold integers or floating-point numbers"), "{e}");
+}
+
 /// A DSEC-layout file whose datasets were grown to 10 million rows but hold only their first
 /// 1,024 (what libhdf5 leaves when a writer extends its datasets before writing and is killed;
 /// the mvsec fuzzer's second time-out was such a file, 8.6 KB claiming 10 million rows): the

@@ -111,6 +111,18 @@ fn dtype_size(dtype: &Datatype) -> usize {
     }
 }
 
+/// Integers, floats and enums over them, of at most 8 bytes: what an event column can hold. The
+/// mvsec fuzzer found a file whose column was a 1.9 GB fixed-length string, which the reader
+/// allocated for every row (155 GB) before any conversion could fail.
+fn is_number(dtype: &Datatype) -> bool {
+    match dtype {
+        Datatype::FixedPoint { size, .. } => (1..=8).contains(size),
+        Datatype::FloatingPoint { size, .. } => matches!(size, 4 | 8),
+        Datatype::Enum { base, .. } => is_number(base),
+        _ => false,
+    }
+}
+
 impl H5Type for AnyInt {
     fn hdf5_type() -> Datatype {
         i64::hdf5_type()
@@ -338,6 +350,15 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
         }
         _ => unreachable!("hdf5::open called for {format}"),
     };
+    for c in &cols {
+        if !is_number(c.dataset.dtype()) {
+            return Err(EventError::Hdf5 {
+                path: path.to_path_buf(),
+                dataset: c.name.clone(),
+                why: format!("elements of type {:?}: event columns hold integers or floating-point numbers of at most 8 bytes", c.dataset.dtype()),
+            });
+        }
+    }
     let claimed = cols[0].dataset.shape().first().copied().unwrap_or(0);
     for c in &cols[1..] {
         let n = c.dataset.shape().first().copied().unwrap_or(0);
