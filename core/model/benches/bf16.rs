@@ -1,5 +1,6 @@
 //! The bf16 kernels against f32 on the shapes of VGGT-1B at 2 x 518 x 518 (2,748 tokens of
-//! width 1,024): the four Linear layers of a block, and one global attention (16 heads).
+//! width 1,024): the four Linear layers of a block, and one global attention (16 heads) in f32
+//! (candle's ops in query tiles, and the flash kernel) and, with AMX, bf16.
 //!
 //! `cargo bench -p evrecon-model --bench bf16`. Threads: rayon's default (RAYON_NUM_THREADS).
 
@@ -41,18 +42,30 @@ fn main() {
         let flop = 2.0 * (tokens * k * n) as f64;
         println!("| {name} | {:.1} | {:.1} | {:.2}x | {:.0} |", f32_s * 1e3, bf16_s * 1e3, f32_s / bf16_s, flop / bf16_s / 1e9);
     }
+    let (heads, d) = (16, 64);
+    let q = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
+    let k = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
+    let v = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
+    let flop = 4.0 * (heads * tokens * tokens * d) as f64;
+    let composed_s = best_of(3, || {
+        let _ = evrecon_model::layers::attention_composed(&q, &k, &v).unwrap();
+    });
+    let [qs, ks, vs] = [&q, &k, &v].map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    let mut out = vec![0f32; qs.len()];
+    let flash_s = best_of(3, || evrecon_model::flash::attention(&qs, &ks, &vs, (heads, tokens, d), 0.125, &mut out));
+    println!();
+    println!("| global attention, 16 heads x 64, {tokens} tokens | ms | GFLOP/s |");
+    println!("|---|---|---|");
+    println!("| f32, candle ops in query tiles of {} | {:.1} | {:.0} |", evrecon_model::layers::QUERY_TILE, composed_s * 1e3, flop / composed_s / 1e9);
+    println!(
+        "| f32 flash ({} x {} blocks) | {:.1} | {:.0} |",
+        evrecon_model::flash::QUERY_BLOCK,
+        evrecon_model::flash::KEY_BLOCK,
+        flash_s * 1e3,
+        flop / flash_s / 1e9
+    );
     if bf16::attention_available() {
-        let (heads, d) = (16, 64);
-        let q = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
-        let k = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
-        let f32_s = best_of(3, || {
-            let _ = evrecon_model::layers::attention(&q, &k, &v).unwrap();
-        });
-        let [qs, ks, vs] = [&q, &k, &v].map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-        let mut out = vec![0f32; qs.len()];
         let bf16_s = best_of(3, || bf16::attention(&qs, &ks, &vs, (heads, tokens, d), 0.125, &mut out));
-        let flop = 4.0 * (heads * tokens * tokens * d) as f64;
-        println!("| global attention, 16 heads x 64 | {:.1} | {:.1} | {:.2}x | {:.0} |", f32_s * 1e3, bf16_s * 1e3, f32_s / bf16_s, flop / bf16_s / 1e9);
+        println!("| bf16 flash on AMX | {:.1} | {:.0} |", bf16_s * 1e3, flop / bf16_s / 1e9);
     }
 }

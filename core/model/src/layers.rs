@@ -1,7 +1,7 @@
 //! Transformer building blocks shared by the DINOv2 patch embed, the aggregator and the camera
-//! trunk: Linear (with optional unmerged LoRA), LayerNorm, MLP, attention (QK-norm, 2D RoPE,
-//! query-tiled so long global sequences never materialise all score matrices), LayerScale and
-//! the pre-norm block. Module and key names follow the reference exactly.
+//! trunk: Linear (with optional unmerged LoRA), LayerNorm, MLP, attention (QK-norm, 2D RoPE;
+//! flash-style at inference, query-tiled in training graphs, so long global sequences never
+//! materialise all score matrices), LayerScale and the pre-norm block. Module and key names follow the reference exactly.
 
 use std::sync::Arc;
 
@@ -303,9 +303,22 @@ fn softmax_last_dim(s: &Tensor) -> Result<Tensor> {
 /// `QUERY_TILE x N` floats (15,672 tokens -> 64 MB at 1024 rows).
 pub const QUERY_TILE: usize = 1024;
 
-/// Softmax attention `softmax(q k^T / sqrt(d)) v` for (B, H, N, D) tensors, computed in query
-/// tiles per (batch, head) so memory stays `O(tile x N)` instead of `O(H x N^2)`.
+/// Softmax attention `softmax(q k^T / sqrt(d)) v` for (B, H, N, D) tensors. At inference on the
+/// CPU, flash style ([`crate::flash::attention`]: no score block beyond 64 x 256); in a training
+/// graph (candle's autograd needs the composed ops), in query tiles per (batch, head) so memory
+/// stays `O(tile x N)` instead of `O(H x N^2)`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let inference = !(q.track_op() || k.track_op() || v.track_op());
+    if inference && q.dtype() == DType::F32 && q.device().is_cpu() {
+        return q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v.contiguous()?, &FlashAttention { bf16: false });
+    }
+    attention_composed(q, k, v)
+}
+
+/// [`attention`] from candle's differentiable ops, in query tiles per (batch, head): what
+/// training graphs run (and the f32 inference path before the flash kernel, kept comparable in
+/// the `bf16` bench).
+pub fn attention_composed(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let (b, h, n, d) = q.dims4()?;
     let scale = 1.0 / (d as f64).sqrt();
     let q = (q * scale)?;
@@ -397,7 +410,7 @@ impl Attention {
         }
         let inference = !(q.track_op() || k.track_op() || v.track_op());
         let o = if self.bf16 && inference && q.dtype() == DType::F32 && q.device().is_cpu() {
-            q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v, &Bf16Attention)?
+            q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v, &FlashAttention { bf16: true })?
         } else {
             attention(&q, &k, &v)? // (B, H, N, D)
         };
@@ -406,27 +419,35 @@ impl Attention {
     }
 }
 
-/// The custom op of the bf16 flash attention over (B, H, N, D) f32 tensors.
-struct Bf16Attention;
+/// The custom op of the flash attentions over (B, H, N, D) f32 tensors: bf16 products on AMX
+/// ([`crate::bf16::attention`]) or f32 ([`crate::flash::attention`]).
+struct FlashAttention {
+    bf16: bool,
+}
 
-impl CustomOp3 for Bf16Attention {
+impl CustomOp3 for FlashAttention {
     fn name(&self) -> &'static str {
-        "bf16-flash-attention"
+        if self.bf16 { "bf16-flash-attention" } else { "f32-flash-attention" }
     }
 
     fn cpu_fwd(&self, q: &CpuStorage, lq: &Layout, k: &CpuStorage, lk: &Layout, v: &CpuStorage, lv: &Layout) -> Result<(CpuStorage, Shape)> {
         fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-            let CpuStorage::F32(data) = s else { candle_core::bail!("bf16 attention takes f32 input") };
-            let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("bf16 attention takes contiguous input") };
+            let CpuStorage::F32(data) = s else { candle_core::bail!("flash attention takes f32 input") };
+            let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("flash attention takes contiguous input") };
             Ok(&data[start..end])
         }
         let (b, h, n, d) = lq.shape().dims4()?;
         if lk.shape() != lq.shape() || lv.shape() != lq.shape() {
-            candle_core::bail!("bf16 attention: q {:?}, k {:?}, v {:?} differ", lq.shape(), lk.shape(), lv.shape());
+            candle_core::bail!("flash attention: q {:?}, k {:?}, v {:?} differ", lq.shape(), lk.shape(), lv.shape());
         }
         let (q, k, v) = (slice(q, lq)?, slice(k, lk)?, slice(v, lv)?);
         let mut out = vec![0f32; q.len()];
-        crate::bf16::attention(q, k, v, (b * h, n, d), 1.0 / (d as f32).sqrt(), &mut out);
+        let scale = 1.0 / (d as f32).sqrt();
+        if self.bf16 {
+            crate::bf16::attention(q, k, v, (b * h, n, d), scale, &mut out);
+        } else {
+            crate::flash::attention(q, k, v, (b * h, n, d), scale, &mut out);
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, h, n, d))))
     }
 }

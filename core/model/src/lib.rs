@@ -12,6 +12,7 @@ pub mod camera_head;
 pub mod config;
 pub mod dino;
 pub mod dpt;
+pub mod flash;
 pub mod geometry;
 pub mod layers;
 pub mod preprocess;

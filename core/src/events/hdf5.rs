@@ -350,22 +350,7 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
         }
         _ => unreachable!("hdf5::open called for {format}"),
     };
-    for c in &cols {
-        if !is_number(c.dataset.dtype()) {
-            return Err(EventError::Hdf5 {
-                path: path.to_path_buf(),
-                dataset: c.name.clone(),
-                why: format!("elements of type {:?}: event columns hold integers or floating-point numbers of at most 8 bytes", c.dataset.dtype()),
-            });
-        }
-    }
-    let claimed = cols[0].dataset.shape().first().copied().unwrap_or(0);
-    for c in &cols[1..] {
-        let n = c.dataset.shape().first().copied().unwrap_or(0);
-        if n != claimed {
-            return Err(EventError::Hdf5 { path: path.to_path_buf(), dataset: c.name.clone(), why: format!("{n} rows but {} has {claimed}", cols[0].name) });
-        }
-    }
+    let claimed = check_columns(path, &cols)?;
     let len = rows_with_storage(path, &cols, claimed)?;
     let t_seconds = cols[0].is_float();
     metadata.push(("events".into(), len.to_string()));
@@ -392,9 +377,30 @@ pub(crate) fn open(path: &Path, format: Format) -> Result<(StreamInfo, Box<dyn D
     ))
 }
 
+/// The rows of the four event columns, checked to be numbers and of one length.
+fn check_columns(path: &Path, cols: &[Column; 4]) -> Result<u64> {
+    for c in cols {
+        if !is_number(c.dataset.dtype()) {
+            return Err(EventError::Hdf5 {
+                path: path.to_path_buf(),
+                dataset: c.name.clone(),
+                why: format!("elements of type {:?}: event columns hold integers or floating-point numbers of at most 8 bytes", c.dataset.dtype()),
+            });
+        }
+    }
+    let claimed = cols[0].dataset.shape().first().copied().unwrap_or(0);
+    for c in &cols[1..] {
+        let n = c.dataset.shape().first().copied().unwrap_or(0);
+        if n != claimed {
+            return Err(EventError::Hdf5 { path: path.to_path_buf(), dataset: c.name.clone(), why: format!("{n} rows but {} has {claimed}", cols[0].name) });
+        }
+    }
+    Ok(claimed)
+}
+
 /// Stored bytes may stand for this many times their size in rows before the chunks are
-/// counted: real event data compresses 2-10x (DSEC's Blosc zstd: about 3x), so only a file
-/// that claims far more than it holds pays for the count.
+/// counted: real event data compresses a few times (the shared DSEC-layout file, Blosc zstd:
+/// 4.5x), so only a file that claims far more than it holds pays for the count.
 const MAX_PLAIN_COMPRESSION: u64 = 64;
 
 /// The rows of the event columns that have storage behind them, `claimed` for every file

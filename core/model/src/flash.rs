@@ -1,0 +1,283 @@
+//! f32 softmax attention, flash style (issue 18): per head and block of [`QUERY_BLOCK`]
+//! queries, the keys pass in blocks of [`KEY_BLOCK`] with an online softmax (running maximum
+//! and sum), so no score block beyond 64 x 256 floats (64 KB, in L2) exists whatever the
+//! sequence length — the 24-frame chunk's 15,672 tokens included. The two products of a step go
+//! through gemm's f32 kernels (one thread each; the blocks run in parallel on rayon) and the
+//! exponentials through a polynomial that the compiler vectorises (AVX2 + FMA where the CPU
+//! has them), where candle's softmax calls libm's `expf` once a score.
+//!
+//! Written here rather than taken from a crate: candle's CPU backend has no fused attention,
+//! and the flash-attention crates are CUDA kernels.
+
+use rayon::prelude::*;
+
+/// Queries per task.
+pub const QUERY_BLOCK: usize = 64;
+/// Keys per step of the online softmax.
+pub const KEY_BLOCK: usize = 256;
+
+/// `softmax(scale q k^T) v` for contiguous `(heads, n, d)` buffers, written to `out` (same
+/// shape). Each output row is computed in the same order whatever the number of threads.
+///
+/// # Panics
+/// On buffers that are not `heads * n * d` long.
+pub fn attention(q: &[f32], k: &[f32], v: &[f32], (heads, n, d): (usize, usize, usize), scale: f32, out: &mut [f32]) {
+    for (name, len) in [("q", q.len()), ("k", k.len()), ("v", v.len()), ("out", out.len())] {
+        assert_eq!(len, heads * n * d, "{name} is not (heads, n, d)");
+    }
+    if heads == 0 || n == 0 || d == 0 {
+        return;
+    }
+    let exp = Exp::best();
+    let tasks = out.par_chunks_mut(n * d).enumerate().flat_map(|(h, head)| head.par_chunks_mut(QUERY_BLOCK * d).enumerate().map(move |(qb, o)| (h, qb, o)));
+    tasks.for_each_init(
+        || vec![0f32; QUERY_BLOCK * KEY_BLOCK + 2 * QUERY_BLOCK],
+        |scratch, (h, qb, o)| {
+            let rows = o.len() / d;
+            let head = h * n * d;
+            let q0 = head + qb * QUERY_BLOCK * d;
+            let heads_keys = (&k[head..head + n * d], &v[head..head + n * d]);
+            query_block(&q[q0..q0 + rows * d], heads_keys, (rows, n, d), scale, exp, scratch, o);
+        },
+    );
+}
+
+/// One block of `rows` queries against all `n` keys of their head.
+fn query_block(q: &[f32], (k, v): (&[f32], &[f32]), (rows, n, d): (usize, usize, usize), scale: f32, exp: Exp, scratch: &mut [f32], out: &mut [f32]) {
+    let (scores, rest) = scratch.split_at_mut(QUERY_BLOCK * KEY_BLOCK);
+    let (max, sum) = rest.split_at_mut(QUERY_BLOCK);
+    max[..rows].fill(f32::NEG_INFINITY);
+    sum[..rows].fill(0.0);
+    out.fill(0.0);
+    for k0 in (0..n).step_by(KEY_BLOCK) {
+        let keys = KEY_BLOCK.min(n - k0);
+        let s = &mut scores[..rows * keys];
+        // SAFETY: s is rows x keys row-major; q is rows x d row-major; the rhs is the key block
+        // read transposed in place (element (depth i, key j) at k[(k0 + j) * d + i]), all
+        // inside the slices above, which outlive the call; dst is not read (read_dst false).
+        unsafe {
+            gemm::gemm(
+                rows,
+                keys,
+                d,
+                s.as_mut_ptr(),
+                1,
+                keys as isize,
+                false,
+                q.as_ptr(),
+                1,
+                d as isize,
+                k[k0 * d..].as_ptr(),
+                d as isize,
+                1,
+                0.0,
+                scale,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        for r in 0..rows {
+            let row = &mut s[r * keys..(r + 1) * keys];
+            let new_max = max[r].max(row_max(row));
+            // exp(-inf) = 0 on the first block, where out and sum are still 0.
+            let correction = (max[r] - new_max).exp();
+            let row_sum = exp.shifted(row, new_max);
+            sum[r] = sum[r] * correction + row_sum;
+            if correction != 1.0 {
+                out[r * d..(r + 1) * d].iter_mut().for_each(|o| *o *= correction);
+            }
+            max[r] = new_max;
+        }
+        // SAFETY: out is rows x d, s rows x keys and the value block keys x d, all row-major
+        // inside the slices above; out is read and accumulated into (alpha 1, beta 1).
+        unsafe {
+            gemm::gemm(
+                rows,
+                d,
+                keys,
+                out.as_mut_ptr(),
+                1,
+                d as isize,
+                true,
+                s.as_ptr(),
+                1,
+                keys as isize,
+                v[k0 * d..].as_ptr(),
+                1,
+                d as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+    }
+    for (r, row) in out.chunks_exact_mut(d).enumerate() {
+        let inverse = 1.0 / sum[r];
+        row.iter_mut().for_each(|o| *o *= inverse);
+    }
+}
+
+/// The largest value (NaN-free input assumed; a NaN score gives a NaN row either way), in eight
+/// lanes so that it vectorises.
+fn row_max(row: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let chunks = row.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (l, x) in lanes.iter_mut().zip(c) {
+            *l = if *x > *l { *x } else { *l };
+        }
+    }
+    tail.iter().chain(&lanes).fold(f32::NEG_INFINITY, |a, &b| if b > a { b } else { a })
+}
+
+/// Which build of the exponential loop runs (chosen once per call by CPU feature detection).
+#[derive(Clone, Copy, Debug)]
+enum Exp {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2Fma,
+}
+
+impl Exp {
+    fn best() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            return Exp::Avx2Fma;
+        }
+        Exp::Portable
+    }
+
+    /// `row[j] = exp(row[j] - shift)`, returning their sum.
+    fn shifted(self, row: &mut [f32], shift: f32) -> f32 {
+        match self {
+            Exp::Portable => exp_shifted(row, shift),
+            // SAFETY: chosen only where the CPU reports AVX2 and FMA.
+            #[cfg(target_arch = "x86_64")]
+            Exp::Avx2Fma => unsafe { exp_shifted_avx2_fma(row, shift) },
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_shifted_avx2_fma(row: &mut [f32], shift: f32) -> f32 {
+    exp_shifted(row, shift)
+}
+
+#[inline(always)]
+fn exp_shifted(row: &mut [f32], shift: f32) -> f32 {
+    row.iter_mut().for_each(|x| *x = exp_poly(*x - shift));
+    let mut lanes = [0f32; 8];
+    let chunks = row.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (l, x) in lanes.iter_mut().zip(c) {
+            *l += *x;
+        }
+    }
+    lanes.iter().chain(tail).sum()
+}
+
+/// `e^x` for `x <= 0` (the softmax's shifted scores) to within 2 ulp: Cephes' `expf`,
+/// `x = m ln 2 + r` with `|r| <= ln 2 / 2`, `e^r` by a degree-6 polynomial, `2^m` built in the
+/// exponent bits. Below -87.3 (where `e^x` leaves f32's normal range) it returns 2^-126 times
+/// a value under 1, which is 0 to the softmax.
+#[inline(always)]
+fn exp_poly(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.336_55, 0.0);
+    let m = (x * LOG2E + 0.5).floor();
+    let r = x - m * LN2_HI - m * LN2_LO;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_2e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 0.166_666_65;
+    p = p * r + 0.5;
+    let e_r = p * r * r + r + 1.0;
+    e_r * f32::from_bits(((m as i32 + 127) as u32) << 23)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    fn reference(q: &[f32], k: &[f32], v: &[f32], heads: usize, n: usize, d: usize, scale: f32) -> Vec<f32> {
+        let mut out = vec![0f32; heads * n * d];
+        for h in 0..heads {
+            let at = |t: &[f32], i: usize, j: usize| t[h * n * d + i * d + j] as f64;
+            for i in 0..n {
+                let s: Vec<f64> = (0..n).map(|j| (0..d).map(|c| at(q, i, c) * at(k, j, c)).sum::<f64>() * scale as f64).collect();
+                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let p: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                let z: f64 = p.iter().sum();
+                for c in 0..d {
+                    out[h * n * d + i * d + c] = ((0..n).map(|j| p[j] * at(v, j, c)).sum::<f64>() / z) as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn noise(len: usize, seed: u64, amplitude: f32) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (0..len)
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * amplitude
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_polynomial_exponential_is_within_two_ulp_of_libm() {
+        let mut worst = 0f32;
+        for i in 0..=200_000 {
+            let x = -87.0 * i as f32 / 200_000.0;
+            let (got, want) = (exp_poly(x), x.exp());
+            worst = worst.max(((got - want) / want).abs());
+        }
+        assert!(worst < 2.5e-7, "relative error {worst}");
+        assert_eq!(exp_poly(0.0), 1.0);
+        assert!(exp_poly(-1e4) < 1.2e-38);
+    }
+
+    /// Sequence lengths below, at and across block edges (a partial key block, a partial query
+    /// block), scores large enough that the running maximum moves between key blocks.
+    #[test]
+    fn flash_attention_matches_softmax_attention_in_f64() {
+        for (heads, n, d, amplitude) in [(1, 1, 8, 1.0), (2, 63, 16, 1.0), (3, 300, 64, 2.0), (1, 700, 32, 4.0)] {
+            let (q, k, v) = (noise(heads * n * d, 1, amplitude), noise(heads * n * d, 2, amplitude), noise(heads * n * d, 3, 1.0));
+            let scale = 1.0 / (d as f32).sqrt();
+            let mut out = vec![0f32; heads * n * d];
+            attention(&q, &k, &v, (heads, n, d), scale, &mut out);
+            let want = reference(&q, &k, &v, heads, n, d, scale);
+            let worst = out.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            // f32 sums of up to 700 terms against f64: a few units of 1e-6.
+            assert!(worst < 5e-6, "heads {heads} n {n} d {d}: max error {worst}");
+        }
+    }
+
+    #[test]
+    fn every_thread_count_gives_the_same_bits() {
+        let (heads, n, d) = (2, 530, 64);
+        let (q, k, v) = (noise(heads * n * d, 4, 2.0), noise(heads * n * d, 5, 2.0), noise(heads * n * d, 6, 1.0));
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let mut out = vec![0f32; heads * n * d];
+            pool.install(|| attention(&q, &k, &v, (heads, n, d), 0.125, &mut out));
+            out
+        };
+        assert_eq!(run(1), run(3));
+    }
+}
