@@ -1,7 +1,8 @@
 //! Transformer building blocks shared by the DINOv2 patch embed, the aggregator and the camera
 //! trunk: Linear (with optional unmerged LoRA), LayerNorm, MLP, attention (QK-norm, 2D RoPE;
 //! flash-style at inference, query-tiled in training graphs, so long global sequences never
-//! materialise all score matrices), LayerScale and the pre-norm block. Module and key names follow the reference exactly.
+//! materialise all score matrices), LayerScale and the pre-norm block. Module and key names
+//! follow the reference exactly.
 
 use std::sync::Arc;
 
@@ -309,7 +310,8 @@ pub const QUERY_TILE: usize = 1024;
 /// stays `O(tile x N)` instead of `O(H x N^2)`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let inference = !(q.track_op() || k.track_op() || v.track_op());
-    if inference && q.dtype() == DType::F32 && q.device().is_cpu() {
+    let self_attention = q.dims() == k.dims() && k.dims() == v.dims();
+    if inference && self_attention && q.dtype() == DType::F32 && q.device().is_cpu() {
         return q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v.contiguous()?, &FlashAttention { bf16: false });
     }
     attention_composed(q, k, v)
