@@ -3,8 +3,9 @@
 //! and sum), so no score block beyond 64 x 256 floats (64 KB, in L2) exists whatever the
 //! sequence length — the 24-frame chunk's 15,672 tokens included. The two products of a step go
 //! through gemm's f32 kernels (one thread each; the blocks run in parallel on rayon) and the
-//! exponentials through a polynomial that the compiler vectorises (AVX2 + FMA where the CPU
-//! has them), where candle's softmax calls libm's `expf` once a score.
+//! exponentials through [`crate::bf16::exp_nonpositive`], a polynomial that the compiler
+//! vectorises (built for AVX2 + FMA where the CPU has them), where candle's softmax calls
+//! libm's `expf` once a score.
 //!
 //! Written here rather than taken from a crate: candle's CPU backend has no fused attention,
 //! and the flash-attention crates are CUDA kernels.
@@ -172,7 +173,7 @@ unsafe fn exp_shifted_avx2_fma(row: &mut [f32], shift: f32) -> f32 {
 
 #[inline(always)]
 fn exp_shifted(row: &mut [f32], shift: f32) -> f32 {
-    row.iter_mut().for_each(|x| *x = exp_poly(*x - shift));
+    row.iter_mut().for_each(|x| *x = crate::bf16::exp_nonpositive(*x - shift));
     let mut lanes = [0f32; 8];
     let chunks = row.chunks_exact(8);
     let tail = chunks.remainder();
@@ -182,28 +183,6 @@ fn exp_shifted(row: &mut [f32], shift: f32) -> f32 {
         }
     }
     lanes.iter().chain(tail).sum()
-}
-
-/// `e^x` for `x <= 0` (the softmax's shifted scores) to within 2 ulp: Cephes' `expf`,
-/// `x = m ln 2 + r` with `|r| <= ln 2 / 2`, `e^r` by a degree-6 polynomial, `2^m` built in the
-/// exponent bits. Below -87.3 (where `e^x` leaves f32's normal range) it returns 2^-126 times
-/// a value under 1, which is 0 to the softmax.
-#[inline(always)]
-fn exp_poly(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.clamp(-87.336_55, 0.0);
-    let m = (x * LOG2E + 0.5).floor();
-    let r = x - m * LN2_HI - m * LN2_LO;
-    let mut p = 1.987_569_1e-4_f32;
-    p = p * r + 1.398_2e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 0.166_666_65;
-    p = p * r + 0.5;
-    let e_r = p * r * r + r + 1.0;
-    e_r * f32::from_bits(((m as i32 + 127) as u32) << 23)
 }
 
 #[cfg(test)]
@@ -237,19 +216,6 @@ mod tests {
                 ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * amplitude
             })
             .collect()
-    }
-
-    #[test]
-    fn the_polynomial_exponential_is_within_two_ulp_of_libm() {
-        let mut worst = 0f32;
-        for i in 0..=200_000 {
-            let x = -87.0 * i as f32 / 200_000.0;
-            let (got, want) = (exp_poly(x), x.exp());
-            worst = worst.max(((got - want) / want).abs());
-        }
-        assert!(worst < 2.5e-7, "relative error {worst}");
-        assert_eq!(exp_poly(0.0), 1.0);
-        assert!(exp_poly(-1e4) < 1.2e-38);
     }
 
     /// Sequence lengths below, at and across block edges (a partial key block, a partial query
