@@ -178,6 +178,12 @@ pub struct DistillArgs {
     /// starts silent, so the first step computes what the teacher does.
     #[arg(long, default_value_t = 0)]
     pub camera_patch_pool: usize,
+    /// Give the student a learned embedding of each frame's place in its sequence, for
+    /// sequences of up to this many frames (0: none, the teacher's layout; needs --full):
+    /// VGGT reads views as an unordered set, and event windows that look alike otherwise get
+    /// one pose. Starts silent; `reconstruct` then refuses chunks longer than this.
+    #[arg(long, default_value_t = 0)]
+    pub frame_time_embed: usize,
     /// CMFM confidence regulariser alpha.
     #[arg(long, default_value_t = 0.2)]
     pub conf_alpha: f64,

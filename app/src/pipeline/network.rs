@@ -67,6 +67,13 @@ pub fn run_network(
     if representation.channels() != 3 {
         return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", representation.name())));
     }
+    let known_frames = model.config.aggregator.frame_time_embed;
+    if known_frames > 0 && s.chunk > known_frames {
+        return Err(user_error(format!(
+            "--chunk {}: this model knows the times of at most {known_frames} frames in a sequence (aggregator.frame_time_embed); give --chunk {known_frames} or fewer",
+            s.chunk
+        )));
+    }
     let EventInput { mut stream, sensor, camera, gap_policy } = events;
     let patch = model.config.patch_size as u32;
     let (width, height) = match &s.resolution {

@@ -91,6 +91,15 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
         config.camera_head.patch_pool_heads = args.camera_patch_pool;
         config.validate().map_err(|e| user_error(format!("--camera-patch-pool {}: {e}", args.camera_patch_pool)))?;
     }
+    if args.frame_time_embed > 0 {
+        if !args.full {
+            return Err(user_error("--frame-time-embed: the embedding is new weights, which LoRA does not train; give --full too"));
+        }
+        if args.frame_time_embed < run.frames {
+            return Err(user_error(format!("--frame-time-embed {} is shorter than the training sequences (--frames {})", args.frame_time_embed, run.frames)));
+        }
+        config.aggregator.frame_time_embed = args.frame_time_embed;
+    }
     let data = load_recordings(&run.data, &config, run.window_ms, run.repr)?;
     let weights_path = args.teacher.join(WEIGHTS_FILE);
     // The student: a trainable copy of the teacher (full) or the teacher plus LoRA variables.

@@ -21,6 +21,8 @@ pub struct Aggregator {
     pub patch_embed: DinoVisionTransformer,
     camera_token: Tensor,
     register_token: Tensor,
+    /// [1, T, 1, C] when the config has `frame_time_embed` T.
+    frame_time: Option<Tensor>,
     /// Frame-attention blocks.
     pub frame_blocks: Vec<Block>,
     /// Global-attention blocks.
@@ -61,6 +63,7 @@ impl Aggregator {
             patch_embed: DinoVisionTransformer::new(cfg, vb.pp("patch_embed"))?,
             camera_token: vb.get((1, 2, 1, c), "camera_token")?,
             register_token: vb.get((1, 2, a.num_register_tokens, c), "register_token")?,
+            frame_time: (a.frame_time_embed > 0).then(|| vb.get((1, a.frame_time_embed, 1, c), "frame_time_embed")).transpose()?,
             frame_blocks: blocks("frame_blocks")?,
             global_blocks: blocks("global_blocks")?,
             patch: cfg.patch_size,
@@ -113,6 +116,16 @@ impl Aggregator {
         let special = special.unsqueeze(0)?.broadcast_as((b, s, 1 + self.registers, c))?.reshape((b * s, 1 + self.registers, c))?;
         let mut tokens = Tensor::cat(&[&special, patches], 1)?.contiguous()?; // (B*S, P', C)
         let pp = p + 1 + self.registers;
+        if let Some(time) = &self.frame_time {
+            let known = time.dim(1)?;
+            if s > known {
+                candle_core::bail!(
+                    "this model knows the times of at most {known} frames (aggregator.frame_time_embed) and was given a sequence of {s}; use chunks of at most {known} frames"
+                );
+            }
+            let time = time.narrow(1, 0, s)?.to_dtype(tokens.dtype())?;
+            tokens = tokens.reshape((b, s, pp, c))?.broadcast_add(&time)?.reshape((b * s, pp, c))?;
+        }
         let (h, w) = (hh / self.patch, ww / self.patch);
         let rope = if self.rope_freq > 0.0 {
             let mut pos = vec![(0u32, 0u32); 1 + self.registers];

@@ -69,6 +69,15 @@ pub struct AggregatorConfig {
     /// RoPE base frequency (<= 0 disables RoPE).
     #[serde(default = "rope_freq")]
     pub rope_freq: f64,
+    /// Frames a learned per-frame time embedding covers (key `aggregator.frame_time_embed`,
+    /// [1, T, 1, C], added to every token of frame i before the first block); 0: none,
+    /// VGGT's layout. evrecon's own addition: VGGT reads an unordered set of views, so
+    /// nothing but content tells frames 1..S-1 apart, and a small model on event frames, which
+    /// look alike from one 50 ms window to the next, gave them all one pose. An event stream is
+    /// ordered, so the time of each window is known and is given. Sequences longer than T
+    /// frames are refused.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub frame_time_embed: usize,
 }
 
 /// Camera head.
@@ -233,6 +242,7 @@ impl VggtConfig {
                 aa_block_size: 1,
                 qk_norm: true,
                 rope_freq: 100.0,
+                frame_time_embed: 0,
             },
             camera_head: CameraHeadConfig {
                 trunk_depth: 4,

@@ -407,3 +407,43 @@ fn camera_patch_pooling_starts_silent_and_trains() {
     let n = check_term("camera", &vars, &eval);
     assert!(n >= 3, "camera through the pooling: only {n} entries had a gradient to compare");
 }
+
+/// The frame-time embedding (`frame_time_embed`) starts silent on weights without it; once
+/// trained it gives identical frames different poses (VGGT alone cannot: nothing but content
+/// tells frames 1..S-1 apart), the camera loss's gradients through it match finite
+/// differences, and a sequence longer than it knows is refused.
+#[test]
+fn frame_time_embedding_starts_silent_orders_frames_and_trains() {
+    let cfg = tiny_config();
+    let base = TrainableModel::init(&cfg, 5, DType::F64, &Device::Cpu).unwrap();
+    let weights = base.weights(DType::F64).unwrap();
+    let mut timed_cfg = cfg.clone();
+    timed_cfg.aggregator.frame_time_embed = 3;
+    let timed = TrainableModel::from_weights(&timed_cfg, &weights, 0, DType::F64, &Device::Cpu).unwrap();
+    let frame = Tensor::rand(0f64, 1f64, (1, 1, 3, H, W), &Device::Cpu).unwrap();
+    let images = Tensor::cat(&[&frame, &frame, &frame], 1).unwrap();
+    let pose = |m: &Vggt| -> Vec<f64> { m.forward(&images, false).unwrap().pose_enc().flatten_all().unwrap().to_vec1().unwrap() };
+    let a = pose(&base.model);
+    assert_eq!(a, pose(&timed.model), "a silent frame-time embedding changes the pose");
+    let d = a.len() / 3;
+    assert_eq!(a[d..2 * d], a[2 * d..], "identical frames 1 and 2 got different poses without the embedding");
+
+    let all: HashMap<String, Var> = timed.named_vars().into_iter().collect();
+    let embed = all["aggregator.frame_time_embed"].clone();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    embed.set(&seeded_normal(&mut rng, 0.5, embed.dims())).unwrap();
+    let moved = pose(&timed.model);
+    let apart = moved[d..2 * d].iter().zip(&moved[2 * d..]).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+    assert!(apart > 1e-4, "with the embedding, identical frames 1 and 2 still get one pose ({apart})");
+
+    let batch = SequenceBatch::new(&recording(1), 0, 3, DType::F64, &Device::Cpu).unwrap();
+    let vars = vec![("aggregator.frame_time_embed".to_string(), embed)];
+    let loss_cfg = TeacherLossConfig::default();
+    let eval = || train::teacher_loss(&timed.model, &batch, &loss_cfg).unwrap();
+    let n = check_term("camera", &vars, &eval);
+    assert_eq!(n, 2, "camera through the embedding: the largest and the middle entry should both have a gradient");
+
+    let four = Tensor::cat(&[&images, &frame], 1).unwrap();
+    let err = timed.model.forward(&four, false).err().expect("a 4-frame sequence through a 3-frame embedding");
+    assert!(err.to_string().contains("at most 3 frames"), "{err}");
+}

@@ -51,8 +51,9 @@ fn initial_value(name: &str, dims: &[usize], rng: &mut ChaCha8Rng) -> Vec<f64> {
     if leaf == "gamma" {
         return vec![0.1; n];
     }
-    // The camera head's patch pooling starts silent (see `CameraHeadConfig::patch_pool_heads`).
-    if leaf == "bias" || name.ends_with("empty_pose_tokens") || name.ends_with("patch_pool.proj.weight") {
+    // The camera head's patch pooling and the frame-time embedding start silent (see
+    // `CameraHeadConfig::patch_pool_heads`, `AggregatorConfig::frame_time_embed`).
+    if leaf == "bias" || name.ends_with("empty_pose_tokens") || name.ends_with("patch_pool.proj.weight") || leaf == "frame_time_embed" {
         return vec![0.0; n];
     }
     if leaf == "weight" && dims.len() == 1 && module.contains("norm") {
@@ -89,13 +90,14 @@ impl TrainableModel {
     }
 
     /// A network of `config` whose variables start from `weights` (full fine-tuning). A camera
-    /// head's patch pooling the weights do not have starts fresh (deterministic in `seed`) and
-    /// silent, so the start computes what `weights` do.
+    /// head's patch pooling or a frame-time embedding the weights do not have starts fresh
+    /// (deterministic in `seed`) and silent, so the start computes what `weights` do.
     pub fn from_weights(config: &VggtConfig, weights: &HashMap<String, Tensor>, seed: u64, dtype: DType, device: &Device) -> Result<Self> {
         let t = Self::zeroed(config, dtype, device)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         for (name, var) in t.named_vars() {
-            if name.starts_with("camera_head.patch_pool.") && !weights.contains_key(&name) {
+            let added_by_evrecon = name.starts_with("camera_head.patch_pool.") || name == "aggregator.frame_time_embed";
+            if added_by_evrecon && !weights.contains_key(&name) {
                 let values = initial_value(&name, var.dims(), &mut rng);
                 var.set(&Tensor::from_vec(values, var.dims(), device)?.to_dtype(dtype)?)?;
                 continue;
