@@ -1,6 +1,8 @@
 //! The bf16 kernels against f32 on the shapes of VGGT-1B at 2 x 518 x 518 (2,748 tokens of
 //! width 1,024): the four Linear layers of a block, and one global attention (16 heads) in f32
-//! (candle's ops in query tiles, and the flash kernel) and, with AMX, bf16.
+//! (candle's ops in query tiles, and the flash kernel) and, with AMX, bf16; then the same
+//! attention forward and backward as a training step runs it (candle's autograd through the
+//! composed ops, and the flash kernel's own backward pass).
 //!
 //! `cargo bench -p evrecon-model --bench bf16`. Threads: rayon's default (RAYON_NUM_THREADS).
 
@@ -68,4 +70,21 @@ fn main() {
         let bf16_s = best_of(3, || bf16::attention(&qs, &ks, &vs, (heads, tokens, d), 0.125, &mut out));
         println!("| bf16 flash on AMX | {:.1} | {:.0} |", bf16_s * 1e3, flop / bf16_s / 1e9);
     }
+    // Forward + backward: 2 products forward, 4 backward in the composed graph; the flash
+    // backward recomputes the scores and the row sums, 6 in all (8 with the forward pass's 2).
+    let [qv, kv, vv] = [&q, &k, &v].map(|t| candle_core::Var::from_tensor(t).unwrap());
+    let weight = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
+    let train_step = |attend: fn(&Tensor, &Tensor, &Tensor) -> candle_core::Result<Tensor>| {
+        best_of(2, || {
+            let out = attend(qv.as_tensor(), kv.as_tensor(), vv.as_tensor()).unwrap();
+            let _ = (out * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+        })
+    };
+    let composed_s = train_step(evrecon_model::layers::attention_composed);
+    let flash_s = train_step(evrecon_model::layers::attention);
+    println!();
+    println!("| the same attention, forward + backward (a training step's) | ms |");
+    println!("|---|---|");
+    println!("| f32, candle's autograd through the ops in query tiles | {:.1} |", composed_s * 1e3);
+    println!("| f32 flash forward + flash backward | {:.1} |", flash_s * 1e3);
 }

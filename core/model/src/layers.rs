@@ -304,22 +304,25 @@ fn softmax_last_dim(s: &Tensor) -> Result<Tensor> {
 /// `QUERY_TILE x N` floats (15,672 tokens -> 64 MB at 1024 rows).
 pub const QUERY_TILE: usize = 1024;
 
-/// Softmax attention `softmax(q k^T / sqrt(d)) v` for (B, H, N, D) tensors. At inference on the
-/// CPU, flash style ([`crate::flash::attention`]: no score block beyond 64 x 256); in a training
-/// graph (candle's autograd needs the composed ops), in query tiles per (batch, head) so memory
-/// stays `O(tile x N)` instead of `O(H x N^2)`.
+/// Softmax attention `softmax(q k^T / sqrt(d)) v` for (B, H, N, D) tensors. On the CPU in f32,
+/// flash style ([`crate::flash::attention`]: no score block beyond 64 x 256), in training graphs
+/// too (the backward pass is [`crate::flash::attention_backward`]); otherwise (f64 gradient
+/// checks, other devices) candle's ops in query tiles per (batch, head), so memory stays
+/// `O(tile x N)` instead of `O(H x N^2)`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
-    let inference = !(q.track_op() || k.track_op() || v.track_op());
     let self_attention = q.dims() == k.dims() && k.dims() == v.dims();
-    if inference && self_attention && q.dtype() == DType::F32 && q.device().is_cpu() {
-        return q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v.contiguous()?, &FlashAttention { bf16: false });
+    if self_attention && q.dtype() == DType::F32 && q.device().is_cpu() {
+        let inference = !(q.track_op() || k.track_op() || v.track_op());
+        let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
+        let op = FlashAttention { bf16: false };
+        return if inference { q.apply_op3_no_bwd(&k, &v, &op) } else { q.apply_op3(&k, &v, op) };
     }
     attention_composed(q, k, v)
 }
 
 /// [`attention`] from candle's differentiable ops, in query tiles per (batch, head): what
-/// training graphs run (and the f32 inference path before the flash kernel, kept comparable in
-/// the `bf16` bench).
+/// training graphs outside f32 on the CPU run (and the f32 path before the flash kernel, kept
+/// comparable in the `bf16` and `train` benches).
 pub fn attention_composed(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let (b, h, n, d) = q.dims4()?;
     let scale = 1.0 / (d as f64).sqrt();
@@ -451,6 +454,22 @@ impl CustomOp3 for FlashAttention {
             crate::flash::attention(q, k, v, (b * h, n, d), scale, &mut out);
         }
         Ok((CpuStorage::F32(out), Shape::from((b, h, n, d))))
+    }
+
+    /// The f32 kernel's gradients ([`crate::flash::attention_backward`]); the bf16 kernel is only
+    /// ever applied without a backward pass.
+    fn bwd(&self, q: &Tensor, k: &Tensor, v: &Tensor, out: &Tensor, grad_out: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        if self.bf16 {
+            candle_core::bail!("the bf16 flash attention has no backward pass");
+        }
+        let (b, h, n, d) = q.dims4()?;
+        let flat = |t: &Tensor| -> Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
+        let (qv, kv, vv, ov, gv) = (flat(q)?, flat(k)?, flat(v)?, flat(out)?, flat(grad_out)?);
+        let (mut dq, mut dk, mut dv) = (vec![0f32; qv.len()], vec![0f32; qv.len()], vec![0f32; qv.len()]);
+        let scale = 1.0 / (d as f32).sqrt();
+        crate::flash::attention_backward((&qv, &kv, &vv), &ov, &gv, (b * h, n, d), scale, (&mut dq, &mut dk, &mut dv));
+        let tensor = |g: Vec<f32>| Tensor::from_vec(g, (b, h, n, d), q.device());
+        Ok((Some(tensor(dq)?), Some(tensor(dk)?), Some(tensor(dv)?)))
     }
 }
 

@@ -447,3 +447,27 @@ fn frame_time_embedding_starts_silent_orders_frames_and_trains() {
     let err = timed.model.forward(&four, false).err().expect("a 4-frame sequence through a 3-frame embedding");
     assert!(err.to_string().contains("at most 3 frames"), "{err}");
 }
+
+/// Training graphs in f32 on the CPU run the flash kernel with its own backward pass: its
+/// gradients match those of candle's composed ops through autograd, at a length with partial
+/// query and key blocks.
+#[test]
+fn flash_attention_gradients_match_the_composed_ops() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let dims = [2, 3, 300, 16];
+    let make = |rng: &mut rand_chacha::ChaCha8Rng| Var::from_tensor(&seeded_normal(rng, 1.0, &dims).to_dtype(DType::F32).unwrap()).unwrap();
+    let (q, k, v) = (make(&mut rng), make(&mut rng), make(&mut rng));
+    let weight = seeded_normal(&mut rng, 1.0, &dims).to_dtype(DType::F32).unwrap();
+    let grads = |attend: fn(&Tensor, &Tensor, &Tensor) -> candle_core::Result<Tensor>| {
+        let out = attend(q.as_tensor(), k.as_tensor(), v.as_tensor()).unwrap();
+        let g = (out * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+        [&q, &k, &v].map(|x| g.get(x.as_tensor()).expect("a gradient").flatten_all().unwrap().to_vec1::<f32>().unwrap())
+    };
+    let flash = grads(evrecon_model::layers::attention);
+    let composed = grads(evrecon_model::layers::attention_composed);
+    for (name, (a, b)) in ["q", "k", "v"].iter().zip(flash.iter().zip(&composed)) {
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        let size = b.iter().map(|x| x.abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-5 * size.max(1.0), "d{name}: flash and composed differ by {worst} (largest {size})");
+    }
+}
