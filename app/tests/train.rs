@@ -149,8 +149,24 @@ fn teacher_then_student_train_resume_and_load() {
 
     // Full fine-tuning with f16 weights, supervised on the ground truth as well.
     let full = tmp.path().join("full");
-    let mut f =
-        vec!["distill", "--teacher", s(&teacher_model), "--data", s(&street), "--out", s(&full), "--steps", "3", "--full", "--half", "--supervised", "1"];
+    // With a frame-time embedding for the 4-frame sequences: reconstruct then refuses longer chunks.
+    let mut f = vec![
+        "distill",
+        "--teacher",
+        s(&teacher_model),
+        "--data",
+        s(&street),
+        "--out",
+        s(&full),
+        "--steps",
+        "3",
+        "--full",
+        "--half",
+        "--supervised",
+        "1",
+        "--frame-time-embed",
+        "4",
+    ];
     f.extend(common);
     ok(evrecon(&f));
     let bytes = std::fs::read(full.join("model/weights.safetensors")).unwrap();
@@ -160,6 +176,12 @@ fn teacher_then_student_train_resume_and_load() {
     let header = std::fs::read_to_string(full.join("losses.csv")).unwrap().lines().next().unwrap().to_string();
     assert_eq!(header, "step,lr,total,cmfm,tcd,stfd,sup_camera,sup_depth,sup_points,grad_norm", "the supervised terms are logged");
     assert!(losses(&full).iter().all(|r| r.iter().all(|v| v.is_finite())));
+    assert!(st.names().contains(&"aggregator.frame_time_embed"), "the embedding is not in the weights");
+    let r =
+        evrecon(&["reconstruct", s(&street), "--model", s(&full.join("model")), "--out", s(&tmp.path().join("rec")), "--chunk", "6", "--overlap", "2", "-q"]);
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("--chunk 4 or fewer"), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(!tmp.path().join("rec").exists(), "a refused reconstruction left its output folder");
 }
 
 #[test]

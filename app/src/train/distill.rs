@@ -99,6 +99,7 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
             return Err(user_error(format!("--frame-time-embed {} is shorter than the training sequences (--frames {})", args.frame_time_embed, run.frames)));
         }
         config.aggregator.frame_time_embed = args.frame_time_embed;
+        config.validate().map_err(|e| user_error(format!("--frame-time-embed {}: {e}", args.frame_time_embed)))?;
     }
     let data = load_recordings(&run.data, &config, run.window_ms, run.repr)?;
     let weights_path = args.teacher.join(WEIGHTS_FILE);

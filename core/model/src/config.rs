@@ -80,6 +80,10 @@ pub struct AggregatorConfig {
     pub frame_time_embed: usize,
 }
 
+/// The most frames [`AggregatorConfig::frame_time_embed`] may cover (a sequence of 1,024
+/// event windows is 51 s at 50 ms; reconstruction chunks are 8-24).
+pub const MAX_FRAME_TIMES: usize = 1024;
+
 /// Camera head.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CameraHeadConfig {
@@ -347,6 +351,9 @@ impl VggtConfig {
         }
         if self.camera_head.patch_pool_heads > 0 && !(2 * c).is_multiple_of(self.camera_head.patch_pool_heads) {
             return Err("2 x embed_dim must be divisible by camera_head.patch_pool_heads".into());
+        }
+        if self.aggregator.frame_time_embed > MAX_FRAME_TIMES {
+            return Err(format!("aggregator.frame_time_embed {}: at most {MAX_FRAME_TIMES} frames", self.aggregator.frame_time_embed));
         }
         if self.aggregator.aa_order != ["frame", "global"] || self.aggregator.aa_block_size != 1 {
             return Err("only aa_order [frame, global] with aa_block_size 1 is supported (VGGT's)".into());

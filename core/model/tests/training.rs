@@ -443,6 +443,9 @@ fn frame_time_embedding_starts_silent_orders_frames_and_trains() {
     let n = check_term("camera", &vars, &eval);
     assert_eq!(n, 2, "camera through the embedding: the largest and the middle entry should both have a gradient");
 
+    let mut absurd = timed_cfg.clone();
+    absurd.aggregator.frame_time_embed = 1 << 40;
+    assert!(absurd.validate().unwrap_err().contains("frame_time_embed"));
     let four = Tensor::cat(&[&images, &frame], 1).unwrap();
     let err = timed.model.forward(&four, false).err().expect("a 4-frame sequence through a 3-frame embedding");
     assert!(err.to_string().contains("at most 3 frames"), "{err}");
