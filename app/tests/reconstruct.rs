@@ -634,3 +634,31 @@ fn a_simulator_folder_with_text_events_takes_its_sensor_size_from_the_intrinsics
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(frames_dir.join("frames.safetensors").is_file());
 }
+
+#[test]
+fn the_timed_model_moves_its_cameras_with_the_events() {
+    // samples/models/eventvggt-timed (frame-time embedding, MODEL_CARD.md's sixth run) on the
+    // orbit sample, never trained on. Measured when it was added: ATE 0.123 m against 0.855 for
+    // static cameras and 0.832 for the same model on pixel-shuffled events.
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("orbit");
+    let model = samples().join("models/eventvggt-timed");
+    let out = run(&["reconstruct", "-q", "--no-rrd", "--model"], &[&model, &samples().join("orbit"), Path::new("--out"), &out_dir]);
+    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["settings"]["chunk"], 8, "the model directory's reconstruct.toml applies");
+    let base = json_of(&run(&["eval", "--json", "--baselines", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("orbit")]));
+    let ate = base["trajectory"]["ate"].as_f64().unwrap();
+    let b = &base["baselines"];
+    let static_ate = b["static_cameras"]["trajectory"]["ate"].as_f64().unwrap();
+    let shuffled_ate = b["shuffled_input"]["trajectory"]["ate"].as_f64().unwrap();
+    assert!(ate < 0.3 * static_ate, "ATE {ate} against static cameras' {static_ate}");
+    assert!(ate < 0.5 * shuffled_ate, "ATE {ate} against shuffled events' {shuffled_ate}");
+    // Chunks longer than the embedding knows are refused, and nothing is written.
+    let refused = tmp.path().join("refused");
+    let out =
+        bin().args(["reconstruct", "-q", "--chunk", "12", "--model"]).arg(&model).arg(samples().join("orbit")).arg("--out").arg(&refused).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--chunk 8 or fewer"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(!refused.exists());
+}
