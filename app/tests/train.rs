@@ -150,23 +150,8 @@ fn teacher_then_student_train_resume_and_load() {
     // Full fine-tuning with f16 weights, supervised on the ground truth as well.
     let full = tmp.path().join("full");
     // With a frame-time embedding for the 4-frame sequences: reconstruct then refuses longer chunks.
-    let mut f = vec![
-        "distill",
-        "--teacher",
-        s(&teacher_model),
-        "--data",
-        s(&street),
-        "--out",
-        s(&full),
-        "--steps",
-        "3",
-        "--full",
-        "--half",
-        "--supervised",
-        "1",
-        "--frame-time-embed",
-        "4",
-    ];
+    let mut f: Vec<&str> = "distill --steps 3 --full --half --supervised 1 --frame-time-embed 4".split(' ').collect();
+    f.extend(["--teacher", s(&teacher_model), "--data", s(&street), "--out", s(&full)]);
     f.extend(common);
     ok(evrecon(&f));
     let bytes = std::fs::read(full.join("model/weights.safetensors")).unwrap();

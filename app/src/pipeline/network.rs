@@ -51,6 +51,22 @@ impl EventInput {
     }
 }
 
+/// The settings the network cannot run with: input that is not 3-channel frames, chunks longer
+/// than the model's frame-time embedding knows.
+fn check_model_takes(s: &Settings, model: &Vggt) -> anyhow::Result<()> {
+    if s.repr.channels() != 3 {
+        return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", s.repr.name())));
+    }
+    let known_frames = model.config.aggregator.frame_time_embed;
+    if known_frames > 0 && s.chunk > known_frames {
+        return Err(user_error(format!(
+            "--chunk {}: this model knows the times of at most {known_frames} frames in a sequence (aggregator.frame_time_embed); give --chunk {known_frames} or fewer",
+            s.chunk
+        )));
+    }
+    Ok(())
+}
+
 /// Streams the recording through windows, event frames and network chunks, chaining the
 /// chunks as they come; each frame, once aligned, goes to `keep` with the event frame image
 /// it was predicted from.
@@ -64,16 +80,7 @@ pub fn run_network(
     keep: &mut dyn FnMut(FrameGeometry, &[u8]) -> anyhow::Result<()>,
 ) -> anyhow::Result<FramesRun> {
     let representation = s.repr;
-    if representation.channels() != 3 {
-        return Err(user_error(format!("--repr {}: the network takes 3-channel frames (tencode or tencode-raw)", representation.name())));
-    }
-    let known_frames = model.config.aggregator.frame_time_embed;
-    if known_frames > 0 && s.chunk > known_frames {
-        return Err(user_error(format!(
-            "--chunk {}: this model knows the times of at most {known_frames} frames in a sequence (aggregator.frame_time_embed); give --chunk {known_frames} or fewer",
-            s.chunk
-        )));
-    }
+    check_model_takes(s, model)?;
     let EventInput { mut stream, sensor, camera, gap_policy } = events;
     let patch = model.config.patch_size as u32;
     let (width, height) = match &s.resolution {
