@@ -53,32 +53,9 @@ fn query_block(q: &[f32], (k, v): (&[f32], &[f32]), (rows, n, d): (usize, usize,
     for k0 in (0..n).step_by(KEY_BLOCK) {
         let keys = KEY_BLOCK.min(n - k0);
         let s = &mut scores[..rows * keys];
-        // SAFETY: s is rows x keys row-major; q is rows x d row-major; the rhs is the key block
-        // read transposed in place (element (depth i, key j) at k[(k0 + j) * d + i]), all
-        // inside the slices above, which outlive the call; dst is not read (read_dst false).
-        unsafe {
-            gemm::gemm(
-                rows,
-                keys,
-                d,
-                s.as_mut_ptr(),
-                1,
-                keys as isize,
-                false,
-                q.as_ptr(),
-                1,
-                d as isize,
-                k[k0 * d..].as_ptr(),
-                d as isize,
-                1,
-                0.0,
-                scale,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
+        // SAFETY: s is rows x keys; q is rows x d; the rhs is the key block read transposed in
+        // place (element (depth i, key j) at k[(k0 + j) * d + i]), all inside the slices above.
+        unsafe { product((rows, keys, d), s.as_mut_ptr(), keys as isize, (q.as_ptr(), 1, d as isize), (k[k0 * d..].as_ptr(), d as isize, 1), scale, false) };
         for r in 0..rows {
             let row = &mut s[r * keys..(r + 1) * keys];
             let new_max = max[r].max(row_max(row));
@@ -92,30 +69,8 @@ fn query_block(q: &[f32], (k, v): (&[f32], &[f32]), (rows, n, d): (usize, usize,
             max[r] = new_max;
         }
         // SAFETY: out is rows x d, s rows x keys and the value block keys x d, all row-major
-        // inside the slices above; out is read and accumulated into (alpha 1, beta 1).
-        unsafe {
-            gemm::gemm(
-                rows,
-                d,
-                keys,
-                out.as_mut_ptr(),
-                1,
-                d as isize,
-                true,
-                s.as_ptr(),
-                1,
-                keys as isize,
-                v[k0 * d..].as_ptr(),
-                1,
-                d as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
+        // inside the slices above; out is accumulated into.
+        unsafe { product((rows, d, keys), out.as_mut_ptr(), d as isize, (s.as_ptr(), 1, keys as isize), (v[k0 * d..].as_ptr(), 1, d as isize), 1.0, true) };
     }
     for (r, row) in out.chunks_exact_mut(d).enumerate() {
         let inverse = 1.0 / sum[r];
