@@ -5,7 +5,7 @@
 //! back-projected in the camera frame and the point map.
 
 use evrecon_core::geometry::FrameGeometry;
-use nalgebra::{Point3, Similarity3};
+use nalgebra::{Isometry3, Matrix3, Point3, Similarity3, Translation3, Vector3};
 
 use crate::align::{AlignOptions, RobustFit, robust_similarity};
 
@@ -21,17 +21,22 @@ pub enum PoseSource {
     /// already tracked frames by projective point-to-plane ICP (see
     /// [`crate::tracking::track_frames`]); frames whose fit fails keep the head's relative pose.
     Icp,
-    /// Whichever of head, point-map and icp agrees best with the depth across frames
+    /// The camera head's rotations and translation directions with one translation scale per
+    /// chunk fitted to the depth (see [`fit_translation_scale`]): a small network's camera head
+    /// gets the direction of the motion but not its length in the depth's units.
+    HeadScaled,
+    /// Whichever of head, head-scaled, point-map and icp agrees best with the depth across frames
     /// (`reconstruct` decides on the first chunk and keeps it; see [`multiview_agreement`]).
     #[default]
     Auto,
 }
 
 impl PoseSource {
-    /// Parses `head | point-map | icp | auto`.
+    /// Parses `head | head-scaled | point-map | icp | auto`.
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "head" => Some(PoseSource::Head),
+            "head-scaled" | "head_scaled" => Some(PoseSource::HeadScaled),
             "point-map" | "point_map" => Some(PoseSource::PointMap),
             "icp" => Some(PoseSource::Icp),
             "auto" => Some(PoseSource::Auto),
@@ -43,6 +48,7 @@ impl PoseSource {
     pub fn name(self) -> &'static str {
         match self {
             PoseSource::Head => "head",
+            PoseSource::HeadScaled => "head-scaled",
             PoseSource::PointMap => "point-map",
             PoseSource::Icp => "icp",
             PoseSource::Auto => "auto",
@@ -158,6 +164,147 @@ pub fn multiview_agreement(frames: &[FrameGeometry], stride: usize, max_relative
     (total > 0).then(|| agree as f64 / total as f64)
 }
 
+/// What [`fit_translation_scale`] found for one chunk.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct TranslationScaleFit {
+    /// The factor the camera centres' offsets from the first frame were multiplied by.
+    pub scale: f64,
+    /// Mean transfer cost (see [`fit_translation_scale`]) at the head's own scale.
+    pub cost_before: f64,
+    /// The same at `scale`.
+    pub cost_after: f64,
+}
+
+/// Relative depth error at which a transferred pixel stops counting more: the cost saturates
+/// there, so pixels on another surface, out of view or behind the camera weigh the same and
+/// the fit follows the pixels that can agree.
+const TRANSFER_COST_CAP: f64 = 0.2;
+
+/// Search range of the translation scale, in octaves either side of the head's: a camera head
+/// that moves 64x too little (or too much) is further off than any rescaling repairs.
+const SCALE_SEARCH_OCTAVES: f64 = 6.0;
+
+/// A chunk's frames' sampled pixels seen from every other frame of the chunk, separated into
+/// the part a rescaling of the translations leaves alone and the part it multiplies: pixel
+/// `p` of frame a lands in frame b at `rotated + s * offset` when every camera centre's offset
+/// from the first frame is multiplied by `s` (`rotated = R_b R_a^T p`,
+/// `offset = R_b (c_a - c_b)`).
+struct TransferSamples {
+    /// Per (frame a, frame b) pair: b's index and the samples' `(rotated, offset)`.
+    pairs: Vec<(usize, Vec<(Vector3<f64>, Vector3<f64>)>)>,
+    samples: usize,
+}
+
+impl TransferSamples {
+    fn new(frames: &[FrameGeometry], stride: usize) -> Self {
+        let rotations: Vec<Matrix3<f64>> = frames.iter().map(|f| f.cam_from_world.rotation.to_rotation_matrix().into_inner()).collect();
+        let centers: Vec<Vector3<f64>> = frames.iter().map(|f| f.center().coords).collect();
+        let mut pairs = Vec::new();
+        let mut samples = 0;
+        for (a, fa) in frames.iter().enumerate() {
+            let points = camera_points(fa, stride);
+            for b in (0..frames.len()).filter(|&b| b != a) {
+                let to_b = rotations[b] * rotations[a].transpose();
+                let offset = rotations[b] * (centers[a] - centers[b]);
+                let list: Vec<_> = points.iter().map(|(_, p)| (to_b * p.coords, offset)).collect();
+                samples += list.len();
+                pairs.push((b, list));
+            }
+        }
+        TransferSamples { pairs, samples }
+    }
+
+    /// Mean over all samples of the capped relative depth error between the transferred point
+    /// and the target frame's depth at the nearest pixel.
+    fn cost(&self, frames: &[FrameGeometry], scale: f64) -> f64 {
+        let mut total = 0.0;
+        for (b, list) in &self.pairs {
+            let fb = &frames[*b];
+            let cam = &fb.camera;
+            let (w, h) = (fb.width() as f64, fb.height() as f64);
+            for (rotated, offset) in list {
+                let q = rotated + offset * scale;
+                let mut cost = TRANSFER_COST_CAP;
+                if q.z > 1e-12 {
+                    let (u, v) = (cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy);
+                    if u >= -0.5 && v >= -0.5 && u < w - 0.5 && v < h - 0.5 {
+                        let d = fb.depth[(v.round() as usize) * fb.width() + u.round() as usize] as f64;
+                        if d > 0.0 && d.is_finite() {
+                            cost = ((q.z - d).abs() / d).min(TRANSFER_COST_CAP);
+                        }
+                    }
+                }
+                total += cost;
+            }
+        }
+        total / self.samples as f64
+    }
+}
+
+/// Fits one scale for a chunk's camera translations so that its frames' depth maps agree with
+/// each other: every `stride`-th valid pixel of each frame is moved into every other frame and
+/// compared with that frame's depth (relative error, capped at 20 %). The head's rotations and
+/// the directions of its motion are kept; only the length of the motion, which a small camera
+/// head predicts in other units than its depth head (eventvggt-timed: 0.8x to 23x), changes.
+/// A log-grid over 2^-6 .. 2^6 in quarter octaves, then golden-section refinement in the best
+/// cell (the cost is not smooth enough for gradients: depth is looked up at the nearest pixel).
+/// Applies the scale about the first frame's centre and returns it when it lowers the cost by
+/// at least 5 %; otherwise (static cameras, no overlap, a scale that buys nothing) leaves the
+/// frames alone and returns `None`.
+pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Option<TranslationScaleFit> {
+    if frames.len() < 2 {
+        return None;
+    }
+    let samples = TransferSamples::new(frames, stride);
+    if samples.samples == 0 {
+        return None;
+    }
+    let cost = |log2_scale: f64| samples.cost(frames, log2_scale.exp2());
+    let step = 0.25;
+    let cells = (2.0 * SCALE_SEARCH_OCTAVES / step).round() as i32;
+    let (mut best, mut best_cost) = (0.0, cost(0.0));
+    let cost_before = best_cost;
+    for k in 0..=cells {
+        let x = -SCALE_SEARCH_OCTAVES + k as f64 * step;
+        let c = cost(x);
+        if c < best_cost {
+            (best, best_cost) = (x, c);
+        }
+    }
+    // Golden-section search on [best - step, best + step].
+    let ratio = (5f64.sqrt() - 1.0) / 2.0;
+    let (mut lo, mut hi) = (best - step, best + step);
+    let (mut x1, mut x2) = (hi - ratio * (hi - lo), lo + ratio * (hi - lo));
+    let (mut c1, mut c2) = (cost(x1), cost(x2));
+    for _ in 0..20 {
+        if c1 <= c2 {
+            (hi, x2, c2) = (x2, x1, c1);
+            x1 = hi - ratio * (hi - lo);
+            c1 = cost(x1);
+        } else {
+            (lo, x1, c1) = (x1, x2, c2);
+            x2 = lo + ratio * (hi - lo);
+            c2 = cost(x2);
+        }
+    }
+    for (x, c) in [(x1, c1), (x2, c2)] {
+        if c < best_cost {
+            (best, best_cost) = (x, c);
+        }
+    }
+    if best_cost > 0.95 * cost_before {
+        return None;
+    }
+    let scale = best.exp2();
+    let origin = frames[0].center().coords;
+    for f in frames.iter_mut() {
+        let rotation = f.cam_from_world.rotation;
+        let center = origin + (f.center().coords - origin) * scale;
+        f.cam_from_world = Isometry3::from_parts(Translation3::from(-(rotation * center)), rotation);
+    }
+    Some(TranslationScaleFit { scale, cost_before, cost_after: best_cost })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -213,6 +360,42 @@ mod tests {
         assert!(f.depth.iter().zip(&truth.depth).all(|(a, b)| (a - b).abs() < 1e-5));
         // Mismatched sizes are no fit.
         assert!(fit_point_map(&f, &points[1..], &f.confidence.clone(), &opts).is_none());
+    }
+
+    /// Frames with the head's translations shrunk by `factor` about the first frame.
+    fn shrunk(frames: &[FrameGeometry], factor: f64) -> Vec<FrameGeometry> {
+        let origin = frames[0].center().coords;
+        frames
+            .iter()
+            .map(|f| {
+                let r = f.cam_from_world.rotation;
+                let c = origin + (f.center().coords - origin) * factor;
+                FrameGeometry { cam_from_world: Isometry3::from_parts(Translation3::from(-(r * c)), r), ..f.clone() }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_translation_scale_is_recovered_from_the_depth() {
+        let truth: Vec<FrameGeometry> = (0..5).map(|i| frame(i, pose(i)).0).collect();
+        for factor in [0.3, 3.0] {
+            let mut frames = shrunk(&truth, factor);
+            let fit = fit_translation_scale(&mut frames, 3).expect("a scale that helps");
+            assert!((fit.scale * factor - 1.0).abs() < 0.05, "head x{factor}: fitted scale {} (want {})", fit.scale, 1.0 / factor);
+            assert!(fit.cost_after < 0.7 * fit.cost_before, "{fit:?}");
+            for (f, t) in frames.iter().zip(&truth) {
+                assert!((f.center() - t.center()).norm() < 0.05 * (t.center() - truth[0].center()).norm().max(0.01), "frame {}", f.index);
+                assert!(f.cam_from_world.rotation.angle_to(&t.cam_from_world.rotation) < 1e-9);
+            }
+        }
+        // Already right: nothing to gain, frames untouched.
+        let mut frames = truth.clone();
+        assert!(fit_translation_scale(&mut frames, 3).is_none());
+        assert!(frames.iter().zip(&truth).all(|(f, t)| f.cam_from_world == t.cam_from_world));
+        // Cameras that do not move: no scale to fit.
+        let mut still: Vec<FrameGeometry> = truth.iter().map(|f| FrameGeometry { cam_from_world: pose(0), ..f.clone() }).collect();
+        assert!(fit_translation_scale(&mut still, 3).is_none());
+        assert!(fit_translation_scale(&mut frames[..1], 3).is_none());
     }
 
     #[test]

@@ -136,7 +136,9 @@ pub struct ReconstructArgs {
     /// --baselines` runs to show whether a model reads its input [none].
     #[arg(long, value_enum)]
     pub input_ablation: Option<evrecon::pipeline::InputAblation>,
-    /// Where each frame's camera comes from: head (the camera head), point-map (fitted from
+    /// Where each frame's camera comes from: head (the camera head), head-scaled (the head's
+    /// rotations and motion directions with one translation scale per chunk fitted so the
+    /// frames' depth maps agree), point-map (fitted from
     /// the frame's depth onto its point map, as DUSt3R initialises poses; the fitted scale is
     /// a check that the two heads agree), icp (each frame tracked onto the previous one's depth
     /// by point-to-plane ICP from the head's relative pose), or auto (whichever agrees best
@@ -198,7 +200,7 @@ pub struct EvalArgs {
 }
 
 fn parse_pose_source(s: &str) -> Result<evrecon_recon::poses::PoseSource, String> {
-    evrecon_recon::poses::PoseSource::parse(s).ok_or_else(|| format!("{s:?}: use head, point-map, icp or auto"))
+    evrecon_recon::poses::PoseSource::parse(s).ok_or_else(|| format!("{s:?}: use head, head-scaled, point-map, icp or auto"))
 }
 
 fn parse_align(name: &str) -> Result<evrecon_recon::metrics::ScaleAlign, String> {

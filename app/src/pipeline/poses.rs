@@ -1,11 +1,12 @@
 //! The poses stage: where each network chunk's cameras come from (`--poses`): the camera
-//! head, a fit of every frame onto its point map, ICP tracking on the depth, or whichever of
-//! these the multi-view depth check prefers.
+//! head (as predicted, or with its translations rescaled to the depth), a fit of every frame
+//! onto its point map, ICP tracking on the depth, or whichever of these the multi-view depth
+//! check prefers.
 
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_export::predictions::PointMapData;
 use evrecon_recon::align::AlignOptions;
-use evrecon_recon::poses::{PoseSource, apply_point_map_fit, fit_point_map, multiview_agreement};
+use evrecon_recon::poses::{PoseSource, TranslationScaleFit, apply_point_map_fit, fit_point_map, fit_translation_scale, multiview_agreement};
 use evrecon_recon::tracking::{TrackOptions, TrackReport, track_frames};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -20,6 +21,11 @@ pub struct ChunkPoses {
     /// Multi-view agreement (fraction of sampled pixels that another frame of the chunk
     /// confirms within the fusion's relative depth tolerance) of the head's poses.
     pub agreement_head: Option<f64>,
+    /// The same for the head's poses with their translation scale fitted to the depth
+    /// (absent when not computed or when no scale helped).
+    pub agreement_head_scaled: Option<f64>,
+    /// The translation scale fit (absent when not computed or when no scale helped).
+    pub head_translation_scale: Option<TranslationScaleFit>,
     /// The same for the point-map poses (absent when not computed).
     pub agreement_point_map: Option<f64>,
     /// The same for the ICP-tracked poses (absent when not computed).
@@ -45,9 +51,9 @@ fn agreement_stride(frame: &FrameGeometry) -> usize {
     (frame.depth.len() / 600).max(1)
 }
 
-/// Applies `--poses` to one chunk: the head's frames as predicted, every frame's pose fitted
-/// onto its point map, the frames tracked on their depth (ICP), or (auto) whichever of these
-/// the multi-view check prefers.
+/// Applies `--poses` to one chunk: the head's frames as predicted or with their translation
+/// scale fitted to the depth, every frame's pose fitted onto its point map, the frames tracked
+/// on their depth (ICP), or (auto) whichever of these the multi-view check prefers.
 pub fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: PoseSource, align: &AlignOptions) -> (Vec<FrameGeometry>, ChunkPoses) {
     let first_frame = head.first().map_or(0, |f| f.index);
     let stride = head.first().map_or(1, agreement_stride);
@@ -55,6 +61,8 @@ pub fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: Pos
         first_frame,
         chosen: PoseSource::Head.name(),
         agreement_head: None,
+        agreement_head_scaled: None,
+        head_translation_scale: None,
         agreement_point_map: None,
         agreement_icp: None,
         point_map_scale: None,
@@ -66,6 +74,18 @@ pub fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: Pos
         return (head, report);
     }
     let mut candidates: Vec<(&'static str, Vec<FrameGeometry>, Option<f64>)> = Vec::new();
+    if matches!(source, PoseSource::HeadScaled | PoseSource::Auto) {
+        let mut scaled = head.clone();
+        report.head_translation_scale = fit_translation_scale(&mut scaled, stride);
+        if report.head_translation_scale.is_some() {
+            report.agreement_head_scaled = multiview_agreement(&scaled, stride, POSE_AGREEMENT_TOLERANCE);
+            candidates.push((PoseSource::HeadScaled.name(), scaled, report.agreement_head_scaled));
+        } else if source == PoseSource::HeadScaled {
+            // No scale helped: the head's own translations are the depth's best.
+            report.chosen = PoseSource::HeadScaled.name();
+            return (head, report);
+        }
+    }
     if matches!(source, PoseSource::PointMap | PoseSource::Auto) && maps.len() == head.len() {
         let mut fitted = head.clone();
         let (mut scales, mut residuals) = (Vec::new(), Vec::new());

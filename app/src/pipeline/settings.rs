@@ -110,7 +110,7 @@ pub struct Settings {
     pub tsdf: TsdfOptions,
     /// Baseline input instead of the events.
     pub input_ablation: InputAblation,
-    /// Where the cameras come from (head, point-map, auto).
+    /// Where the cameras come from (head, head-scaled, point-map, icp, auto).
     pub poses: PoseSource,
 }
 
