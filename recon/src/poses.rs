@@ -180,6 +180,9 @@ pub struct TranslationScaleFit {
 /// the fit follows the pixels that can agree.
 const TRANSFER_COST_CAP: f64 = 0.2;
 
+/// How much better than cameras that stand still a fitted scale must make the transfer cost.
+const STATIC_MARGIN: f64 = 0.8;
+
 /// Search range of the translation scale, in octaves either side of the head's: a camera head
 /// that moves 64x too little (or too much) is further off than any rescaling repairs.
 const SCALE_SEARCH_OCTAVES: f64 = 6.0;
@@ -249,8 +252,9 @@ impl TransferSamples {
 /// A log-grid over 2^-6 .. 2^6 in quarter octaves, then golden-section refinement in the best
 /// cell (the cost is not smooth enough for gradients: depth is looked up at the nearest pixel).
 /// Applies the scale about the first frame's centre and returns it when it lowers the cost by
-/// at least 5 %; otherwise (static cameras, no overlap, a scale that buys nothing) leaves the
-/// frames alone and returns `None`.
+/// at least 5 % and beats cameras that stand still by 20 %; otherwise (static cameras, no
+/// overlap, a scale that buys nothing, depth maps that do not move with the cameras) leaves
+/// the frames alone and returns `None`.
 pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Option<TranslationScaleFit> {
     if frames.len() < 2 {
         return None;
@@ -292,7 +296,11 @@ pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Opt
             (best, best_cost) = (x, c);
         }
     }
-    if best_cost > 0.95 * cost_before {
+    // Depth maps that do not move with the cameras (a network that predicts the same depth for
+    // every frame) agree best when nothing moves: a scale that is no better than standing still
+    // says nothing about the motion's length.
+    let cost_static = samples.cost(frames, 0.0);
+    if best_cost > 0.95 * cost_before || best_cost > STATIC_MARGIN * cost_static {
         return None;
     }
     let scale = best.exp2();
@@ -396,6 +404,10 @@ mod tests {
         let mut still: Vec<FrameGeometry> = truth.iter().map(|f| FrameGeometry { cam_from_world: pose(0), ..f.clone() }).collect();
         assert!(fit_translation_scale(&mut still, 3).is_none());
         assert!(fit_translation_scale(&mut frames[..1], 3).is_none());
+        // Every frame predicting the same depth map: the depth cannot tell how far the cameras
+        // moved (it agrees best when they stand still), so the head's motion is kept.
+        let mut copied: Vec<FrameGeometry> = truth.iter().map(|f| FrameGeometry { depth: truth[0].depth.clone(), ..f.clone() }).collect();
+        assert!(fit_translation_scale(&mut copied, 3).is_none());
     }
 
     #[test]
