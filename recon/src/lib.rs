@@ -4,6 +4,7 @@
 
 pub mod align;
 pub mod baselines;
+pub mod contrast;
 pub mod error;
 pub mod fusion;
 pub mod loops;

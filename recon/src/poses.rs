@@ -244,30 +244,25 @@ impl TransferSamples {
     }
 }
 
-/// Fits one scale for a chunk's camera translations so that its frames' depth maps agree with
-/// each other: every `stride`-th valid pixel of each frame is moved into every other frame and
-/// compared with that frame's depth (relative error, capped at 20 %). The head's rotations and
-/// the directions of its motion are kept; only the length of the motion, which a small camera
-/// head predicts in other units than its depth head (eventvggt-timed: 0.8x to 23x), changes.
-/// A log-grid over 2^-6 .. 2^6 in quarter octaves, then golden-section refinement in the best
-/// cell (the cost is not smooth enough for gradients: depth is looked up at the nearest pixel).
-/// Applies the scale about the first frame's centre and returns it when it lowers the cost by
-/// at least 5 % and beats cameras that stand still by 20 %; otherwise (static cameras, no
-/// overlap, a scale that buys nothing, depth maps that do not move with the cameras) leaves
-/// the frames alone and returns `None`.
-pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Option<TranslationScaleFit> {
-    if frames.len() < 2 {
-        return None;
+/// Multiplies every camera centre's offset from the first frame's by `scale`, keeping the
+/// rotations: the head's motion, lengthened or shortened.
+pub fn scale_translations(frames: &mut [FrameGeometry], scale: f64) {
+    let Some(origin) = frames.first().map(|f| f.center().coords) else { return };
+    for f in frames.iter_mut() {
+        let rotation = f.cam_from_world.rotation;
+        let center = origin + (f.center().coords - origin) * scale;
+        f.cam_from_world = Isometry3::from_parts(Translation3::from(-(rotation * center)), rotation);
     }
-    let samples = TransferSamples::new(frames, stride);
-    if samples.samples == 0 {
-        return None;
-    }
-    let cost = |log2_scale: f64| samples.cost(frames, log2_scale.exp2());
+}
+
+/// Minimises `cost(log2 scale)` over 2^-6 .. 2^6: a grid in quarter octaves, then golden-section
+/// search in the best cell's neighbourhood (the cost sums nearest-pixel lookups: not smooth
+/// enough for gradients). Returns the best log2 scale and its
+/// cost; log2 scale 0 (the scale as given) wins ties.
+fn search_log2_scale(mut cost: impl FnMut(f64) -> f64) -> (f64, f64) {
     let step = 0.25;
     let cells = (2.0 * SCALE_SEARCH_OCTAVES / step).round() as i32;
     let (mut best, mut best_cost) = (0.0, cost(0.0));
-    let cost_before = best_cost;
     for k in 0..=cells {
         let x = -SCALE_SEARCH_OCTAVES + k as f64 * step;
         let c = cost(x);
@@ -275,7 +270,6 @@ pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Opt
             (best, best_cost) = (x, c);
         }
     }
-    // Golden-section search on [best - step, best + step].
     let ratio = (5f64.sqrt() - 1.0) / 2.0;
     let (mut lo, mut hi) = (best - step, best + step);
     let (mut x1, mut x2) = (hi - ratio * (hi - lo), lo + ratio * (hi - lo));
@@ -296,6 +290,29 @@ pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Opt
             (best, best_cost) = (x, c);
         }
     }
+    (best, best_cost)
+}
+
+/// Fits one scale for a chunk's camera translations so that its frames' depth maps agree with
+/// each other: every `stride`-th valid pixel of each frame is moved into every other frame and
+/// compared with that frame's depth (relative error, capped at 20 %). The head's rotations and
+/// the directions of its motion are kept; only the length of the motion, which a small camera
+/// head predicts in other units than its depth head (eventvggt-timed: 0.8x to 23x), changes.
+/// The scale is searched over 2^-6 .. 2^6 (see [`search_log2_scale`]).
+/// Applies the scale about the first frame's centre and returns it when it lowers the cost by
+/// at least 5 % and beats cameras that stand still by 20 %; otherwise (static cameras, no
+/// overlap, a scale that buys nothing, depth maps that do not move with the cameras) leaves
+/// the frames alone and returns `None`.
+pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Option<TranslationScaleFit> {
+    if frames.len() < 2 {
+        return None;
+    }
+    let samples = TransferSamples::new(frames, stride);
+    if samples.samples == 0 {
+        return None;
+    }
+    let cost_before = samples.cost(frames, 1.0);
+    let (best, best_cost) = search_log2_scale(|log2_scale| samples.cost(frames, log2_scale.exp2()));
     // Depth maps that do not move with the cameras (a network that predicts the same depth for
     // every frame) agree best when nothing moves: a scale that is no better than standing still
     // says nothing about the motion's length.
@@ -304,12 +321,7 @@ pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Opt
         return None;
     }
     let scale = best.exp2();
-    let origin = frames[0].center().coords;
-    for f in frames.iter_mut() {
-        let rotation = f.cam_from_world.rotation;
-        let center = origin + (f.center().coords - origin) * scale;
-        f.cam_from_world = Isometry3::from_parts(Translation3::from(-(rotation * center)), rotation);
-    }
+    scale_translations(frames, scale);
     Some(TranslationScaleFit { scale, cost_before, cost_after: best_cost })
 }
 
@@ -372,15 +384,9 @@ mod tests {
 
     /// Frames with the head's translations shrunk by `factor` about the first frame.
     fn shrunk(frames: &[FrameGeometry], factor: f64) -> Vec<FrameGeometry> {
-        let origin = frames[0].center().coords;
+        let mut frames = frames.to_vec();
+        scale_translations(&mut frames, factor);
         frames
-            .iter()
-            .map(|f| {
-                let r = f.cam_from_world.rotation;
-                let c = origin + (f.center().coords - origin) * factor;
-                FrameGeometry { cam_from_world: Isometry3::from_parts(Translation3::from(-(r * c)), r), ..f.clone() }
-            })
-            .collect()
     }
 
     #[test]
