@@ -299,10 +299,11 @@ fn tracking_survives_noisy_depth_with_scale_jitter() {
     }
 }
 
-/// Writes samples/street's ground truth as a depth folder (16-bit PNG in millimetres, TUM
-/// poses, COLMAP cameras.txt): the layout depth networks and RGB-D datasets leave behind.
-fn street_depth_folder(dir: &Path) -> (SimFolder, PathBuf) {
-    let rec = samples().join("street");
+/// Writes a sample's ground truth (`samples/NAME`) as a depth folder (16-bit PNG in
+/// millimetres, TUM poses, COLMAP cameras.txt): the layout depth networks and RGB-D datasets
+/// leave behind.
+fn depth_folder(dir: &Path, name: &str) -> (SimFolder, PathBuf) {
+    let rec = samples().join(name);
     let sim = SimFolder::open(&rec).unwrap();
     std::fs::create_dir_all(dir.join("depth")).unwrap();
     let mut tum = String::new();
@@ -328,7 +329,7 @@ fn street_depth_folder(dir: &Path) -> (SimFolder, PathBuf) {
 fn a_depth_folder_fuses_to_the_ground_truth_scene() {
     let tmp = tempfile::tempdir().unwrap();
     let folder = tmp.path().join("run");
-    let (sim, rec) = street_depth_folder(&folder);
+    let (sim, rec) = depth_folder(&folder, "street");
     let out_dir = tmp.path().join("out");
     // Without the multi-view check (three agreeing views of a pixel) every pixel counts.
     let cfg = tmp.path().join("run.toml");
@@ -356,6 +357,53 @@ fn a_depth_folder_fuses_to_the_ground_truth_scene() {
     assert!(!bad_out.exists());
 }
 
+/// Poses in other units than the depth (a monocular SLAM trajectory beside a metric depth
+/// network: here the orbit's true cameras with every translation a quarter as long) fuse
+/// into a smeared scene as they are; `--poses head-scaled` finds the factor from the depth
+/// maps' agreement and the scene comes back. (Not the street: its corridor's depth maps look
+/// alike from anywhere along it, so they cannot tell how far the camera went.)
+#[test]
+fn head_scaled_gives_poses_the_units_of_the_depth() {
+    let tmp = tempfile::tempdir().unwrap();
+    let folder = tmp.path().join("run");
+    let (_, rec) = depth_folder(&folder, "orbit");
+    let text = std::fs::read_to_string(folder.join("poses.txt")).unwrap();
+    let shrunk: String = text
+        .lines()
+        .map(|line| {
+            let v: Vec<f64> = line.split_whitespace().map(|x| x.parse().unwrap()).collect();
+            format!("{:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}\n", v[0], v[1] * 0.25, v[2] * 0.25, v[3] * 0.25, v[4], v[5], v[6], v[7])
+        })
+        .collect();
+    std::fs::write(folder.join("poses.txt"), shrunk).unwrap();
+    let cfg = tmp.path().join("run.toml");
+    std::fs::write(&cfg, "[fusion.consistency]\nmin_views = 0\n").unwrap();
+    let mut fscores = Vec::new();
+    for poses in ["head", "head-scaled"] {
+        let out_dir = tmp.path().join(poses);
+        ok(&run(
+            &["reconstruct", "-q", "--no-rrd", "--no-mesh", "--conf-percentile", "0", "--poses", poses, "--config"],
+            &[&cfg, Path::new("--predictions"), &folder, Path::new("--out"), &out_dir],
+        ));
+        let eval = run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &rec]);
+        ok(&eval);
+        let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+        fscores.push(eval["geometry"]["fscore"].as_f64().unwrap());
+        let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+        let fit = &report["poses"][0]["head_translation_scale"];
+        if poses == "head-scaled" {
+            let scale = fit["scale"].as_f64().unwrap_or_else(|| panic!("no scale fitted: {}", report["poses"]));
+            assert!((scale / 4.0 - 1.0).abs() < 0.03, "fitted translation scale {scale} (want 4)");
+            assert_eq!(report["poses"][0]["chosen"], "head-scaled");
+        } else {
+            assert!(fit.is_null(), "{fit}");
+        }
+    }
+    println!("F-score: head {:.3}, head-scaled {:.3}", fscores[0], fscores[1]);
+    assert!(fscores[1] > 0.9, "head-scaled F-score {:.3}", fscores[1]);
+    assert!(fscores[0] < fscores[1] - 0.2, "the shrunk poses fused as well as the rescaled ones ({fscores:?}): the test shows nothing");
+}
+
 /// Tracking the street from exact cameras leaves them where they are (no slide along the
 /// street) and reports every frame as tracked or kept, degenerate ones counted. The simulator's
 /// street has enough structure along it (facade blocks of different setbacks, parked boxes)
@@ -365,7 +413,7 @@ fn a_depth_folder_fuses_to_the_ground_truth_scene() {
 fn tracking_the_street_keeps_exact_cameras_in_place() {
     let tmp = tempfile::tempdir().unwrap();
     let folder = tmp.path().join("run");
-    let (sim, rec) = street_depth_folder(&folder);
+    let (sim, rec) = depth_folder(&folder, "street");
     let out_dir = tmp.path().join("out");
     ok(&run(&["reconstruct", "-q", "--no-rrd", "--conf-percentile", "0", "--poses", "icp", "--predictions"], &[&folder, Path::new("--out"), &out_dir]));
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();

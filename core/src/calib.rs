@@ -374,20 +374,6 @@ impl InputMapping {
         }
     }
 
-    /// Where a sensor position (pixel centres at integers) lands in the output frame, unrounded:
-    /// undistorted when a camera with distortion is given, then scaled and cropped; `None`
-    /// where the undistortion does not converge. The point may lie outside the frame.
-    pub fn frame_point(&self, sensor: Point2<f64>, camera: Option<&CameraModel>) -> Option<Point2<f64>> {
-        let (u, v) = match camera {
-            Some(cam) if cam.distortion != Distortion::None => {
-                let n = cam.unproject_normalized(sensor)?;
-                (cam.fx * n.x + cam.cx, cam.fy * n.y + cam.cy)
-            }
-            _ => (sensor.x, sensor.y),
-        };
-        Some(Point2::new((u + 0.5) * self.scale - self.crop_x - 0.5, (v + 0.5) * self.scale - self.crop_y - 0.5))
-    }
-
     /// The lookup table from sensor pixels to output pixels: each sensor pixel is undistorted
     /// (when a camera is given), scaled, cropped and rounded to the nearest output pixel;
     /// pixels that land outside map to nothing (events there are dropped and counted).
@@ -396,8 +382,15 @@ impl InputMapping {
         let mut lut = vec![u32::MAX; sw * sh];
         for y in 0..sh {
             for x in 0..sw {
-                let Some(p) = self.frame_point(Point2::new(x as f64, y as f64), camera) else { continue };
-                let (ou, ov) = (p.x.round(), p.y.round());
+                let (u, v) = match camera {
+                    Some(cam) if cam.distortion != Distortion::None => match cam.unproject_normalized(Point2::new(x as f64, y as f64)) {
+                        Some(n) => (cam.fx * n.x + cam.cx, cam.fy * n.y + cam.cy),
+                        None => continue,
+                    },
+                    _ => (x as f64, y as f64),
+                };
+                let ou = ((u + 0.5) * self.scale - self.crop_x - 0.5).round();
+                let ov = ((v + 0.5) * self.scale - self.crop_y - 0.5).round();
                 if ou >= 0.0 && ov >= 0.0 && (ou as u32) < self.width && (ov as u32) < self.height {
                     lut[y * sw + x] = ov as u32 * self.width + ou as u32;
                 }

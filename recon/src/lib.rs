@@ -4,7 +4,6 @@
 
 pub mod align;
 pub mod baselines;
-pub mod contrast;
 pub mod error;
 pub mod fusion;
 pub mod loops;

@@ -21,11 +21,11 @@ pub enum PoseSource {
     /// already tracked frames by projective point-to-plane ICP (see
     /// [`crate::tracking::track_frames`]); frames whose fit fails keep the head's relative pose.
     Icp,
-    /// The camera head's rotations and translation directions with one translation scale per
-    /// chunk fitted to the depth (see [`fit_translation_scale`]): a small network's camera head
-    /// gets the direction of the motion but not its length in the depth's units.
+    /// The camera head's (or the pose file's) rotations and directions of motion with one
+    /// translation scale per chunk fitted to the depth (see [`fit_translation_scale`]): for
+    /// poses in other units than the depth.
     HeadScaled,
-    /// Whichever of head, head-scaled, point-map and icp agrees best with the depth across frames
+    /// Whichever of head, point-map and icp agrees best with the depth across frames
     /// (`reconstruct` decides on the first chunk and keeps it; see [`multiview_agreement`]).
     #[default]
     Auto,
@@ -180,6 +180,11 @@ pub struct TranslationScaleFit {
 /// the fit follows the pixels that can agree.
 const TRANSFER_COST_CAP: f64 = 0.2;
 
+/// Frames either side of a frame that its pixels are moved into: neighbours see the same
+/// surfaces, frames far apart along a long sequence see none of them and would only add the
+/// cap (and quadratic time).
+const TRANSFER_REACH: usize = 4;
+
 /// How much better than cameras that stand still a fitted scale must make the transfer cost.
 const STATIC_MARGIN: f64 = 0.8;
 
@@ -187,7 +192,8 @@ const STATIC_MARGIN: f64 = 0.8;
 /// that moves 64x too little (or too much) is further off than any rescaling repairs.
 const SCALE_SEARCH_OCTAVES: f64 = 6.0;
 
-/// A chunk's frames' sampled pixels seen from every other frame of the chunk, separated into
+/// A chunk's frames' sampled pixels seen from their neighbours (up to [`TRANSFER_REACH`] frames
+/// either side), separated into
 /// the part a rescaling of the translations leaves alone and the part it multiplies: pixel
 /// `p` of frame a lands in frame b at `rotated + s * offset` when every camera centre's offset
 /// from the first frame is multiplied by `s` (`rotated = R_b R_a^T p`,
@@ -206,7 +212,10 @@ impl TransferSamples {
         let mut samples = 0;
         for (a, fa) in frames.iter().enumerate() {
             let points = camera_points(fa, stride);
-            for b in (0..frames.len()).filter(|&b| b != a) {
+            for b in a.saturating_sub(TRANSFER_REACH)..(a + TRANSFER_REACH + 1).min(frames.len()) {
+                if b == a {
+                    continue;
+                }
                 let to_b = rotations[b] * rotations[a].transpose();
                 let offset = rotations[b] * (centers[a] - centers[b]);
                 let list: Vec<_> = points.iter().map(|(_, p)| (to_b * p.coords, offset)).collect();
@@ -294,15 +303,17 @@ fn search_log2_scale(mut cost: impl FnMut(f64) -> f64) -> (f64, f64) {
 }
 
 /// Fits one scale for a chunk's camera translations so that its frames' depth maps agree with
-/// each other: every `stride`-th valid pixel of each frame is moved into every other frame and
-/// compared with that frame's depth (relative error, capped at 20 %). The head's rotations and
-/// the directions of its motion are kept; only the length of the motion, which a small camera
-/// head predicts in other units than its depth head (eventvggt-timed: 0.8x to 23x), changes.
-/// The scale is searched over 2^-6 .. 2^6 (see [`search_log2_scale`]).
-/// Applies the scale about the first frame's centre and returns it when it lowers the cost by
-/// at least 5 % and beats cameras that stand still by 20 %; otherwise (static cameras, no
-/// overlap, a scale that buys nothing, depth maps that do not move with the cameras) leaves
-/// the frames alone and returns `None`.
+/// each other: every `stride`-th valid pixel of each frame is moved into its neighbours (up to
+/// 4 frames either side) and compared with their depth (relative error, capped at 20 %). The
+/// rotations and the directions of motion are kept; only the length of the motion changes:
+/// poses in other units than the depth (a monocular SLAM trajectory beside a metric depth
+/// network, a camera head trained apart from its depth head). It needs depth maps that move
+/// with the cameras: on eventvggt-timed's, which hardly change from frame to frame, no scale
+/// beats standing still and nothing is fitted. The scale is searched over 2^-6 .. 2^6 (see
+/// [`search_log2_scale`]) and applied about the first frame's centre when it lowers the cost
+/// by at least 5 % and beats cameras that stand still by 20 %; otherwise (static cameras, no
+/// overlap, a scale that buys nothing, depth maps that do not move with the cameras) the
+/// frames are left alone and the answer is `None`.
 pub fn fit_translation_scale(frames: &mut [FrameGeometry], stride: usize) -> Option<TranslationScaleFit> {
     if frames.len() < 2 {
         return None;

@@ -202,7 +202,7 @@ fn chain_chunks(
         let LoadedChunk { file, frames, maps, .. } =
             std::mem::replace(&mut loaded[k], LoadedChunk { file: PathBuf::new(), frames: Vec::new(), maps: None, shared: 0 });
         let (frames, report) = match &maps {
-            Some(m) => choose_poses(frames, m, None, pose_source, &s.align),
+            Some(m) => choose_poses(frames, m, pose_source, &s.align),
             None => {
                 if s.poses == PoseSource::PointMap {
                     return Err(user_error(format!(
@@ -211,7 +211,7 @@ fn chain_chunks(
                     )));
                 }
                 // Without point maps auto weighs the head against ICP only.
-                choose_poses(frames, &[], None, pose_source, &s.align)
+                choose_poses(frames, &[], pose_source, &s.align)
             }
         };
         pose_source = settle_pose_source(pose_source, &report);

@@ -9,15 +9,13 @@ use candle_core::Tensor;
 use evrecon_core::calib::{CameraModel, InputMapping};
 use evrecon_core::events::{EventStream, Geometry};
 use evrecon_core::geometry::FrameGeometry;
-use evrecon_core::repr::{EventFrame, FrameBuilder, GapPolicy, PixelMap, Window, WindowSchedule, Windows};
+use evrecon_core::repr::{EventFrame, FrameBuilder, GapPolicy, PixelMap, WindowSchedule, Windows};
 use evrecon_export::predictions::PointMapData;
 use evrecon_model::Vggt;
 use evrecon_model::geometry::PredictedCamera;
 use evrecon_recon::align::ChunkChainer;
-use evrecon_recon::contrast::{ContrastCurve, WindowEvents};
-use evrecon_recon::poses::PoseSource;
 
-use super::poses::{ChunkEvents, choose_poses, settle_pose_source};
+use super::poses::{choose_poses, settle_pose_source};
 use super::progress::Progress;
 use super::settings::{InputAblation, PointsSource, Settings};
 use super::{FramesRun, ImageSource, Stopwatch};
@@ -69,22 +67,6 @@ fn check_model_takes(s: &Settings, model: &Vggt) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The network's frame size: `--resolution`, or the model's own size for the sensor.
-fn network_input_size(s: &Settings, model: &Vggt, sensor: (u32, u32)) -> anyhow::Result<(u32, u32)> {
-    let patch = model.config.patch_size as u32;
-    let (width, height) = match &s.resolution {
-        Some(r) => {
-            let g = Geometry::parse(r).ok_or_else(|| user_error(format!("--resolution {r:?} is not WIDTHxHEIGHT")))?;
-            (g.width as u32, g.height as u32)
-        }
-        None => model.config.input_size(sensor.0, sensor.1),
-    };
-    if width % patch != 0 || height % patch != 0 {
-        return Err(user_error(format!("--resolution {width}x{height}: both sides must be multiples of the patch size {patch}")));
-    }
-    Ok((width, height))
-}
-
 /// Streams the recording through windows, event frames and network chunks, chaining the
 /// chunks as they come; each frame, once aligned, goes to `keep` with the event frame image
 /// it was predicted from.
@@ -100,7 +82,17 @@ pub fn run_network(
     let representation = s.repr;
     check_model_takes(s, model)?;
     let EventInput { mut stream, sensor, camera, gap_policy } = events;
-    let (width, height) = network_input_size(s, model, sensor)?;
+    let patch = model.config.patch_size as u32;
+    let (width, height) = match &s.resolution {
+        Some(r) => {
+            let g = Geometry::parse(r).ok_or_else(|| user_error(format!("--resolution {r:?} is not WIDTHxHEIGHT")))?;
+            (g.width as u32, g.height as u32)
+        }
+        None => model.config.input_size(sensor.0, sensor.1),
+    };
+    if width % patch != 0 || height % patch != 0 {
+        return Err(user_error(format!("--resolution {width}x{height}: both sides must be multiples of the patch size {patch}")));
+    }
     let mapping = InputMapping::cover(sensor.0, sensor.1, width, height);
     let map: PixelMap = mapping.pixel_map(sensor.0, sensor.1, camera.as_ref());
     if let Some(t) = s.t_start {
@@ -114,13 +106,6 @@ pub fn run_network(
     let mut pose_reports = Vec::new();
     let mut pose_source = s.poses;
     let mut buffer: Vec<EventFrame> = Vec::new();
-    // Each buffered frame's sample of its events, for head-scaled's contrast fit (empty for
-    // the other pose sources, and for the input ablations, which measure what the network
-    // reads: the events must not help them back in).
-    let sample_events = s.poses == PoseSource::HeadScaled && s.input_ablation == InputAblation::None;
-    let upsampling = (1.0 / mapping.scale).round().max(1.0) as usize;
-    let mut samples: Vec<WindowEvents> = Vec::new();
-    let mut curve = ContrastCurve::default();
     let mut first_index = 0usize;
     // Event frame images by frame index, until their frame leaves the chainer.
     let mut images: BTreeMap<usize, Vec<u8>> = BTreeMap::new();
@@ -136,41 +121,33 @@ pub fn run_network(
         }
         Ok(())
     };
-    let mut run_chunk = |buffer: &[EventFrame],
-                         samples: &[WindowEvents],
-                         first: usize,
-                         next_overlap: usize,
-                         images: &mut BTreeMap<usize, Vec<u8>>,
-                         clock: &mut Stopwatch|
-     -> anyhow::Result<()> {
-        clock.lap("event_frames");
-        let (raw, points) = predict_chunk(model, buffer, first, width, height, s.points == PointsSource::PointHead, s.input_ablation)?;
-        clock.lap("network");
-        let events = (s.poses == PoseSource::HeadScaled).then_some(ChunkEvents { windows: samples, upsampling, curve: &mut curve });
-        let (geoms, report) = choose_poses(raw, &points, events, pose_source, &s.align);
-        pose_source = settle_pose_source(pose_source, &report);
-        pose_reports.push(report);
-        clock.lap("poses");
-        let aligned = chainer.push(geoms, next_overlap)?;
-        clock.lap("alignment");
-        emit(aligned, images)
-    };
+    let mut run_chunk =
+        |buffer: &[EventFrame], first: usize, next_overlap: usize, images: &mut BTreeMap<usize, Vec<u8>>, clock: &mut Stopwatch| -> anyhow::Result<()> {
+            clock.lap("event_frames");
+            let (raw, points) = predict_chunk(model, buffer, first, width, height, s.points == PointsSource::PointHead, s.input_ablation)?;
+            clock.lap("network");
+            let (geoms, report) = choose_poses(raw, &points, pose_source, &s.align);
+            pose_source = settle_pose_source(pose_source, &report);
+            pose_reports.push(report);
+            clock.lap("poses");
+            let aligned = chainer.push(geoms, next_overlap)?;
+            clock.lap("alignment");
+            emit(aligned, images)
+        };
     while let Some(window) = windows.next_window()? {
         let frame = builder.build(&window.events, window.t_start_us, window.t_end_us);
         events += frame.events as u64;
         images.insert(windows_seen, frame.to_rgb8());
         windows_seen += 1;
         buffer.push(frame);
-        samples.push(if sample_events { sample_window_events(&window, &mapping, camera.as_ref()) } else { WindowEvents::default() });
         pending_new += 1;
         bar.set_position(windows_seen as u64);
         if buffer.len() == s.chunk {
             bar.set_message(format!("network chunk {}", chunks + 1));
-            run_chunk(&buffer, &samples, first_index, s.overlap, &mut images, clock)?;
+            run_chunk(&buffer, first_index, s.overlap, &mut images, clock)?;
             chunks += 1;
             let drop = s.chunk - s.overlap;
             buffer.drain(..drop);
-            samples.drain(..drop);
             first_index += drop;
             pending_new = 0;
         }
@@ -180,7 +157,7 @@ pub fn run_network(
             warnings.push(format!("the last chunk has only {} frames", buffer.len()));
         }
         bar.set_message(format!("network chunk {}", chunks + 1));
-        run_chunk(&buffer, &samples, first_index, 0, &mut images, clock)?;
+        run_chunk(&buffer, first_index, 0, &mut images, clock)?;
         chunks += 1;
     }
     drop(bar);
@@ -198,35 +175,6 @@ pub fn run_network(
         network_input: Some([width, height]),
         images: ImageSource::Stored,
     })
-}
-
-/// Events a window keeps for the contrast fit of the translation scale: enough for a sharp
-/// image of warped events at network size, few enough that the fit stays in milliseconds.
-const EVENTS_PER_WINDOW_SAMPLE: usize = 20_000;
-
-/// Every n-th event of a window (n chosen for [`EVENTS_PER_WINDOW_SAMPLE`]), placed in the
-/// network frame and dithered within its sensor pixel (a deterministic hash of its place in
-/// the window), its time in seconds from the window's centre.
-fn sample_window_events(window: &Window, mapping: &InputMapping, camera: Option<&CameraModel>) -> WindowEvents {
-    let e = &window.events;
-    let stride = e.x.len().div_ceil(EVENTS_PER_WINDOW_SAMPLE).max(1);
-    let centre = (window.t_start_us + window.t_end_us) as f64 / 2.0;
-    let dither = |i: usize, salt: u64| {
-        // SplitMix64's finaliser: uniform in [-0.5, 0.5) from the index alone.
-        let mut z = (i as u64).wrapping_mul(2).wrapping_add(salt).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        (z >> 40) as f64 / (1u64 << 24) as f64 - 0.5
-    };
-    let events = (0..e.x.len())
-        .step_by(stride)
-        .filter_map(|i| {
-            let sensor = nalgebra::Point2::new(e.x[i] as f64 + dither(i, 0), e.y[i] as f64 + dither(i, 1));
-            let p = mapping.frame_point(sensor, camera)?;
-            Some([p.x as f32, p.y as f32, ((e.t[i] as f64 - centre) * 1e-6) as f32])
-        })
-        .collect();
-    WindowEvents { events }
 }
 
 /// One network pass over a chunk of event frames: per frame, depth, confidence and camera

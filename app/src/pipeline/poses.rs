@@ -1,12 +1,11 @@
 //! The poses stage: where each network chunk's cameras come from (`--poses`): the camera
-//! head (as predicted, or with the length of its motion read from the events, or without
-//! events from the depth), a fit of every frame onto its point map, ICP tracking on the depth,
-//! or whichever of these the multi-view depth check prefers.
+//! head (as predicted, or with the length of its motion fitted to the depth), a fit of every
+//! frame onto its point map, ICP tracking on the depth, or whichever of head, point map and
+//! ICP the multi-view depth check prefers.
 
 use evrecon_core::geometry::FrameGeometry;
 use evrecon_export::predictions::PointMapData;
 use evrecon_recon::align::AlignOptions;
-use evrecon_recon::contrast::{ContrastCurve, EventScaleFit, WindowEvents, fit_translation_scale_to_events};
 use evrecon_recon::poses::{PoseSource, TranslationScaleFit, apply_point_map_fit, fit_point_map, fit_translation_scale, multiview_agreement};
 use evrecon_recon::tracking::{TrackOptions, TrackReport, track_frames};
 use rayon::prelude::*;
@@ -22,12 +21,8 @@ pub struct ChunkPoses {
     /// Multi-view agreement (fraction of sampled pixels that another frame of the chunk
     /// confirms within the fusion's relative depth tolerance) of the head's poses.
     pub agreement_head: Option<f64>,
-    /// The translation scale the events gave the head's motion (contrast maximisation; absent
-    /// when not computed, without events, or when no length of the head's motion sharpened
-    /// them).
-    pub event_translation_scale: Option<EventScaleFit>,
-    /// Without events (a depth folder): the translation scale fitted to the depth (absent
-    /// when not computed or when no scale helped).
+    /// The translation scale fitted to the depth (head-scaled; absent when not computed or
+    /// when no scale helped).
     pub head_translation_scale: Option<TranslationScaleFit>,
     /// The same for the point-map poses (absent when not computed).
     pub agreement_point_map: Option<f64>,
@@ -54,36 +49,17 @@ fn agreement_stride(frame: &FrameGeometry) -> usize {
     (frame.depth.len() / 600).max(1)
 }
 
-/// The events of a chunk's frames for `--poses head-scaled`: `windows[k]` belongs to frame
-/// `k`, their images drawn `upsampling` times finer than the frame, and the run's contrast
-/// curve so far (see [`fit_translation_scale_to_events`]).
-pub struct ChunkEvents<'a> {
-    /// One sample of events per frame.
-    pub windows: &'a [WindowEvents],
-    /// Sensor pixels per frame pixel (rounded).
-    pub upsampling: usize,
-    /// The contrast summed over the run's chunks so far.
-    pub curve: &'a mut ContrastCurve,
-}
-
 /// Applies `--poses` to one chunk: the head's frames as predicted or with the length of their
-/// motion fitted (head-scaled: to the events when there are some, otherwise to the depth),
-/// every frame's pose fitted onto its point map, the frames tracked on their depth (ICP), or
-/// (auto: head, point-map or icp) whichever of these the multi-view check prefers.
-pub fn choose_poses(
-    head: Vec<FrameGeometry>,
-    maps: &[PointMapData],
-    events: Option<ChunkEvents>,
-    source: PoseSource,
-    align: &AlignOptions,
-) -> (Vec<FrameGeometry>, ChunkPoses) {
+/// motion fitted to the depth (head-scaled), every frame's pose fitted onto its point map, the
+/// frames tracked on their depth (ICP), or (auto: head, point-map or icp) whichever of these
+/// the multi-view check prefers.
+pub fn choose_poses(head: Vec<FrameGeometry>, maps: &[PointMapData], source: PoseSource, align: &AlignOptions) -> (Vec<FrameGeometry>, ChunkPoses) {
     let first_frame = head.first().map_or(0, |f| f.index);
     let stride = head.first().map_or(1, agreement_stride);
     let mut report = ChunkPoses {
         first_frame,
         chosen: PoseSource::Head.name(),
         agreement_head: None,
-        event_translation_scale: None,
         head_translation_scale: None,
         agreement_point_map: None,
         agreement_icp: None,
@@ -97,14 +73,9 @@ pub fn choose_poses(
     }
     if source == PoseSource::HeadScaled {
         let mut head = head;
-        report.chosen = PoseSource::HeadScaled.name();
         // Where no scale helps, the head's own length was the best there was.
-        match events {
-            Some(e) if e.windows.len() == head.len() => {
-                report.event_translation_scale = fit_translation_scale_to_events(&mut head, e.windows, e.upsampling, e.curve);
-            }
-            _ => report.head_translation_scale = fit_translation_scale(&mut head, stride),
-        }
+        report.head_translation_scale = fit_translation_scale(&mut head, stride);
+        report.chosen = PoseSource::HeadScaled.name();
         return (head, report);
     }
     let mut candidates: Vec<(&'static str, Vec<FrameGeometry>, Option<f64>)> = Vec::new();
