@@ -136,9 +136,10 @@ pub struct ReconstructArgs {
     /// --baselines` runs to show whether a model reads its input [none].
     #[arg(long, value_enum)]
     pub input_ablation: Option<evrecon::pipeline::InputAblation>,
-    /// Where each frame's camera comes from: head (the camera head), head-scaled (the head's
-    /// rotations and motion directions with one translation scale per chunk fitted so the
-    /// frames' depth maps agree), point-map (fitted from
+    /// Where each frame's camera comes from: head (the camera head, or the pose file),
+    /// head-scaled (those rotations and directions of motion with one translation scale per
+    /// chunk fitted so that neighbouring frames' depth maps agree: poses in other units than
+    /// the depth), point-map (fitted from
     /// the frame's depth onto its point map, as DUSt3R initialises poses; the fitted scale is
     /// a check that the two heads agree), icp (each frame tracked onto the previous one's depth
     /// by point-to-plane ICP from the head's relative pose), or auto (whichever agrees best
