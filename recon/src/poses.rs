@@ -193,11 +193,10 @@ const STATIC_MARGIN: f64 = 0.8;
 const SCALE_SEARCH_OCTAVES: f64 = 6.0;
 
 /// A chunk's frames' sampled pixels seen from their neighbours (up to [`TRANSFER_REACH`] frames
-/// either side), separated into
-/// the part a rescaling of the translations leaves alone and the part it multiplies: pixel
-/// `p` of frame a lands in frame b at `rotated + s * offset` when every camera centre's offset
-/// from the first frame is multiplied by `s` (`rotated = R_b R_a^T p`,
-/// `offset = R_b (c_a - c_b)`).
+/// either side), separated into the part a rescaling of the translations leaves alone and the
+/// part it multiplies: pixel `p` of frame a lands in frame b at `rotated + s * offset` when
+/// every camera centre's offset from the first frame is multiplied by `s`
+/// (`rotated = R_b R_a^T p`, `offset = R_b (c_a - c_b)`).
 struct TransferSamples {
     /// Per (frame a, frame b) pair: b's index and the samples' `(rotated, offset)`.
     pairs: Vec<(usize, Vec<(Vector3<f64>, Vector3<f64>)>)>,
@@ -255,7 +254,7 @@ impl TransferSamples {
 
 /// Multiplies every camera centre's offset from the first frame's by `scale`, keeping the
 /// rotations: the head's motion, lengthened or shortened.
-pub fn scale_translations(frames: &mut [FrameGeometry], scale: f64) {
+fn scale_translations(frames: &mut [FrameGeometry], scale: f64) {
     let Some(origin) = frames.first().map(|f| f.center().coords) else { return };
     for f in frames.iter_mut() {
         let rotation = f.cam_from_world.rotation;
@@ -266,8 +265,8 @@ pub fn scale_translations(frames: &mut [FrameGeometry], scale: f64) {
 
 /// Minimises `cost(log2 scale)` over 2^-6 .. 2^6: a grid in quarter octaves, then golden-section
 /// search in the best cell's neighbourhood (the cost sums nearest-pixel lookups: not smooth
-/// enough for gradients). Returns the best log2 scale and its
-/// cost; log2 scale 0 (the scale as given) wins ties.
+/// enough for gradients). Returns the best log2 scale and its cost; log2 scale 0 (the scale as
+/// given) wins ties.
 fn search_log2_scale(mut cost: impl FnMut(f64) -> f64) -> (f64, f64) {
     let step = 0.25;
     let cells = (2.0 * SCALE_SEARCH_OCTAVES / step).round() as i32;
