@@ -366,13 +366,14 @@ fn a_depth_folder_fuses_to_the_ground_truth_scene() {
 fn head_scaled_gives_poses_the_units_of_the_depth() {
     let tmp = tempfile::tempdir().unwrap();
     let folder = tmp.path().join("run");
-    let (_, rec) = depth_folder(&folder, "orbit");
-    let text = std::fs::read_to_string(folder.join("poses.txt")).unwrap();
-    let shrunk: String = text
-        .lines()
-        .map(|line| {
-            let v: Vec<f64> = line.split_whitespace().map(|x| x.parse().unwrap()).collect();
-            format!("{:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}\n", v[0], v[1] * 0.25, v[2] * 0.25, v[3] * 0.25, v[4], v[5], v[6], v[7])
+    let (sim, rec) = depth_folder(&folder, "orbit");
+    let shrunk: String = sim
+        .frames
+        .iter()
+        .map(|meta| {
+            let mut world_from_cam = meta.cam_from_world.inverse();
+            world_from_cam.translation.vector *= 0.25;
+            evrecon_core::geometry::tum_line(meta.t_us, &world_from_cam)
         })
         .collect();
     std::fs::write(folder.join("poses.txt"), shrunk).unwrap();

@@ -198,8 +198,8 @@ const SCALE_SEARCH_OCTAVES: f64 = 6.0;
 /// every camera centre's offset from the first frame is multiplied by `s`
 /// (`rotated = R_b R_a^T p`, `offset = R_b (c_a - c_b)`).
 struct TransferSamples {
-    /// Per (frame a, frame b) pair: b's index and the samples' `(rotated, offset)`.
-    pairs: Vec<(usize, Vec<(Vector3<f64>, Vector3<f64>)>)>,
+    /// Per (frame a, frame b) pair: b's index, the pair's `offset` and the samples' `rotated`.
+    pairs: Vec<(usize, Vector3<f64>, Vec<Vector3<f64>>)>,
     samples: usize,
 }
 
@@ -217,9 +217,9 @@ impl TransferSamples {
                 }
                 let to_b = rotations[b] * rotations[a].transpose();
                 let offset = rotations[b] * (centers[a] - centers[b]);
-                let list: Vec<_> = points.iter().map(|(_, p)| (to_b * p.coords, offset)).collect();
-                samples += list.len();
-                pairs.push((b, list));
+                let rotated: Vec<_> = points.iter().map(|(_, p)| to_b * p.coords).collect();
+                samples += rotated.len();
+                pairs.push((b, offset, rotated));
             }
         }
         TransferSamples { pairs, samples }
@@ -229,20 +229,23 @@ impl TransferSamples {
     /// and the target frame's depth at the nearest pixel.
     fn cost(&self, frames: &[FrameGeometry], scale: f64) -> f64 {
         let mut total = 0.0;
-        for (b, list) in &self.pairs {
+        for (b, offset, rotated) in &self.pairs {
             let fb = &frames[*b];
             let cam = &fb.camera;
             let (w, h) = (fb.width() as f64, fb.height() as f64);
-            for (rotated, offset) in list {
-                let q = rotated + offset * scale;
+            let shift = offset * scale;
+            for r in rotated {
+                let q = r + shift;
                 let mut cost = TRANSFER_COST_CAP;
                 if q.z > 1e-12 {
                     let (u, v) = (cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy);
-                    if u >= -0.5 && v >= -0.5 && u < w - 0.5 && v < h - 0.5 {
-                        let d = fb.depth[(v.round() as usize) * fb.width() + u.round() as usize] as f64;
-                        if d > 0.0 && d.is_finite() {
-                            cost = ((q.z - d).abs() / d).min(TRANSFER_COST_CAP);
-                        }
+                    if u >= -0.5
+                        && v >= -0.5
+                        && u < w - 0.5
+                        && v < h - 0.5
+                        && let Some(d) = fb.depth_at(u.round() as usize, v.round() as usize)
+                    {
+                        cost = ((q.z - d as f64).abs() / d as f64).min(TRANSFER_COST_CAP);
                     }
                 }
                 total += cost;
