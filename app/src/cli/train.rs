@@ -92,6 +92,11 @@ pub struct TrainRunArgs {
     /// Weight of the relative-translation term inside --geometry-weight (pi3: 100).
     #[arg(long, default_value_t = 100.0)]
     pub relative_translation: f64,
+    /// Weight of the translation-magnitude term inside --geometry-weight: the log ratio of the
+    /// relative translations' mean length to the truth's, at the scale of the depth (not in
+    /// pi3; the Huber term alone lets a camera head that is unsure of the direction under-move).
+    #[arg(long, default_value_t = 0.0)]
+    pub translation_magnitude: f64,
 }
 
 /// `evrecon train-teacher`.

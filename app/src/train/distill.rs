@@ -31,6 +31,7 @@ fn distill_loss(args: &DistillArgs) -> anyhow::Result<DistillLossConfig> {
         supervised_camera: args.supervised_camera,
         geometry,
         relative_translation: run.relative_translation,
+        translation_magnitude: run.translation_magnitude,
     };
     if geometry != 0.0 && args.supervised == 0.0 {
         return Err(user_error("--geometry-weight: the camera-geometry losses are part of the supervised terms; give --supervised W too"));

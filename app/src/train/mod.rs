@@ -39,10 +39,15 @@ pub(crate) fn options(run: &TrainRunArgs) -> TrainOptions {
 /// Checks the loss weights every training command shares; returns the camera-geometry weight.
 pub(crate) fn check_geometry(run: &TrainRunArgs) -> anyhow::Result<f64> {
     let geometry = crate::cli::renamed(&run.geometry_weight, &run.geometry_renamed, "--geometry-weight", "--geometry")?.unwrap_or(0.0);
-    for (name, v) in [("--geometry-weight", geometry), ("--relative-translation", run.relative_translation)] {
+    for (name, v) in
+        [("--geometry-weight", geometry), ("--relative-translation", run.relative_translation), ("--translation-magnitude", run.translation_magnitude)]
+    {
         if !(v >= 0.0 && v.is_finite()) {
             return Err(user_error(format!("{name} {v}: must be a number >= 0")));
         }
+    }
+    if run.translation_magnitude != 0.0 && geometry == 0.0 {
+        return Err(user_error("--translation-magnitude: the term is one of the camera-geometry losses; give --geometry-weight W too"));
     }
     Ok(geometry)
 }

@@ -45,6 +45,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
         camera_delta: args.camera_delta,
         geometry,
         relative_translation: run.relative_translation,
+        translation_magnitude: run.translation_magnitude,
         ..Default::default()
     };
     let mut trainer = Trainer::new(&model.model, vars.clone(), Task::Teacher(loss), &data, options(run))?;

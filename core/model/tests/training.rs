@@ -166,7 +166,9 @@ fn pose_geometry_is_zero_on_ground_truth_at_any_scale() {
             let g = pose_geometry(&(&b.depth * scale).unwrap(), &scaled, &b.rays, &b.points, &enc, &b.mask).unwrap();
             // The batch is built from f32 data: points recomposed from f32 depth, rays and
             // quaternions agree with the f32 ground-truth points to ~1e-7 relative.
-            for (name, v, tol) in [("points", &g.points, 1e-5), ("rotation", &g.rotation, 1e-9), ("translation", &g.translation, 1e-9)] {
+            for (name, v, tol) in
+                [("points", &g.points, 1e-5), ("rotation", &g.rotation, 1e-9), ("translation", &g.translation, 1e-9), ("magnitude", &g.magnitude, 1e-6)]
+            {
                 let v = scalar(v);
                 assert!(v.abs() < tol, "mirror {mirror}, scale {scale}: {name} term {v} on the ground truth");
             }
@@ -176,6 +178,10 @@ fn pose_geometry_is_zero_on_ground_truth_at_any_scale() {
         let short = Tensor::cat(&[t, enc.narrow(1, 3, 6).unwrap()], 1).unwrap();
         let g = pose_geometry(&b.depth, &short, &b.rays, &b.points, &enc, &b.mask).unwrap();
         assert!(scalar(&g.points) > 1e-3 && scalar(&g.translation) > 1e-6, "mirror {mirror}: under-moving cameras not penalised");
+        // The fitted scale comes from the points, which the (correct) depth dominates, so the
+        // magnitude term sees the length off by about 0.3: |log 0.3| = 1.20 without the floor.
+        let magnitude = scalar(&g.magnitude);
+        assert!((0.5..1.25).contains(&magnitude), "mirror {mirror}: magnitude term {magnitude} for translations 0.3x too short");
     }
     // Reflections keep the normalisation and flip x (and / or y) of every point; a polarity
     // swap exchanges the first and third event channels.

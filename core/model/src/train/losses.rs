@@ -173,10 +173,16 @@ pub fn relative_poses(rotation: &Tensor, translation: &Tensor) -> Result<(Tensor
 /// - `points`: mean over valid pixels of `|s X_pred - X_gt|_1`;
 /// - `rotation`: mean over pairs i != j of `|R_ij - R_ij_gt|_1` (matrix entries);
 /// - `translation`: mean over pairs of `huber(s t_ij, t_ij_gt, 0.1)` (pi3's delta), which the
-///   caller weighs (pi3: 100 against rotation).
+///   caller weighs (pi3: 100 against rotation);
+/// - `magnitude`: `|log(mean |s t_ij| + eps) - log(mean |t_ij_gt| + eps)|`, eps 0.01 of the
+///   normalised scene, with `s` held fixed (not in pi3).
 ///
 /// Because the scale is shared, what is penalised is the ratio of translation to depth: a
 /// camera head that under-moves against its own depth pays for it however the scene is scaled.
+/// The Huber term alone still lets it under-move: where the direction of motion is uncertain,
+/// the vector that costs least is a short one (the head of eventvggt-timed moves 3-9x too little
+/// for its own depth on orbit and clutter). The magnitude term prices the length apart from
+/// the direction, in ratio, and its scale comes from the depth alone.
 pub struct PoseGeometry {
     /// Composed-points term.
     pub points: Tensor,
@@ -184,6 +190,19 @@ pub struct PoseGeometry {
     pub rotation: Tensor,
     /// All-pairs relative translation term (Huber, unweighted).
     pub translation: Tensor,
+    /// Log ratio of the mean relative translation's length to the ground truth's (unweighted).
+    pub magnitude: Tensor,
+}
+
+/// Below this mean length of the relative translations (in units of the normalised scene)
+/// the magnitude term stops telling lengths apart: nearly static sequences are not blown up
+/// into log ratios of noise.
+const MAGNITUDE_FLOOR: f64 = 0.01;
+
+/// Mean length of the vectors [.., 3] over the pairs i != j of an [S, S, 3] tensor.
+fn mean_pair_length(t_ij: &Tensor, pairs: f64) -> Result<Tensor> {
+    // The diagonal is zero; the small constant keeps the square root's gradient finite there.
+    (t_ij.sqr()?.sum(D::Minus1)? + 1e-12)?.sqrt()?.sum_all()? / pairs
 }
 
 /// See [`PoseGeometry`]. `depth` [S, H, W, 1], `pose_enc` and `gt_pose_enc` [S, 9], `rays`
@@ -203,6 +222,10 @@ pub fn pose_geometry(depth: &Tensor, pose_enc: &Tensor, rays: &Tensor, gt_points
     // The diagonal (i = i) is the identity on both sides: mean over the S (S - 1) true pairs.
     let pairs = ((s * s - s).max(1)) as f64;
     let rotation = ((r_ij - gr_ij)?.abs()?.sum_all()? / (pairs * 9.0))?;
-    let translation = (huber(&t_ij.broadcast_mul(&scale)?, &gt_ij, 0.1)? * ((s * s) as f64 / pairs))?;
-    Ok(PoseGeometry { points, rotation, translation })
+    let scaled = t_ij.broadcast_mul(&scale)?;
+    let translation = (huber(&scaled, &gt_ij, 0.1)? * ((s * s) as f64 / pairs))?;
+    let predicted_length = (mean_pair_length(&t_ij.broadcast_mul(&scale.detach())?, pairs)? + MAGNITUDE_FLOOR)?.log()?;
+    let true_length = (mean_pair_length(&gt_ij, pairs)? + MAGNITUDE_FLOOR)?.log()?;
+    let magnitude = (predicted_length - true_length)?.abs()?;
+    Ok(PoseGeometry { points, rotation, translation, magnitude })
 }

@@ -226,6 +226,11 @@ pub struct TeacherLossConfig {
     /// Weight of the relative-translation term inside the geometry terms (pi3: 100).
     #[serde(default = "hundred")]
     pub relative_translation: f64,
+    /// Weight of the translation-magnitude term inside the geometry terms (the log ratio of
+    /// the relative translations' length to the truth's, [`losses::PoseGeometry::magnitude`]);
+    /// 0, the earlier runs' loss, leaves it out.
+    #[serde(default)]
+    pub translation_magnitude: f64,
 }
 
 fn one() -> f64 {
@@ -242,7 +247,17 @@ fn hundred() -> f64 {
 
 impl Default for TeacherLossConfig {
     fn default() -> Self {
-        TeacherLossConfig { camera: 5.0, depth: 1.0, points: 1.0, alpha: 0.2, gamma: 0.6, camera_delta: 1.0, geometry: 0.0, relative_translation: 100.0 }
+        TeacherLossConfig {
+            camera: 5.0,
+            depth: 1.0,
+            points: 1.0,
+            alpha: 0.2,
+            gamma: 0.6,
+            camera_delta: 1.0,
+            geometry: 0.0,
+            relative_translation: 100.0,
+            translation_magnitude: 0.0,
+        }
     }
 }
 
@@ -256,9 +271,18 @@ pub fn teacher_loss(model: &Vggt, batch: &SequenceBatch, cfg: &TeacherLossConfig
     let (total, [camera, depth, points], geometry) = supervised_loss(model, &batch.rgb, batch, cfg)?;
     let mut terms = vec![("camera", camera), ("depth", depth), ("points", points)];
     if let Some(g) = geometry {
-        terms.extend([("geo_points", g.points), ("rel_rotation", g.rotation), ("rel_translation", g.translation)]);
+        geometry_terms(&mut terms, g, cfg.translation_magnitude);
     }
     Ok(LossTerms { total, terms })
+}
+
+/// The camera-geometry terms as losses.csv columns; the magnitude only where it is trained
+/// (so that runs begun without it resume with the same columns).
+fn geometry_terms(terms: &mut Vec<(&'static str, Tensor)>, g: losses::PoseGeometry, magnitude_weight: f64) {
+    terms.extend([("geo_points", g.points), ("rel_rotation", g.rotation), ("rel_translation", g.translation)]);
+    if magnitude_weight != 0.0 {
+        terms.push(("rel_magnitude", g.magnitude));
+    }
 }
 
 /// VGGT's supervised loss of `model` on `images` (a batch's RGB or event frames) against the
@@ -280,6 +304,7 @@ fn supervised_loss(
         let last = p.pose_enc_list.last().ok_or_else(|| candle_core::Error::Msg("no camera iterations".into()))?;
         let g = losses::pose_geometry(&per_frame(&p.depth)?, &last.squeeze(0)?, &batch.rays, &batch.points, &batch.pose_enc.squeeze(0)?, &batch.mask)?;
         let sum = ((&g.points + &g.rotation)? + (&g.translation * cfg.relative_translation)?)?;
+        let sum = (sum + (&g.magnitude * cfg.translation_magnitude)?)?;
         total = (total + (sum * cfg.geometry)?)?;
         geometry = Some(g);
     }
@@ -322,6 +347,9 @@ pub struct DistillLossConfig {
     /// See [`TeacherLossConfig::relative_translation`].
     #[serde(default = "hundred")]
     pub relative_translation: f64,
+    /// See [`TeacherLossConfig::translation_magnitude`].
+    #[serde(default)]
+    pub translation_magnitude: f64,
 }
 
 impl Default for DistillLossConfig {
@@ -338,6 +366,7 @@ impl Default for DistillLossConfig {
             supervised_camera: 5.0,
             geometry: 0.0,
             relative_translation: 100.0,
+            translation_magnitude: 0.0,
         }
     }
 }
@@ -399,6 +428,7 @@ pub fn distill_loss(
             camera_delta: cfg.camera_delta,
             geometry: cfg.geometry,
             relative_translation: cfg.relative_translation,
+            translation_magnitude: cfg.translation_magnitude,
             camera: cfg.supervised_camera,
             ..TeacherLossConfig::default()
         };
@@ -410,7 +440,7 @@ pub fn distill_loss(
         });
         terms.extend([("sup_camera", camera), ("sup_depth", depth), ("sup_points", points)]);
         if let Some(g) = geometry {
-            terms.extend([("geo_points", g.points), ("rel_rotation", g.rotation), ("rel_translation", g.translation)]);
+            geometry_terms(&mut terms, g, cfg.translation_magnitude);
         }
     }
     let total = total.ok_or_else(|| super::ModelError::Input("every distillation and supervised loss weight is 0: nothing to train".into()))?;
