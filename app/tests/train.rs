@@ -150,7 +150,9 @@ fn teacher_then_student_train_resume_and_load() {
     // Full fine-tuning with f16 weights, supervised on the ground truth as well.
     let full = tmp.path().join("full");
     // With a frame-time embedding for the 4-frame sequences: reconstruct then refuses longer chunks.
-    let mut f: Vec<&str> = "distill --steps 3 --full --half --supervised 1 --frame-time-embed 4".split(' ').collect();
+    // And the camera-geometry terms with the translation magnitude, each logged.
+    let mut f: Vec<&str> =
+        "distill --steps 3 --full --half --supervised 1 --frame-time-embed 4 --geometry-weight 1 --translation-magnitude 1".split(' ').collect();
     f.extend(["--teacher", s(&teacher_model), "--data", s(&street), "--out", s(&full)]);
     f.extend(common);
     ok(evrecon(&f));
@@ -159,7 +161,10 @@ fn teacher_then_student_train_resume_and_load() {
     assert!(st.tensors().iter().all(|(_, t)| t.dtype() == safetensors::Dtype::F16));
     ok(evrecon(&["model", "info", "--model", s(&full.join("model"))]));
     let header = std::fs::read_to_string(full.join("losses.csv")).unwrap().lines().next().unwrap().to_string();
-    assert_eq!(header, "step,lr,total,cmfm,tcd,stfd,sup_camera,sup_depth,sup_points,grad_norm", "the supervised terms are logged");
+    assert_eq!(
+        header, "step,lr,total,cmfm,tcd,stfd,sup_camera,sup_depth,sup_points,geo_points,rel_rotation,rel_translation,rel_magnitude,grad_norm",
+        "the supervised terms are logged"
+    );
     assert!(losses(&full).iter().all(|r| r.iter().all(|v| v.is_finite())));
     assert!(st.names().contains(&"aggregator.frame_time_embed"), "the embedding is not in the weights");
     let r =
@@ -181,6 +186,24 @@ fn training_refuses_bad_input() {
     let r = evrecon(&["train-teacher", "--data", s(&samples().join("street")), "--out", s(&out), "--steps", "1", "--frames", "50", "-q"]);
     assert_eq!(r.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&r.stderr).contains("50 frames"), "{}", String::from_utf8_lossy(&r.stderr));
+    // The translation magnitude is one of the camera-geometry terms: refused without them.
+    let r = evrecon(&[
+        "distill",
+        "--teacher",
+        s(&samples().join("models/eventvggt-small")),
+        "--data",
+        s(&samples().join("street")),
+        "--out",
+        s(&out),
+        "--supervised",
+        "1",
+        "--translation-magnitude",
+        "1",
+        "-q",
+    ]);
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("--translation-magnitude"), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(!out.join("checkpoint").exists(), "a refused run wrote a checkpoint");
     // A teacher directory without weights.
     let r = evrecon(&["distill", "--teacher", s(tmp.path()), "--data", s(&samples().join("street")), "--out", s(&out), "-q"]);
     assert_eq!(r.status.code(), Some(2));
