@@ -222,8 +222,7 @@ pub fn pose_geometry(depth: &Tensor, pose_enc: &Tensor, rays: &Tensor, gt_points
     // The diagonal (i = i) is the identity on both sides: mean over the S (S - 1) true pairs.
     let pairs = ((s * s - s).max(1)) as f64;
     let rotation = ((r_ij - gr_ij)?.abs()?.sum_all()? / (pairs * 9.0))?;
-    let scaled = t_ij.broadcast_mul(&scale)?;
-    let translation = (huber(&scaled, &gt_ij, 0.1)? * ((s * s) as f64 / pairs))?;
+    let translation = (huber(&t_ij.broadcast_mul(&scale)?, &gt_ij, 0.1)? * ((s * s) as f64 / pairs))?;
     let predicted_length = (mean_pair_length(&t_ij.broadcast_mul(&scale.detach())?, pairs)? + MAGNITUDE_FLOOR)?.log()?;
     let true_length = (mean_pair_length(&gt_ij, pairs)? + MAGNITUDE_FLOOR)?.log()?;
     let magnitude = (predicted_length - true_length)?.abs()?;
