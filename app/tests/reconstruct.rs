@@ -635,19 +635,24 @@ fn a_simulator_folder_with_text_events_takes_its_sensor_size_from_the_intrinsics
     assert!(frames_dir.join("frames.safetensors").is_file());
 }
 
+/// `reconstruct` of the orbit sample with a shipped model, then `eval --baselines`: the
+/// report and the evaluation.
+fn orbit_sample_with(model: &Path, out_dir: &Path) -> (serde_json::Value, serde_json::Value) {
+    let out = run(&["reconstruct", "-q", "--no-rrd", "--model"], &[model, &samples().join("orbit"), Path::new("--out"), out_dir]);
+    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    let eval = json_of(&run(&["eval", "--json", "--baselines", "--pred"], &[out_dir, Path::new("--gt"), &samples().join("orbit")]));
+    (report, eval)
+}
+
 #[test]
 fn the_scaled_model_moves_its_cameras_at_the_scale_of_its_depth() {
     // samples/models/eventvggt-scaled (the translation-magnitude term, MODEL_CARD.md's seventh
     // run) on the orbit sample, never trained on. Measured when it was added: trajectory scale
     // over depth scale 1.57 (eventvggt-timed: 9.28), ATE 0.111 against 0.855 for static cameras.
     let tmp = tempfile::tempdir().unwrap();
-    let out_dir = tmp.path().join("orbit");
-    let model = samples().join("models/eventvggt-scaled");
-    let out = run(&["reconstruct", "-q", "--no-rrd", "--model"], &[&model, &samples().join("orbit"), Path::new("--out"), &out_dir]);
-    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    let (report, e) = orbit_sample_with(&samples().join("models/eventvggt-scaled"), &tmp.path().join("orbit"));
     assert_eq!(report["settings"]["poses"], "head", "the model directory's reconstruct.toml applies");
-    let e = json_of(&run(&["eval", "--json", "--baselines", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("orbit")]));
     let ratio = e["trajectory"]["scale"].as_f64().unwrap() / e["depth"]["scale"].as_f64().unwrap();
     assert!((0.5..2.0).contains(&ratio), "trajectory / depth scale {ratio}");
     let ate = e["trajectory"]["ate"].as_f64().unwrap();
@@ -661,13 +666,9 @@ fn the_timed_model_moves_its_cameras_with_the_events() {
     // orbit sample, never trained on. Measured when it was added: ATE 0.123 m against 0.855 for
     // static cameras and 0.832 for the same model on pixel-shuffled events.
     let tmp = tempfile::tempdir().unwrap();
-    let out_dir = tmp.path().join("orbit");
     let model = samples().join("models/eventvggt-timed");
-    let out = run(&["reconstruct", "-q", "--no-rrd", "--model"], &[&model, &samples().join("orbit"), Path::new("--out"), &out_dir]);
-    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    let (report, base) = orbit_sample_with(&model, &tmp.path().join("orbit"));
     assert_eq!(report["settings"]["chunk"], 8, "the model directory's reconstruct.toml applies");
-    let base = json_of(&run(&["eval", "--json", "--baselines", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("orbit")]));
     let ate = base["trajectory"]["ate"].as_f64().unwrap();
     let b = &base["baselines"];
     let static_ate = b["static_cameras"]["trajectory"]["ate"].as_f64().unwrap();
