@@ -379,25 +379,30 @@ fn hdf5_simulator_output_reconstructs_or_says_how_to_build_it() {
 
 #[test]
 fn the_shipped_model_reconstructs_the_street_sample() {
-    // The README's main job: no model flags, so the shipped eventvggt-small runs (with the
-    // chunking of its reconstruct.toml). samples/street (seed 7, contrast 0.4) was never
-    // trained on. The numbers measured when it shipped: delta1 0.885, abs_30 1.02 m, ATE 0.57 m.
+    // The README's main job: no model flags, so the shipped eventvggt-world runs (with the
+    // chunking, head poses and consistency tolerance of its reconstruct.toml). samples/street
+    // (seed 7, contrast 0.4) was never trained on. Measured when it shipped: AbsRel 0.171,
+    // delta1 0.747, ATE 0.110 m (static cameras 2.07), trajectory / depth scale 0.91.
     let tmp = tempfile::tempdir().unwrap();
     let out_dir = tmp.path().join("street");
     let out = run(&["reconstruct", "-q", "--json"], &[&samples().join("street"), Path::new("--out"), &out_dir]);
     let summary = json_of(&out);
     assert_eq!(summary["frames"], 25);
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
-    assert!(report["model"]["source"].as_str().unwrap().contains("eventvggt-small"), "{}", report["model"]);
+    assert!(report["model"]["source"].as_str().unwrap().contains("eventvggt-world"), "{}", report["model"]);
     assert_eq!(report["settings"]["chunk"], 8, "the model directory's reconstruct.toml applies");
-    assert!(report["fusion"]["points"].as_u64().unwrap() > 5_000);
+    assert_eq!(report["settings"]["poses"], "head");
+    // With the 1 % default only 2,602 points passed the consistency check; the model's 5 % 48,126.
+    assert!(report["fusion"]["points"].as_u64().unwrap() > 20_000, "{}", report["fusion"]);
     let eval = json_of(&run(&["eval", "--json", "--pred"], &[&out_dir, Path::new("--gt"), &samples().join("street")]));
     let d1 = eval["depth"]["delta1"].as_f64().unwrap();
-    let abs30 = eval["depth"]["abs_30"].as_f64().unwrap();
+    let absrel = eval["depth"]["absrel"].as_f64().unwrap();
     let ate = eval["trajectory"]["ate"].as_f64().unwrap();
-    assert!(d1 >= 0.85, "depth delta1 {d1}");
-    assert!(abs30 < 1.2, "mean abs depth error at 30 m {abs30}");
-    assert!(ate < 0.8, "ATE {ate}");
+    let scale_ratio = eval["trajectory"]["scale"].as_f64().unwrap() / eval["depth"]["scale"].as_f64().unwrap();
+    assert!(d1 >= 0.7, "depth delta1 {d1}");
+    assert!(absrel < 0.2, "depth AbsRel {absrel}");
+    assert!(ate < 0.2, "ATE {ate}");
+    assert!((1.0 / 1.33..1.33).contains(&scale_ratio), "trajectory / depth scale {scale_ratio}");
     // The baselines beside it, on the same frames: the same model on blank and on shuffled
     // event frames (re-run with this output's settings), the per-pixel prior, static cameras
     // and constant velocity.
@@ -411,21 +416,31 @@ fn the_shipped_model_reconstructs_the_street_sample() {
     }
     assert_ne!(b["zero_input"]["depth"], eval["depth"], "the zero-input run fed the events after all");
     assert!(b["depth_prior"]["depth"]["absrel"].as_f64().unwrap() > 0.0, "{b}");
-    assert!(b["depth_prior"]["source"].as_str().unwrap().contains("other frames"), "the shipped model has no depth_prior.npy: {b}");
+    assert!(b["depth_prior"]["source"].as_str().unwrap().contains("depth_prior.npy"), "the shipped model's training-set prior: {b}");
     // samples/street drives straight at 6 m/s with a sway: static cameras are far off, constant
     // velocity from the first two poses close.
     let static_ate = b["static_cameras"]["trajectory"]["ate"].as_f64().unwrap();
     let cv_ate = b["constant_velocity"]["trajectory"]["ate"].as_f64().unwrap();
     assert!(static_ate > 1.0 && cv_ate < static_ate / 3.0, "static {static_ate} / constant velocity {cv_ate}");
+    assert!(ate < 0.1 * static_ate, "ATE {ate} against static cameras' {static_ate}");
     // Frames went through the spill file, which is gone from the output.
     assert!(!out_dir.join(".frames.spill").exists(), "the frame spill file is left in the output");
     assert_eq!(std::fs::read_dir(&out_dir).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with('.')).count(), 0);
 
-    // With loop closure: the straight drive has no true loop, but chunks two apart see the
-    // same road; every candidate is reported, each verified one is an edge, and the result
-    // stays as good (measured: ATE 0.565 -> 0.588 m, delta1 unchanged).
+    // With loop closure: the straight drive has no loop, and with cameras that move with the
+    // drive no two chunks are close enough to be a candidate, so nothing changes.
     let lc_dir = tmp.path().join("street-loops");
     run(&["reconstruct", "-q", "--loop-closure"], &[&samples().join("street"), Path::new("--out"), &lc_dir]);
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(lc_dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["loop_closure"]["edges"].as_array().unwrap().len(), 0, "a loop on a straight drive: {}", report["loop_closure"]);
+    let lc_eval = json_of(&run(&["eval", "--json", "--pred"], &[&lc_dir, Path::new("--gt"), &samples().join("street")]));
+    assert_eq!(lc_eval["trajectory"], eval["trajectory"], "loop closure without a loop moved the cameras");
+    // eventvggt-small's cameras hardly move, so its chunks two apart look like a return to the
+    // same road: every candidate is reported, each verified one is an edge, and the result stays
+    // as good (measured: ATE 0.565 -> 0.588 m, delta1 unchanged).
+    let small = samples().join("models/eventvggt-small");
+    let lc_dir = tmp.path().join("street-loops-small");
+    run(&["reconstruct", "-q", "--loop-closure", "--model"], &[&small, &samples().join("street"), Path::new("--out"), &lc_dir]);
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(lc_dir.join("report.json")).unwrap()).unwrap();
     let lc = &report["loop_closure"];
     let edges = lc["edges"].as_array().unwrap();

@@ -34,7 +34,7 @@ pub struct ReconstructArgs {
     #[arg(long, short)]
     pub out: PathBuf,
     /// Where the geometry comes from: model (the network: --model / --weights, else the
-    /// shipped samples/models/eventvggt-small or $EVRECON_MODEL) or gt (a simulator folder's
+    /// shipped samples/models/eventvggt-world or $EVRECON_MODEL) or gt (a simulator folder's
     /// ground-truth depth and poses, to check fusion and exports).
     #[arg(long, value_enum, default_value_t = GeometrySource::Model)]
     pub geometry: GeometrySource,

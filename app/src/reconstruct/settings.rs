@@ -66,7 +66,7 @@ pub(super) fn settings(args: &ReconstructArgs) -> anyhow::Result<(Settings, Opti
     Ok((s, model_dir))
 }
 
-pub(super) const NO_MODEL: &str = "no model given, and neither $EVRECON_MODEL nor the shipped samples/models/eventvggt-small is a model directory (config.json + weights). Pass --model DIR (config.json + weights.safetensors \
+pub(super) const NO_MODEL: &str = "no model given, and neither $EVRECON_MODEL nor the shipped samples/models/eventvggt-world is a model directory (config.json + weights). Pass --model DIR (config.json + weights.safetensors \
 [+ LoRA adapter]) or --weights FILE (e.g. facebook/VGGT-1B's model.pt, which you download yourself; \
 --model-config vggt-1b is the default) [--lora adapter_model.safetensors]. For a simulator folder, \
 --geometry gt fuses its ground truth instead";
@@ -75,7 +75,7 @@ pub(super) const NO_MODEL: &str = "no model given, and neither $EVRECON_MODEL no
 pub const MODEL_SETTINGS: &str = "reconstruct.toml";
 
 /// Where the shipped model lives in a checkout (committed with its model card).
-pub const SHIPPED_MODEL: &str = "samples/models/eventvggt-small";
+pub const SHIPPED_MODEL: &str = "samples/models/eventvggt-world";
 
 /// The model `reconstruct` runs when none is given: `EVRECON_MODEL` if set, else the shipped
 /// model of this checkout, looked up beside the binary (`target/<profile>/evrecon`) and at
