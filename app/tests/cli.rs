@@ -227,6 +227,34 @@ fn cuda_without_the_cuda_build_refuses_only_where_the_network_runs() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("expected cpu, cuda or cuda:N"));
 }
 
+/// `EVRECON_BLAS` naming a library that does not load (or is not a BLAS): exit 2, the variable
+/// and the library named; `none` runs on gemm and says so in the bench's JSON.
+#[test]
+fn a_blas_that_does_not_load_is_refused_with_the_variable_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bench = |blas: &str, json: &std::path::Path| {
+        bin()
+            .env("EVRECON_BLAS", blas)
+            .args(["-q", "model", "bench", "--model-config", "evrecon-small", "--frames", "2", "--size", "28", "28", "--repeat", "1", "--json"])
+            .arg(json)
+            .output()
+            .unwrap()
+    };
+    for bad in ["/nonexistent/libopenblas.so.0", "libc.so.6"] {
+        let json = tmp.path().join("bad.json");
+        let out = bench(bad, &json);
+        let said = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{said}");
+        assert!(said.contains("EVRECON_BLAS") && said.contains(bad), "{said}");
+        assert!(!json.exists(), "a refused run wrote its JSON");
+    }
+    let json = tmp.path().join("gemm.json");
+    let out = bench("none", &json);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert!(report["blas"].is_null(), "{report}");
+}
+
 /// Out of disk space at every stage of a run (the frame spill file, the cloud, the mesh): exit
 /// 1 naming the file and the cause, nothing left on the full file system, the input untouched.
 /// The small file systems are tmpfs mounts in a user + mount namespace (`unshare -rm`, no root

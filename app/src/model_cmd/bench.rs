@@ -60,7 +60,8 @@ pub(super) fn bench(args: ModelBenchArgs, quiet: bool) -> anyhow::Result<()> {
         None
     };
     let result = serde_json::json!({
-        "config": architecture, "device": args.device.to_string(), "precision": precision, "frames": args.frames, "size": [h, w],
+        "config": architecture, "device": args.device.to_string(), "precision": precision,
+        "blas": evrecon_model::blas::active().map(|b| b.name()), "frames": args.frames, "size": [h, w],
         "build_s": build_s, "pack_s": pack_s, "warm_up_s": times[0], "best_s": best, "runs_s": &times[1..],
         "best_stages_s": stages[best_run], "relative_l2_vs_f32": against_f32,
     });

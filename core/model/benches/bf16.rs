@@ -1,5 +1,6 @@
 //! The bf16 kernels against f32 on the shapes of VGGT-1B at 2 x 518 x 518 (2,748 tokens of
-//! width 1,024): the four Linear layers of a block, and one global attention (16 heads) in f32
+//! width 1,024): the four Linear layers of a block (f32 also through the system BLAS where
+//! one is loaded, `EVRECON_BLAS`), and one global attention (16 heads) in f32
 //! (candle's ops in query tiles, and the flash kernel) and, with AMX, bf16; then the same
 //! attention forward and backward as a training step runs it (candle's autograd through the
 //! composed ops, and the flash kernel's own backward pass).
@@ -27,8 +28,10 @@ fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
 fn main() {
     let tokens = 2748;
     println!("rayon threads: {}; AMX: {}", rayon::current_num_threads(), bf16::amx_available());
-    println!("| work | f32 (candle / gemm) ms | bf16 {:?} ms | speed-up | bf16 GFLOP/s |", Kernel::best());
-    println!("|---|---|---|---|---|");
+    let blas = evrecon_model::blas::active();
+    println!("f32 BLAS: {} (EVRECON_BLAS)", blas.map_or("none", |b| b.name()));
+    println!("| work | f32 (candle / gemm) ms | f32 BLAS ms | bf16 {:?} ms | speed-up over gemm | bf16 GFLOP/s |", Kernel::best());
+    println!("|---|---|---|---|---|---|");
     for (name, k, n) in
         [("qkv 1024 -> 3072", 1024, 3072), ("proj 1024 -> 1024", 1024, 1024), ("fc1 1024 -> 4096", 1024, 4096), ("fc2 4096 -> 1024", 4096, 1024)]
     {
@@ -37,12 +40,17 @@ fn main() {
         let f32_s = best_of(5, || {
             let _ = x.matmul(&w.t().unwrap()).unwrap();
         });
-        let packed = PackedWeight::new(&w.flatten_all().unwrap().to_vec1::<f32>().unwrap(), n, k, Kernel::best());
+        let ws = w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let packed = PackedWeight::new(&ws, n, k, Kernel::best());
         let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let mut out = vec![0f32; tokens * n];
+        let blas_ms = match blas {
+            Some(b) => format!("{:.1}", 1e3 * best_of(5, || b.matmul_transposed(&xs, &ws, tokens, n, k, &mut out, false))),
+            None => "-".into(),
+        };
         let bf16_s = best_of(5, || packed.matmul(&xs, tokens, None, &mut out));
         let flop = 2.0 * (tokens * k * n) as f64;
-        println!("| {name} | {:.1} | {:.1} | {:.2}x | {:.0} |", f32_s * 1e3, bf16_s * 1e3, f32_s / bf16_s, flop / bf16_s / 1e9);
+        println!("| {name} | {:.1} | {blas_ms} | {:.1} | {:.2}x | {:.0} |", f32_s * 1e3, bf16_s * 1e3, f32_s / bf16_s, flop / bf16_s / 1e9);
     }
     let (heads, d) = (16, 64);
     let q = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();

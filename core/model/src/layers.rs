@@ -6,10 +6,11 @@
 
 use std::sync::Arc;
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, D, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 
 use super::bf16::{Epilogue, Kernel, PackedWeight};
+use super::blas::{self, Blas};
 use super::weights::LoraPair;
 
 /// A Linear layer, `y = x W^T + b`, optionally with an unmerged LoRA `+ s (x A^T) B^T`.
@@ -91,6 +92,81 @@ impl Linear {
         };
         Some(run())
     }
+
+    /// `x W^T + b` for `x` [rows, in] through the system BLAS ([`crate::blas`]), where one is
+    /// loaded and this is an f32 product at inference big enough to gain; `None` where
+    /// candle's matmul must run (training graphs, LoRA kept beside the weight, other dtypes).
+    fn forward_blas(&self, x: &Tensor, rows: usize, in_dim: usize) -> Option<Result<Tensor>> {
+        let n = self.weight.dim(0).ok()?;
+        let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
+        if self.lora.is_some() || !f32_cpu(&self.weight) || !self.bias.as_ref().is_none_or(f32_cpu) {
+            return None;
+        }
+        if x.dtype() != DType::F32 || !x.device().is_cpu() || x.track_op() || !blas::worth_it(rows, n, in_dim) {
+            return None;
+        }
+        let op = BlasLinear(blas::active()?);
+        let run = || -> Result<Tensor> {
+            let x = x.contiguous()?;
+            match &self.bias {
+                Some(b) => x.apply_op3_no_bwd(&self.weight, b, &op),
+                None => x.apply_op2_no_bwd(&self.weight, &op),
+            }
+        };
+        Some(run())
+    }
+}
+
+/// The custom op of an f32 Linear through the system BLAS: `x W^T (+ b)`, the bias written
+/// into the output first and the product added to it (no second pass over the output).
+struct BlasLinear(&'static Blas);
+
+impl BlasLinear {
+    fn run(&self, x: (&CpuStorage, &Layout), weight: (&CpuStorage, &Layout), bias: Option<(&CpuStorage, &Layout)>) -> Result<(CpuStorage, Shape)> {
+        fn dense<'a>(what: &str, (storage, layout): (&'a CpuStorage, &Layout)) -> Result<&'a [f32]> {
+            let CpuStorage::F32(data) = storage else { candle_core::bail!("blas-linear: {what} is not f32") };
+            let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("blas-linear: {what} is not contiguous") };
+            Ok(&data[start..end])
+        }
+        let (m, k) = x.1.shape().dims2()?;
+        let (n, weight_k) = weight.1.shape().dims2()?;
+        if k != weight_k {
+            candle_core::bail!("blas-linear: input width {k}, weight takes {weight_k}");
+        }
+        let (a, w) = (dense("the input", x)?, dense("the weight", weight)?);
+        let mut out = match bias {
+            Some(b) => {
+                let b = dense("the bias", b)?;
+                if b.len() != n {
+                    candle_core::bail!("blas-linear: bias of {} for {n} outputs", b.len());
+                }
+                b.repeat(m)
+            }
+            None => vec![0f32; m * n],
+        };
+        self.0.matmul_transposed(a, w, m, n, k, &mut out, bias.is_some());
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
+    }
+}
+
+impl CustomOp2 for BlasLinear {
+    fn name(&self) -> &'static str {
+        "blas-linear"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run((s1, l1), (s2, l2), None)
+    }
+}
+
+impl CustomOp3 for BlasLinear {
+    fn name(&self) -> &'static str {
+        "blas-linear"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run((s1, l1), (s2, l2), Some((s3, l3)))
+    }
 }
 
 /// [`Bf16Linear`] with the GELU epilogue.
@@ -148,6 +224,11 @@ impl Module for Linear {
         let in_dim = *dims.last().expect("a Linear's input has a last dimension");
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
+        if let Some(y) = self.forward_blas(&x2, rows, in_dim) {
+            let mut out = dims;
+            *out.last_mut().expect("a Linear's input has a last dimension") = self.weight.dim(0)?;
+            return y?.reshape(out);
+        }
         // After use_bf16 the weight is stored in bf16; an input the bf16 kernel does not take
         // (another dtype, a training graph) multiplies it in its own dtype.
         let weight = if self.weight.dtype() == x2.dtype() { self.weight.clone() } else { self.weight.to_dtype(x2.dtype())? };
@@ -542,5 +623,37 @@ impl Block {
     /// Every Linear of the block (attention and MLP), for LoRA.
     pub fn linears_mut(&mut self) -> [(&'static str, &mut Linear); 4] {
         [("attn.qkv", &mut self.attn.qkv), ("attn.proj", &mut self.attn.proj), ("mlp.fc1", &mut self.mlp.fc1), ("mlp.fc2", &mut self.mlp.fc2)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// Where a BLAS is loaded (CI installs Debian's OpenBLAS), a Linear big enough for it runs
+    /// through it, with and without a bias, and agrees with candle's matmul.
+    #[test]
+    fn blas_linear_matches_candle_matmul() {
+        let (rows, k, n) = (300, 96, 80);
+        let x = Tensor::randn(0f32, 1.0, (3, rows / 3, k), &Device::Cpu).unwrap();
+        let weight = Tensor::randn(0f32, 0.1, (n, k), &Device::Cpu).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, n, &Device::Cpu).unwrap();
+        let want = x.reshape((rows, k)).unwrap().matmul(&weight.t().unwrap()).unwrap();
+        for bias in [None, Some(bias)] {
+            let want = match &bias {
+                Some(b) => want.broadcast_add(b).unwrap(),
+                None => want.clone(),
+            };
+            let linear = Linear { weight: weight.clone(), bias, lora: None, bf16: None };
+            let got = linear.forward(&x).unwrap();
+            assert_eq!(got.dims(), &[3, rows / 3, n]);
+            let err = (got.reshape((rows, n)).unwrap() - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 1e-5, "max error {err}");
+            match blas::active() {
+                Some(b) => assert!(linear.forward_blas(&x.reshape((rows, k)).unwrap(), rows, k).is_some(), "{} loaded but not used", b.name()),
+                None => eprintln!("no BLAS loaded: only candle's path is tested here (apt-get install libopenblas0)"),
+            }
+        }
     }
 }

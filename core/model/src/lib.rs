@@ -8,6 +8,7 @@
 
 pub mod aggregator;
 pub mod bf16;
+pub mod blas;
 pub mod camera_head;
 pub mod config;
 pub mod dino;
