@@ -5,7 +5,8 @@
 //! attention forward and backward as a training step runs it (candle's autograd through the
 //! composed ops, and the flash kernel's own backward pass).
 //!
-//! `cargo bench -p evrecon-model --bench bf16`. Threads: rayon's default (RAYON_NUM_THREADS).
+//! `cargo bench -p evrecon-model --bench bf16 [-- linear]` (`linear`: the Linear table only).
+//! Threads: rayon's default (RAYON_NUM_THREADS).
 
 #![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
 
@@ -51,6 +52,9 @@ fn main() {
         let bf16_s = best_of(5, || packed.matmul(&xs, tokens, None, &mut out));
         let flop = 2.0 * (tokens * k * n) as f64;
         println!("| {name} | {:.1} | {blas_ms} | {:.1} | {:.2}x | {:.0} |", f32_s * 1e3, bf16_s * 1e3, f32_s / bf16_s, flop / bf16_s / 1e9);
+    }
+    if std::env::args().any(|a| a == "linear") {
+        return;
     }
     let (heads, d) = (16, 64);
     let q = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();

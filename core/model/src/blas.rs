@@ -44,9 +44,10 @@ pub const AUTO_LIBRARIES: &[&str] = &["libopenblas.so.0"];
 /// The environment variable that chooses the BLAS ([`BlasChoice::from_env`]).
 pub const BLAS_ENV: &str = "EVRECON_BLAS";
 
-/// Products below this many multiply-adds stay on gemm: a library call and the split cost
-/// more than they save (the camera head's small layers, the tests' tiny configs).
-const MIN_WORK: usize = 1 << 20;
+/// Products below this many multiply-adds (64 M) stay on gemm: the gain is in VGGT-1B's
+/// layers (2,748 x 1,024 x 1,024 and up at 2 x 518), and the shipped small models (width 96,
+/// at most 47 M in a 24-frame chunk) keep the bits they were measured with on every machine.
+const MIN_WORK: usize = 1 << 26;
 
 /// Rows of one library call when a product is split over threads. Fixed, not one block per
 /// thread: a library's edge kernels sum in another order, so blocks that depended on the

@@ -635,9 +635,9 @@ mod tests {
     /// through it, with and without a bias, and agrees with candle's matmul.
     #[test]
     fn blas_linear_matches_candle_matmul() {
-        let (rows, k, n) = (300, 96, 80);
+        let (rows, k, n) = (1200, 256, 240);
         let x = Tensor::randn(0f32, 1.0, (3, rows / 3, k), &Device::Cpu).unwrap();
-        let weight = Tensor::randn(0f32, 0.1, (n, k), &Device::Cpu).unwrap();
+        let weight = Tensor::randn(0f32, 0.05, (n, k), &Device::Cpu).unwrap();
         let bias = Tensor::randn(0f32, 1.0, n, &Device::Cpu).unwrap();
         let want = x.reshape((rows, k)).unwrap().matmul(&weight.t().unwrap()).unwrap();
         for bias in [None, Some(bias)] {
