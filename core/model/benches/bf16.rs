@@ -46,7 +46,7 @@ fn main() {
         let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let mut out = vec![0f32; tokens * n];
         let blas_ms = match blas {
-            Some(b) => format!("{:.1}", 1e3 * best_of(5, || b.matmul_transposed(&xs, &ws, tokens, n, k, &mut out, false))),
+            Some(b) => format!("{:.1}", 1e3 * best_of(5, || b.matmul_transposed(&xs, &ws, (tokens, n, k), &mut out, false))),
             None => "-".into(),
         };
         let bf16_s = best_of(5, || packed.matmul(&xs, tokens, None, &mut out));

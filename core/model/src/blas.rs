@@ -104,8 +104,9 @@ impl Blas {
         // SAFETY: the symbol is declared with cblas_sgemm's C signature (CBLAS, LP64).
         let sgemm = unsafe { lib.get::<Sgemm>(b"cblas_sgemm\0") }.map(|s| *s).map_err(|_| format!("{shown} has no cblas_sgemm: not a CBLAS library"))?;
         for setter in [&b"openblas_set_num_threads\0"[..], b"MKL_Set_Num_Threads\0"] {
-            // SAFETY: both take one C int.
+            // SAFETY: both setters take one C int.
             if let Ok(set) = unsafe { lib.get::<unsafe extern "C" fn(i32)>(setter) } {
+                // SAFETY: the symbol was resolved from the library kept alive in the result.
                 unsafe { set(1) };
             }
         }
@@ -117,9 +118,10 @@ impl Blas {
         &self.name
     }
 
-    /// `out[m x n] = a[m x k] b[n x k]^T (+ out, where accumulate)`, all row-major and dense;
-    /// the rows split in blocks of [`ROW_BLOCK`] over rayon's threads.
-    pub fn matmul_transposed(&self, a: &[f32], b: &[f32], m: usize, n: usize, k: usize, out: &mut [f32], accumulate: bool) {
+    /// `out[m x n] = a[m x k] b[n x k]^T (+ out, where accumulate)`, all row-major and dense
+    /// (`dims` = (m, n, k)); the rows split in blocks of [`ROW_BLOCK`] over rayon's threads.
+    pub fn matmul_transposed(&self, a: &[f32], b: &[f32], dims: (usize, usize, usize), out: &mut [f32], accumulate: bool) {
+        let (m, n, k) = dims;
         use rayon::prelude::*;
         assert!(a.len() == m * k && b.len() == n * k && out.len() == m * n, "blas: operand sizes do not match {m} x {k} x {n}");
         assert!(m.max(n).max(k) <= i32::MAX as usize, "blas: dimensions beyond 32-bit CBLAS");
@@ -230,7 +232,7 @@ mod tests {
         for threads in [1, 2, 3] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             let mut out = vec![1.0f32; m * n];
-            pool.install(|| blas.matmul_transposed(&a, &b, m, n, k, &mut out, true));
+            pool.install(|| blas.matmul_transposed(&a, &b, (m, n, k), &mut out, true));
             let err = out.iter().zip(&want).map(|(o, w)| (*o as f64 - 1.0 - w).abs()).fold(0.0, f64::max);
             assert!(err < 1e-4, "{threads} threads: max error {err}");
             match &first {

@@ -144,7 +144,7 @@ impl BlasLinear {
             }
             None => vec![0f32; m * n],
         };
-        self.0.matmul_transposed(a, w, m, n, k, &mut out, bias.is_some());
+        self.0.matmul_transposed(a, w, (m, n, k), &mut out, bias.is_some());
         Ok((CpuStorage::F32(out), Shape::from((m, n))))
     }
 }
