@@ -228,7 +228,8 @@ fn cuda_without_the_cuda_build_refuses_only_where_the_network_runs() {
 }
 
 /// `EVRECON_BLAS` naming a library that does not load (or is not a BLAS): exit 2, the variable
-/// and the library named; `none` runs on gemm and says so in the bench's JSON.
+/// and the library named; `none` runs on gemm and `auto` on OpenBLAS where it is installed,
+/// as the bench's JSON says.
 #[test]
 fn a_blas_that_does_not_load_is_refused_with_the_variable_named() {
     let tmp = tempfile::tempdir().unwrap();
@@ -253,6 +254,12 @@ fn a_blas_that_does_not_load_is_refused_with_the_variable_named() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     assert!(report["blas"].is_null(), "{report}");
+    // `auto` takes Debian's OpenBLAS where it is installed (CI installs it).
+    let installed = evrecon_model::blas::Blas::open(std::ffi::OsStr::new("libopenblas.so.0")).is_ok();
+    let out = bench("auto", &json);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(report["blas"].as_str(), installed.then_some("libopenblas.so.0"), "{report}");
 }
 
 /// Out of disk space at every stage of a run (the frame spill file, the cloud, the mesh): exit

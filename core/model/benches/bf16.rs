@@ -1,6 +1,6 @@
 //! The bf16 kernels against f32 on the shapes of VGGT-1B at 2 x 518 x 518 (2,748 tokens of
-//! width 1,024): the four Linear layers of a block (f32 also through the system BLAS where
-//! one is loaded, `EVRECON_BLAS`), and one global attention (16 heads) in f32
+//! width 1,024): the four Linear layers of a block (f32 also through a system BLAS with
+//! `EVRECON_BLAS=auto` or a library's path), and one global attention (16 heads) in f32
 //! (candle's ops in query tiles, and the flash kernel) and, with AMX, bf16; then the same
 //! attention forward and backward as a training step runs it (candle's autograd through the
 //! composed ops, and the flash kernel's own backward pass).

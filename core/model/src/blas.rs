@@ -1,12 +1,14 @@
 //! f32 products of the Linear layers through a system BLAS loaded at run time (any library
-//! with `cblas_sgemm`: OpenBLAS, BLIS, oneMKL), where one is found; gemm otherwise.
+//! with `cblas_sgemm`: OpenBLAS, BLIS, oneMKL), when the user asks for one (`EVRECON_BLAS`);
+//! gemm otherwise.
 //!
-//! Why: on this project's AMD EPYC (AVX2), gemm's f32 kernels give 63-79 GFLOP/s a core on
-//! VGGT-1B's Linear shapes, Debian's OpenBLAS 0.3.21 80-87 (BENCHMARKS.md), and the Linear
-//! layers are about 85 % of the f32 forward pass. oneMKL from PyPI was measured too and is no
-//! faster than gemm on that CPU, so it is not looked for by default. The library is opened
-//! with `dlopen` (through `libloading`), not linked: evrecon builds and runs without it, and
-//! the tests run both paths where it is installed.
+//! Why opt-in: on this project's 2-core AMD EPYC (AVX2), VGGT-1B's Linear shapes at 2 x 518
+//! run at the same speed through gemm, Debian's OpenBLAS 0.3.21 and PyTorch's oneMKL on two
+//! threads (within 5 %, BENCHMARKS.md); on one thread OpenBLAS is 5-30 % faster. A library
+//! found on the machine would change the bits of every VGGT-1B run for no measured gain, so
+//! it is not picked up unasked. oneMKL from PyPI, called directly, is no faster than gemm on
+//! that CPU. The library is opened with `dlopen` (through `libloading`), not linked: evrecon
+//! builds and runs without it, and the tests run both paths where it is installed.
 //!
 //! The library runs single-threaded; the rows of a product are split in fixed blocks over
 //! rayon's threads (one `cblas_sgemm` call a block), so `--threads` holds, no second thread
@@ -38,7 +40,7 @@ const CBLAS_ROW_MAJOR: i32 = 101;
 const CBLAS_NO_TRANS: i32 = 111;
 const CBLAS_TRANS: i32 = 112;
 
-/// Libraries tried, in order, when nothing is chosen: Debian's `libopenblas0` (any variant).
+/// Libraries tried, in order, for `EVRECON_BLAS=auto`: Debian's `libopenblas0` (any variant).
 pub const AUTO_LIBRARIES: &[&str] = &["libopenblas.so.0"];
 
 /// The environment variable that chooses the BLAS ([`BlasChoice::from_env`]).
@@ -56,24 +58,25 @@ const MIN_WORK: usize = 1 << 26;
 const ROW_BLOCK: usize = 256;
 
 /// Which BLAS the Linear layers use.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub enum BlasChoice {
+    /// gemm (the default).
+    #[default]
+    Off,
     /// The first of [`AUTO_LIBRARIES`] that loads, else gemm.
     Auto,
-    /// gemm, even where a BLAS is installed.
-    Off,
     /// This library (a path or a name `dlopen` finds); failing to load it is an error.
     Library(PathBuf),
 }
 
 impl BlasChoice {
-    /// `EVRECON_BLAS`: unset, empty or `auto` -> [`BlasChoice::Auto`]; `none` or `gemm` ->
-    /// [`BlasChoice::Off`]; anything else is the library to load.
+    /// `EVRECON_BLAS`: unset, empty, `none` or `gemm` -> [`BlasChoice::Off`]; `auto` ->
+    /// [`BlasChoice::Auto`]; anything else is the library to load.
     pub fn from_env() -> BlasChoice {
         match std::env::var_os(BLAS_ENV) {
-            None => BlasChoice::Auto,
-            Some(v) if v.is_empty() || v == "auto" => BlasChoice::Auto,
-            Some(v) if v == "none" || v == "gemm" => BlasChoice::Off,
+            None => BlasChoice::Off,
+            Some(v) if v.is_empty() || v == "none" || v == "gemm" => BlasChoice::Off,
+            Some(v) if v == "auto" => BlasChoice::Auto,
             Some(v) => BlasChoice::Library(PathBuf::from(v)),
         }
     }

@@ -93,10 +93,10 @@ impl Linear {
         Some(run())
     }
 
-    /// `x W^T + b` for `x` [rows, in] through the system BLAS ([`crate::blas`]), where one is
-    /// loaded and this is an f32 product at inference big enough to gain; `None` where
-    /// candle's matmul must run (training graphs, LoRA kept beside the weight, other dtypes).
-    fn forward_blas(&self, x: &Tensor, rows: usize, in_dim: usize) -> Option<Result<Tensor>> {
+    /// `x W^T + b` for `x` [rows, in] through `blas` ([`crate::blas`]) where this is an f32
+    /// product at inference big enough to gain; `None` where candle's matmul must run
+    /// (training graphs, LoRA kept beside the weight, other dtypes, small products).
+    fn forward_blas(&self, x: &Tensor, rows: usize, in_dim: usize, blas: &'static Blas) -> Option<Result<Tensor>> {
         let n = self.weight.dim(0).ok()?;
         let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
         if self.lora.is_some() || !f32_cpu(&self.weight) || !self.bias.as_ref().is_none_or(f32_cpu) {
@@ -105,7 +105,7 @@ impl Linear {
         if x.dtype() != DType::F32 || !x.device().is_cpu() || x.track_op() || !blas::worth_it(rows, n, in_dim) {
             return None;
         }
-        let op = BlasLinear(blas::active()?);
+        let op = BlasLinear(blas);
         let run = || -> Result<Tensor> {
             let x = x.contiguous()?;
             match &self.bias {
@@ -224,7 +224,7 @@ impl Module for Linear {
         let in_dim = *dims.last().expect("a Linear's input has a last dimension");
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
-        if let Some(y) = self.forward_blas(&x2, rows, in_dim) {
+        if let Some(y) = blas::active().and_then(|b| self.forward_blas(&x2, rows, in_dim, b)) {
             let mut out = dims;
             *out.last_mut().expect("a Linear's input has a last dimension") = self.weight.dim(0)?;
             return y?.reshape(out);
@@ -631,29 +631,32 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
-    /// Where a BLAS is loaded (CI installs Debian's OpenBLAS), a Linear big enough for it runs
+    /// Where Debian's OpenBLAS is installed (CI installs it), a Linear big enough for it runs
     /// through it, with and without a bias, and agrees with candle's matmul.
     #[test]
     fn blas_linear_matches_candle_matmul() {
+        let Ok(blas) = Blas::open(std::ffi::OsStr::new("libopenblas.so.0")) else {
+            eprintln!("libopenblas.so.0 not installed: the BLAS path is not tested here (apt-get install libopenblas0)");
+            return;
+        };
+        let blas: &'static Blas = Box::leak(Box::new(blas));
         let (rows, k, n) = (1200, 256, 240);
-        let x = Tensor::randn(0f32, 1.0, (3, rows / 3, k), &Device::Cpu).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (rows, k), &Device::Cpu).unwrap();
         let weight = Tensor::randn(0f32, 0.05, (n, k), &Device::Cpu).unwrap();
         let bias = Tensor::randn(0f32, 1.0, n, &Device::Cpu).unwrap();
-        let want = x.reshape((rows, k)).unwrap().matmul(&weight.t().unwrap()).unwrap();
+        let want = x.matmul(&weight.t().unwrap()).unwrap();
         for bias in [None, Some(bias)] {
             let want = match &bias {
                 Some(b) => want.broadcast_add(b).unwrap(),
                 None => want.clone(),
             };
             let linear = Linear { weight: weight.clone(), bias, lora: None, bf16: None };
-            let got = linear.forward(&x).unwrap();
-            assert_eq!(got.dims(), &[3, rows / 3, n]);
-            let err = (got.reshape((rows, n)).unwrap() - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let got = linear.forward_blas(&x, rows, k, blas).expect("a product this size takes the BLAS").unwrap();
+            assert_eq!(got.dims(), &[rows, n]);
+            let err = (got - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(err < 1e-5, "max error {err}");
-            match blas::active() {
-                Some(b) => assert!(linear.forward_blas(&x.reshape((rows, k)).unwrap(), rows, k).is_some(), "{} loaded but not used", b.name()),
-                None => eprintln!("no BLAS loaded: only candle's path is tested here (apt-get install libopenblas0)"),
-            }
         }
+        let small = Linear { weight: weight.narrow(1, 0, 16).unwrap().contiguous().unwrap(), bias: None, lora: None, bf16: None };
+        assert!(small.forward_blas(&x.narrow(1, 0, 16).unwrap(), rows, 16, blas).is_none(), "a small product went to the BLAS");
     }
 }
