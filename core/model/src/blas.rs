@@ -124,8 +124,8 @@ impl Blas {
     /// `out[m x n] = a[m x k] b[n x k]^T (+ out, where accumulate)`, all row-major and dense
     /// (`dims` = (m, n, k)); the rows split in blocks of [`ROW_BLOCK`] over rayon's threads.
     pub fn matmul_transposed(&self, a: &[f32], b: &[f32], dims: (usize, usize, usize), out: &mut [f32], accumulate: bool) {
-        let (m, n, k) = dims;
         use rayon::prelude::*;
+        let (m, n, k) = dims;
         assert!(a.len() == m * k && b.len() == n * k && out.len() == m * n, "blas: operand sizes do not match {m} x {k} x {n}");
         assert!(m.max(n).max(k) <= i32::MAX as usize, "blas: dimensions beyond 32-bit CBLAS");
         if m == 0 || n == 0 {
