@@ -53,8 +53,9 @@ const MIN_WORK: usize = 1 << 26;
 
 /// Rows of one library call when a product is split over threads. Fixed, not one block per
 /// thread: a library's edge kernels sum in another order, so blocks that depended on the
-/// thread count would make the bits depend on it. 256 rows run within 5 % of one call over
-/// all 2,748 rows of VGGT-1B at 2 x 518 (smaller blocks lose more).
+/// thread count would make the bits depend on it. On one thread, 256-row blocks measured
+/// 5-14 % slower than one call over all 2,748 rows of VGGT-1B at 2 x 518 (64-row blocks 15-30 %,
+/// 512 level with 256), the price of bits that do not depend on the thread count.
 const ROW_BLOCK: usize = 256;
 
 /// Which BLAS the Linear layers use.

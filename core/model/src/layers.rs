@@ -115,6 +115,23 @@ impl Linear {
         };
         Some(run())
     }
+
+    /// `x W^T (+ LoRA) + b` for `x` [rows, in] through candle's ops: training graphs, LoRA kept
+    /// beside the weight, and every product the bf16 kernel and the BLAS do not take.
+    fn forward_candle(&self, x: &Tensor) -> Result<Tensor> {
+        // After use_bf16 the weight is stored in bf16; an input the bf16 kernel does not take
+        // (another dtype, a training graph) multiplies it in its own dtype.
+        let weight = if self.weight.dtype() == x.dtype() { self.weight.clone() } else { self.weight.to_dtype(x.dtype())? };
+        let mut y = x.matmul(&weight.t()?)?;
+        if let Some(l) = &self.lora {
+            let low = x.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
+            y = (y + (low * l.scale)?)?;
+        }
+        if let Some(b) = &self.bias {
+            y = y.broadcast_add(b)?;
+        }
+        Ok(y)
+    }
 }
 
 /// The custom op of an f32 Linear through the system BLAS: `x W^T (+ b)`, the bias written
@@ -224,22 +241,10 @@ impl Module for Linear {
         let in_dim = *dims.last().expect("a Linear's input has a last dimension");
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
-        if let Some(y) = blas::active().and_then(|b| self.forward_blas(&x2, rows, in_dim, b)) {
-            let mut out = dims;
-            *out.last_mut().expect("a Linear's input has a last dimension") = self.weight.dim(0)?;
-            return y?.reshape(out);
-        }
-        // After use_bf16 the weight is stored in bf16; an input the bf16 kernel does not take
-        // (another dtype, a training graph) multiplies it in its own dtype.
-        let weight = if self.weight.dtype() == x2.dtype() { self.weight.clone() } else { self.weight.to_dtype(x2.dtype())? };
-        let mut y = x2.matmul(&weight.t()?)?;
-        if let Some(l) = &self.lora {
-            let low = x2.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
-            y = (y + (low * l.scale)?)?;
-        }
-        if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
-        }
+        let y = match blas::active().and_then(|b| self.forward_blas(&x2, rows, in_dim, b)) {
+            Some(y) => y?,
+            None => self.forward_candle(&x2)?,
+        };
         let mut out = dims;
         *out.last_mut().expect("a Linear's input has a last dimension") = self.weight.dim(0)?;
         y.reshape(out)
