@@ -44,9 +44,13 @@ impl std::fmt::Display for ComputeDevice {
 pub const CUDA_BUILT: bool = cfg!(feature = "cuda");
 
 impl ComputeDevice {
-    /// Opens the device; a CUDA device in a build without the `cuda` feature, or one that the
-    /// driver cannot open, is a user error saying what to do.
+    /// Opens the device the network is about to run on; a CUDA device in a build without the
+    /// `cuda` feature, or one that the driver cannot open, is a user error saying what to do.
+    /// It also loads the BLAS `EVRECON_BLAS` names: opened here, so a run that needs no network
+    /// (`reconstruct --geometry gt`, `--predictions`) reads neither `--device` nor the variable.
     pub fn open(self) -> anyhow::Result<Device> {
+        let blas = evrecon_model::blas::init(&evrecon_model::blas::BlasChoice::from_env()).map_err(user_error)?;
+        tracing::info!("f32 Linear layers through {}", blas.unwrap_or("gemm"));
         match self {
             ComputeDevice::Cpu => Ok(Device::Cpu),
             ComputeDevice::Cuda(_) if !CUDA_BUILT => Err(user_error(format!(

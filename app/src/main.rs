@@ -66,12 +66,6 @@ fn main() -> ExitCode {
 
 fn try_main(cli: Cli) -> anyhow::Result<()> {
     let quiet = cli.quiet;
-    let runs_the_network =
-        matches!(cli.command, Command::Model(_) | Command::Reconstruct(_) | Command::Batch(_) | Command::TrainTeacher(_) | Command::Distill(_));
-    if runs_the_network {
-        let blas = evrecon_model::blas::init(&evrecon_model::blas::BlasChoice::from_env()).map_err(evrecon::user_error)?;
-        tracing::info!("f32 Linear layers through {}", blas.unwrap_or("gemm"));
-    }
     match cli.command {
         Command::Inspect(args) => inspect::inspect(args, quiet),
         Command::Frames(args) => frames::frames(args, quiet),

@@ -206,7 +206,8 @@ fn a_stopped_run_leaves_no_partial_output_and_stale_staging_is_cleared() {
 
 /// `--device cuda` in a build without the `cuda` feature (the test build): a run that needs the
 /// network refuses with exit 2, says how to build for CUDA and leaves no output; a run that
-/// needs no network (`--geometry gt`) is not stopped by the flag.
+/// needs no network (`--geometry gt`) is stopped neither by the flag nor by an `EVRECON_BLAS`
+/// that does not load.
 #[test]
 fn cuda_without_the_cuda_build_refuses_only_where_the_network_runs() {
     let tmp = tempfile::tempdir().unwrap();
@@ -218,8 +219,14 @@ fn cuda_without_the_cuda_build_refuses_only_where_the_network_runs() {
     assert!(said.contains("built without CUDA") && said.contains("--features cuda"), "{said}");
     assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0, "a refused run left something behind");
     let gt_out = tmp.path().join("gt");
-    let out =
-        bin().args(["-q", "reconstruct"]).arg(&street).args(["--geometry", "gt", "--no-mesh", "--device", "cuda", "--out"]).arg(&gt_out).output().unwrap();
+    let out = bin()
+        .env("EVRECON_BLAS", "/nonexistent/libopenblas.so.0")
+        .args(["-q", "reconstruct"])
+        .arg(&street)
+        .args(["--geometry", "gt", "--no-mesh", "--device", "cuda", "--out"])
+        .arg(&gt_out)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(gt_out.join("scene.ply").is_file());
     let bad = bin().args(["-q", "reconstruct"]).arg(&street).args(["--device", "metal", "--out"]).arg(tmp.path().join("m")).output().unwrap();
