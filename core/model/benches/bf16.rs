@@ -5,7 +5,12 @@
 //! attention forward and backward as a training step runs it (candle's autograd through the
 //! composed ops, and the flash kernel's own backward pass).
 //!
-//! `cargo bench -p evrecon-model --bench bf16 [-- linear]` (`linear`: the Linear table only).
+//! Then the passes of one aggregator block other than its products (the qkv split, the q / k
+//! norms, RoPE, the attention output's transpose, LayerNorm, LayerScale + residual, GELU), each
+//! as the f32 forward pass runs it.
+//!
+//! `cargo bench -p evrecon-model --bench bf16 [-- linear | elementwise]` (`linear`: the Linear
+//! table only; `elementwise`: up to the element-wise table).
 //! Threads: rayon's default (RAYON_NUM_THREADS).
 
 #![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
@@ -56,6 +61,10 @@ fn main() {
     if std::env::args().any(|a| a == "linear") {
         return;
     }
+    elementwise(tokens);
+    if std::env::args().any(|a| a == "elementwise") {
+        return;
+    }
     let (heads, d) = (16, 64);
     let q = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
     let k = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &Device::Cpu).unwrap();
@@ -99,4 +108,67 @@ fn main() {
     println!("|---|---|");
     println!("| f32, candle's autograd through the ops in query tiles | {:.1} |", composed_s * 1e3);
     println!("| f32 flash forward + flash backward | {:.1} |", flash_s * 1e3);
+}
+
+/// One aggregator block's passes besides its matmuls and attention, on VGGT-1B's shapes at
+/// 2 x 518 (`tokens` rows of 1,024; 16 heads of 64), each through the code the f32 forward runs.
+fn elementwise(tokens: usize) {
+    use candle_core::{DType, Module};
+    use candle_nn::VarBuilder;
+    use evrecon_model::layers::{LayerNorm, Rope2d};
+    let dev = Device::Cpu;
+    let (c, heads) = (1024usize, 16usize);
+    let d = c / heads;
+    let x = Tensor::randn(0f32, 1.0, (1, tokens, c), &dev).unwrap();
+    let qkv = Tensor::randn(0f32, 1.0, (1, tokens, 3 * c), &dev).unwrap();
+    let hidden = Tensor::randn(0f32, 1.0, (tokens, 4 * c), &dev).unwrap();
+    let gamma = Tensor::randn(0f32, 0.1, c, &dev).unwrap();
+    let ones = |n: usize| Tensor::ones(n, DType::F32, &dev).unwrap();
+    let tensors = std::collections::HashMap::from([
+        ("norm.weight".to_string(), ones(c)),
+        ("norm.bias".to_string(), Tensor::zeros(c, DType::F32, &dev).unwrap()),
+        ("qn.weight".to_string(), ones(d)),
+        ("qn.bias".to_string(), Tensor::zeros(d, DType::F32, &dev).unwrap()),
+    ]);
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, &dev);
+    let norm = LayerNorm::new(c, 1e-6, vb.pp("norm")).unwrap();
+    let q_norm = LayerNorm::new(d, 1e-5, vb.pp("qn")).unwrap();
+    let side = (tokens as f64).sqrt().ceil() as u32;
+    let positions: Vec<(u32, u32)> = (0..tokens as u32).map(|i| (i / side, i % side)).collect();
+    let rope = Rope2d::new(&positions, d, 100.0, &dev).unwrap();
+    let q = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &dev).unwrap();
+    let rows: Vec<(&str, usize, f64)> = vec![
+        (
+            "qkv split into q, k, v (permute + 3 copies)",
+            1,
+            best_of(5, || {
+                let t = qkv.reshape((1, tokens, 3, heads, d)).unwrap().permute((2, 0, 3, 1, 4)).unwrap();
+                for i in 0..3 {
+                    let _ = t.get(i).unwrap().contiguous().unwrap();
+                }
+            }),
+        ),
+        ("q / k LayerNorm over the head dim", 2, best_of(5, || drop(q_norm.forward(&q).unwrap()))),
+        ("2D RoPE on q / k", 2, best_of(5, || drop(rope.apply(&q).unwrap()))),
+        ("attention output (B, H, N, D) -> (B, N, C)", 1, best_of(5, || drop(q.transpose(1, 2).unwrap().reshape((1, tokens, c)).unwrap()))),
+        ("LayerNorm (norm1 / norm2)", 2, best_of(5, || drop(norm.forward(&x).unwrap()))),
+        ("LayerScale + residual", 2, best_of(5, || drop((&x + x.broadcast_mul(&gamma).unwrap()).unwrap()))),
+        ("exact GELU on fc1's output, candle's gelu_erf (libm erff)", 0, best_of(5, || drop(hidden.gelu_erf().unwrap()))),
+        (
+            "exact GELU on fc1's output, in place (what the forward runs)",
+            1,
+            best_of(5, || {
+                assert!(evrecon_model::layers::gelu_in_place(&hidden).unwrap());
+            }),
+        ),
+    ];
+    println!();
+    println!("| one block's other passes, {tokens} tokens x {c} | ms each | times a block | ms a block |");
+    println!("|---|---|---|---|");
+    let mut total = 0.0;
+    for (name, times, s) in rows {
+        total += s * times as f64;
+        println!("| {name} | {:.2} | {times} | {:.2} |", s * 1e3, s * 1e3 * times as f64);
+    }
+    println!("| all, one aggregator block (DINO's 24 have no RoPE and no q / k norm) | | | {:.1} |", total * 1e3);
 }

@@ -6,8 +6,9 @@
 
 use std::sync::Arc;
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, DType, InplaceOp1, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 use super::bf16::{Epilogue, Kernel, PackedWeight};
 use super::blas::{self, Blas};
@@ -63,12 +64,16 @@ impl Linear {
         Ok(())
     }
 
-    /// `gelu(self(x))` (exact GELU): in the bf16 kernel's store where that kernel runs.
+    /// `gelu(self(x))` (exact GELU): in the bf16 kernel's store where that kernel runs; at f32
+    /// inference on the CPU in place on the product's output ([`GeluInPlace`]).
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
-        match self.forward_bf16(x, Epilogue::Gelu) {
-            Some(y) => y,
-            None => self.forward(x)?.gelu_erf(),
+        if let Some(y) = self.forward_bf16(x, Epilogue::Gelu) {
+            return y;
         }
+        let y = self.forward(x)?;
+        // `y` is the product's own new buffer (no other tensor shares it), so it can be
+        // overwritten.
+        if gelu_in_place(&y)? { Ok(y) } else { y.gelu_erf() }
     }
 
     /// The bf16 product (..., in) -> (..., out) with `epilogue`, where this layer runs it on
@@ -184,6 +189,63 @@ impl CustomOp3 for BlasLinear {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         self.run((s1, l1), (s2, l2), Some((s3, l3)))
     }
+}
+
+/// Exact GELU of `t` written over `t`'s own storage where `t` is a contiguous f32 CPU tensor
+/// outside a training graph (returns `false`, changing nothing, otherwise): every tensor that
+/// shares the storage sees the change, so call it only on a tensor just computed. Inference's
+/// GELU after `fc1` ([`Linear::forward_gelu`]).
+pub fn gelu_in_place(t: &Tensor) -> Result<bool> {
+    if t.dtype() != DType::F32 || !t.device().is_cpu() || t.track_op() || !t.is_contiguous() {
+        return Ok(false);
+    }
+    t.inplace_op1(&GeluInPlace)?;
+    Ok(true)
+}
+
+/// Exact GELU over an f32 CPU buffer in place, the rows split over rayon's threads, with the
+/// bf16 path's vectorising erf ([`Epilogue::Gelu`], 5e-7 from libm's): candle's `gelu_erf` calls
+/// libm's `erff` once an element into a new buffer, 72 ms of VGGT-1B's fc1 output at 2 x 518 on
+/// two threads (the `bf16` bench's element-wise table).
+struct GeluInPlace;
+
+/// Elements per rayon task: large enough that splitting costs nothing next to the work.
+const GELU_CHUNK: usize = 1 << 14;
+
+impl InplaceOp1 for GeluInPlace {
+    fn name(&self) -> &'static str {
+        "gelu-erf-in-place"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> Result<()> {
+        let (CpuStorage::F32(data), Some((start, end))) = (storage, layout.contiguous_offsets()) else {
+            candle_core::bail!("gelu-erf-in-place: takes a contiguous f32 tensor");
+        };
+        let gelu: fn(&mut [f32]) = gelu_kernel();
+        data[start..end].par_chunks_mut(GELU_CHUNK).for_each(gelu);
+        Ok(())
+    }
+}
+
+/// The GELU loop compiled for AVX2 + FMA where the CPU has them, else for the baseline.
+fn gelu_kernel() -> fn(&mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: chosen only where the CPU reports AVX2 and FMA.
+        return |values| unsafe { gelu_avx2_fma(values) };
+    }
+    gelu_slice
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gelu_avx2_fma(values: &mut [f32]) {
+    gelu_slice(values)
+}
+
+#[inline(always)]
+fn gelu_slice(values: &mut [f32]) {
+    values.iter_mut().for_each(|v| *v = Epilogue::Gelu.apply(*v));
 }
 
 /// [`Bf16Linear`] with the GELU epilogue.
@@ -322,6 +384,9 @@ pub struct Rope2d {
     sin_y: Tensor,
     cos_x: Tensor,
     sin_x: Tensor,
+    /// The four tables side by side, [N, 4 * head_dim/2] (cos y, sin y, cos x, sin x): what
+    /// inference's one-pass kernel ([`RopeOp`]) reads.
+    packed: Tensor,
 }
 
 impl Rope2d {
@@ -350,13 +415,18 @@ impl Rope2d {
         };
         let (cos_y, sin_y) = table(|p| p.0)?;
         let (cos_x, sin_x) = table(|p| p.1)?;
-        Ok(Rope2d { cos_y, sin_y, cos_x, sin_x })
+        Self::from_tables(cos_y, sin_y, cos_x, sin_x)
+    }
+
+    fn from_tables(cos_y: Tensor, sin_y: Tensor, cos_x: Tensor, sin_x: Tensor) -> Result<Self> {
+        let packed = Tensor::cat(&[&cos_y, &sin_y, &cos_x, &sin_x], 1)?;
+        Ok(Rope2d { cos_y, sin_y, cos_x, sin_x, packed })
     }
 
     /// The tables for `times` repetitions of the sequence (global attention over frames).
     pub fn repeat(&self, times: usize) -> Result<Self> {
         let r = |t: &Tensor| t.repeat((times, 1));
-        Ok(Rope2d { cos_y: r(&self.cos_y)?, sin_y: r(&self.sin_y)?, cos_x: r(&self.cos_x)?, sin_x: r(&self.sin_x)? })
+        Self::from_tables(r(&self.cos_y)?, r(&self.sin_y)?, r(&self.cos_x)?, r(&self.sin_x)?)
     }
 
     fn rotate(u: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
@@ -374,9 +444,55 @@ impl Rope2d {
     /// the second.
     pub fn apply(&self, t: &Tensor) -> Result<Tensor> {
         let d = t.dim(D::Minus1)?;
+        let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
+        if t.rank() == 4 && d % 4 == 0 && f32_cpu(t) && f32_cpu(&self.packed) && t.dim(2)? == self.packed.dim(0)? && self.packed.dim(1)? == 2 * d {
+            return t.apply_op2_no_bwd(&self.packed, &RopeOp);
+        }
+        self.apply_composed(t)
+    }
+
+    /// [`Rope2d::apply`] through candle's differentiable ops (training graphs, other dtypes).
+    fn apply_composed(&self, t: &Tensor) -> Result<Tensor> {
+        let d = t.dim(D::Minus1)?;
         let y = Self::rotate(&t.narrow(D::Minus1, 0, d / 2)?, &self.cos_y, &self.sin_y)?;
         let x = Self::rotate(&t.narrow(D::Minus1, d / 2, d / 2)?, &self.cos_x, &self.sin_x)?;
         Tensor::cat(&[&y, &x], D::Minus1)
+    }
+}
+
+/// [`Rope2d::apply`] at f32 inference on the CPU: one pass over (B, H, N, D) instead of the
+/// composed ops' ten (2 x narrow, negate, concatenate, two products, a sum, then the halves
+/// concatenated: 21 ms of q and k in each aggregator block of VGGT-1B at 2 x 518 on two
+/// threads). Each output is computed with the composed ops' roundings in their order
+/// (`u * cos + (-v) * sin`), so the bits are theirs.
+struct RopeOp;
+
+impl CustomOp2 for RopeOp {
+    fn name(&self) -> &'static str {
+        "rope-2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(tables), Some((x0, x1)), Some((t0, t1))) = (s1, s2, l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("rope-2d: takes contiguous f32 tensors");
+        };
+        let (x, tables) = (&x[x0..x1], &tables[t0..t1]);
+        let (_, _, n, d) = l1.shape().dims4()?;
+        // Each half of the head dimension rotates pairs (j, j + m/2) of its own m = d/2 values.
+        let (half, quarter) = (d / 2, d / 4);
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(d).zip(x.par_chunks(d)).enumerate().with_min_len(256).for_each(|(row, (o, u))| {
+            let t = &tables[(row % n) * 4 * half..][..4 * half];
+            for (axis, (o, u)) in o.chunks_exact_mut(half).zip(u.chunks_exact(half)).enumerate() {
+                let (cos, sin) = (&t[2 * axis * half..][..half], &t[(2 * axis + 1) * half..][..half]);
+                for j in 0..quarter {
+                    let (a, b) = (u[j], u[j + quarter]);
+                    o[j] = a * cos[j] + (-b) * sin[j];
+                    o[j + quarter] = b * cos[j + quarter] + a * sin[j + quarter];
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
 
@@ -635,6 +751,42 @@ impl Block {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    /// The one-pass RoPE of f32 inference gives the composed ops' bits, per frame and over
+    /// repeated frames (global attention); a training graph's tensor takes the composed ops.
+    #[test]
+    fn one_pass_rope_matches_the_composed_ops_bit_for_bit() {
+        let positions: Vec<(u32, u32)> = (0..7u32).map(|i| (i / 3, i % 3 + 1)).collect();
+        let rope = Rope2d::new(&positions, 16, 100.0, &Device::Cpu).unwrap();
+        for (rope, frames) in [(rope.clone(), 2), (rope.repeat(3).unwrap(), 1)] {
+            let n = rope.packed.dim(0).unwrap();
+            let t = Tensor::randn(0f32, 1.0, (frames, 3, n, 16), &Device::Cpu).unwrap();
+            let fast = rope.apply(&t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let composed = rope.apply_composed(&t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), composed.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+            let var = candle_core::Var::from_tensor(&t).unwrap();
+            let traced = rope.apply(var.as_tensor()).unwrap();
+            assert!(traced.track_op(), "a training graph lost its gradient through RoPE");
+        }
+    }
+
+    /// The in-place GELU of f32 inference against candle's (libm's erff), across the range
+    /// where GELU bends and its tails, on a buffer that splits into several rayon tasks; a
+    /// training graph's tensor is left to candle.
+    #[test]
+    fn gelu_in_place_matches_candles_exact_gelu() {
+        let n = 3 * GELU_CHUNK + 17;
+        let values: Vec<f32> = (0..n).map(|i| -12.0 + 24.0 * i as f32 / n as f32).collect();
+        let x = Tensor::from_vec(values, n, &Device::Cpu).unwrap();
+        let reference = x.gelu_erf().unwrap().to_vec1::<f32>().unwrap();
+        let y = x.copy().unwrap();
+        assert!(gelu_in_place(&y).unwrap());
+        let worst = y.to_vec1::<f32>().unwrap().iter().zip(&reference).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0f32, f32::max);
+        assert!(worst < 1e-6, "worst relative error {worst}");
+        let var = candle_core::Var::from_tensor(&x).unwrap();
+        assert!(!gelu_in_place(var.as_tensor()).unwrap());
+        assert!(!gelu_in_place(&x.to_dtype(DType::F64).unwrap()).unwrap());
+    }
 
     /// Where Debian's OpenBLAS is installed (CI installs it), a Linear big enough for it runs
     /// through it, with and without a bias, and agrees with candle's matmul.
