@@ -171,4 +171,19 @@ fn elementwise(tokens: usize) {
         println!("| {name} | {:.2} | {times} | {:.2} |", s * 1e3, s * 1e3 * times as f64);
     }
     println!("| all, one aggregator block (DINO's 24 have no RoPE and no q / k norm) | | | {:.1} |", total * 1e3);
+    // The block whole, to compare with its parts: the four Linear layers and the attention in
+    // the tables above plus the passes here.
+    let spec = evrecon_model::layers::BlockSpec {
+        dim: c,
+        num_heads: heads,
+        mlp_ratio: 4.0,
+        qkv_bias: true,
+        proj_bias: true,
+        ffn_bias: true,
+        qk_norm: true,
+        eps: 1e-6,
+    };
+    let block = evrecon_model::layers::Block::new(spec, evrecon_model::weights::Checkpoint::random(0.02).var_builder(DType::F32, &dev)).unwrap();
+    let block_s = best_of(3, || drop(block.forward(&x, Some(&rope)).unwrap()));
+    println!("| one aggregator block's forward, whole (random weights, global attention over {tokens} tokens) | {:.1} | | |", block_s * 1e3);
 }

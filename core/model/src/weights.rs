@@ -248,11 +248,27 @@ impl RecordingBackend {
     }
 }
 
+/// One random weight: N(0, std^2), but a LayerNorm's weight 1 and bias 0 and a LayerScale's
+/// gamma 0.1 (PyTorch's and the proxy's initialisation). With every weight at std 0.02 the
+/// norms shrank the activations 50-fold, so a benchmark ran each block on inputs a trained
+/// network never sees (libm's `erff`, for one, takes its short path on tiny values).
+fn random_weight(name: &str, shape: Shape, std: f64, dev: &Device) -> candle_core::Result<Tensor> {
+    let (parent, leaf) = name.rsplit_once('.').unwrap_or(("", name));
+    let module = parent.rsplit('.').next().unwrap_or(parent);
+    let is_norm = module.contains("norm") && shape.rank() == 1;
+    match leaf {
+        "weight" if is_norm => Tensor::ones(shape, DType::F32, dev),
+        "bias" if is_norm => Tensor::zeros(shape, DType::F32, dev),
+        "gamma" if module.starts_with("ls") => Tensor::full(0.1f32, shape, dev),
+        _ => Tensor::randn(0f32, std as f32, shape, dev),
+    }
+}
+
 impl SimpleBackend for RecordingBackend {
     fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         self.used.lock().unwrap_or_else(PoisonError::into_inner).insert(name.to_string());
         if let Source::Random(std) = self.source {
-            return Tensor::randn(0f32, std as f32, s, dev)?.to_dtype(dtype);
+            return random_weight(name, s, std, dev)?.to_dtype(dtype);
         }
         let Some(have) = self.shapes.get(name) else {
             self.problems.lock().unwrap_or_else(PoisonError::into_inner).push(format!("  missing: {name} (expected shape {:?})", s.dims()));
@@ -447,7 +463,9 @@ impl Checkpoint {
         Checkpoint { backend: SharedBackend(std::sync::Arc::new(backend)), path: path.to_path_buf(), unwrapped: None }
     }
 
-    /// Random weights (N(0, std^2)) of any architecture, for benchmarks.
+    /// Random weights of any architecture, for benchmarks: N(0, std^2), except the LayerNorms
+    /// (weight 1, bias 0) and the LayerScales (0.1), as PyTorch's defaults and the PyTorch proxy
+    /// (`shared/bench/torch_vggt_proxy.py`) initialise them ([`random_weight`]).
     pub fn random(std: f64) -> Self {
         Self::from_source(Source::Random(std), HashMap::new(), Path::new("<random weights>"))
     }
@@ -532,4 +550,29 @@ impl Checkpoint {
 /// same tensors give the same bytes), atomically like [`evrecon_core::tensor_file::write_atomic`].
 pub fn write_safetensors_atomic(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>) -> Result<(), FileError> {
     evrecon_core::atomic::create_with(path, |tmp| candle_core::safetensors::save(tensors, tmp)).map_err(|e| FileError::output(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    /// The random weights' norms and LayerScales start as PyTorch's do; every other weight is
+    /// N(0, std^2).
+    #[test]
+    fn random_weights_start_norms_and_layer_scales_as_pytorch_does() {
+        let dev = Device::Cpu;
+        let values = |name: &str, n: usize| random_weight(name, Shape::from(n), 0.02, &dev).unwrap().to_vec1::<f32>().unwrap();
+        for name in ["aggregator.frame_blocks.3.norm1.weight", "aggregator.frame_blocks.3.attn.q_norm.weight", "camera_head.trunk_norm.weight"] {
+            assert!(values(name, 64).iter().all(|v| *v == 1.0), "{name}");
+        }
+        assert!(values("aggregator.patch_embed.norm.bias", 64).iter().all(|v| *v == 0.0));
+        assert!(values("aggregator.global_blocks.0.ls2.gamma", 64).iter().all(|v| *v == 0.1));
+        let w = values("aggregator.frame_blocks.0.mlp.fc1.weight", 100_000);
+        let std = (w.iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / w.len() as f64).sqrt();
+        assert!((std - 0.02).abs() < 0.001, "fc1 std {std}");
+        let conv = random_weight("depth_head.norm.weight", Shape::from((4, 4)), 0.02, &dev).unwrap();
+        assert!(conv.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().any(|v| *v != 1.0), "a 2-D weight is not a norm's");
+    }
 }
