@@ -123,6 +123,7 @@ fn elementwise(tokens: usize) {
     let qkv = Tensor::randn(0f32, 1.0, (1, tokens, 3 * c), &dev).unwrap();
     let hidden = Tensor::randn(0f32, 1.0, (tokens, 4 * c), &dev).unwrap();
     let gamma = Tensor::randn(0f32, 0.1, c, &dev).unwrap();
+    let bias4 = Tensor::randn(0f32, 0.1, 4 * c, &dev).unwrap();
     let ones = |n: usize| Tensor::ones(n, DType::F32, &dev).unwrap();
     let tensors = std::collections::HashMap::from([
         ("norm.weight".to_string(), ones(c)),
@@ -153,6 +154,7 @@ fn elementwise(tokens: usize) {
         ("attention output (B, H, N, D) -> (B, N, C)", 1, best_of(5, || drop(q.transpose(1, 2).unwrap().reshape((1, tokens, c)).unwrap()))),
         ("LayerNorm (norm1 / norm2)", 2, best_of(5, || drop(norm.forward(&x).unwrap()))),
         ("LayerScale + residual", 2, best_of(5, || drop((&x + x.broadcast_mul(&gamma).unwrap()).unwrap()))),
+        ("fc1's bias, candle's broadcast_add (now added in the GELU's pass)", 0, best_of(5, || drop(hidden.broadcast_add(&bias4).unwrap()))),
         ("exact GELU on fc1's output, candle's gelu_erf (libm erff)", 0, best_of(5, || drop(hidden.gelu_erf().unwrap()))),
         (
             "exact GELU on fc1's output, in place (what the forward runs)",

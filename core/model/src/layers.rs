@@ -67,13 +67,26 @@ impl Linear {
     /// `gelu(self(x))` (exact GELU): in the bf16 kernel's store where that kernel runs; at f32
     /// inference on the CPU in place on the product's output ([`GeluInPlace`]).
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(y) = self.forward_bf16(x, Epilogue::Gelu) {
+        self.forward_then(x, Epilogue::Gelu)
+    }
+
+    /// `epilogue(x W^T + b)` for `x` (..., in): the bf16 kernel, the BLAS or candle's matmul.
+    fn forward_then(&self, x: &Tensor, epilogue: Epilogue) -> Result<Tensor> {
+        if let Some(y) = self.forward_bf16(x, epilogue) {
             return y;
         }
-        let y = self.forward(x)?;
-        // `y` is the product's own new buffer (no other tensor shares it), so it can be
-        // overwritten.
-        if gelu_in_place(&y)? { Ok(y) } else { y.gelu_erf() }
+        // (..., in) -> (..., out), flattening leading dims for one matmul.
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().expect("a Linear's input has a last dimension");
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = x.reshape((rows, in_dim))?;
+        let y = match blas::active().and_then(|b| self.forward_blas(&x2, rows, in_dim, b)) {
+            Some(y) => epilogue_in_place(y?, epilogue)?,
+            None => self.forward_candle(&x2, epilogue)?,
+        };
+        let mut out = dims;
+        *out.last_mut().expect("a Linear's input has a last dimension") = self.weight.dim(0)?;
+        y.reshape(out)
     }
 
     /// The bf16 product (..., in) -> (..., out) with `epilogue`, where this layer runs it on
@@ -121,9 +134,11 @@ impl Linear {
         Some(run())
     }
 
-    /// `x W^T (+ LoRA) + b` for `x` [rows, in] through candle's ops: training graphs, LoRA kept
-    /// beside the weight, and every product the bf16 kernel and the BLAS do not take.
-    fn forward_candle(&self, x: &Tensor) -> Result<Tensor> {
+    /// `epilogue(x W^T (+ LoRA) + b)` for `x` [rows, in] through candle's matmul: training
+    /// graphs, LoRA kept beside the weight, and every product the bf16 kernel and the BLAS do
+    /// not take. At f32 inference the bias and the epilogue go over the product in place, in
+    /// one pass ([`BiasInPlace`]).
+    fn forward_candle(&self, x: &Tensor, epilogue: Epilogue) -> Result<Tensor> {
         // After use_bf16 the weight is stored in bf16; an input the bf16 kernel does not take
         // (another dtype, a training graph) multiplies it in its own dtype.
         let weight = if self.weight.dtype() == x.dtype() { self.weight.clone() } else { self.weight.to_dtype(x.dtype())? };
@@ -132,10 +147,14 @@ impl Linear {
             let low = x.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
             y = (y + (low * l.scale)?)?;
         }
-        if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
+        let Some(b) = &self.bias else { return epilogue_in_place(y, epilogue) };
+        let in_place = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
+        if in_place(&y) && in_place(b) && b.rank() == 1 && y.rank() == 2 && y.dim(1)? == b.dim(0)? {
+            // `y` is the product's own new buffer: nothing else shares it.
+            y.inplace_op2(b, &BiasInPlace(epilogue))?;
+            return Ok(y);
         }
-        Ok(y)
+        epilogue_in_place(y.broadcast_add(b)?, epilogue)
     }
 }
 
@@ -295,21 +314,43 @@ impl Bf16Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(y) = self.forward_bf16(x, Epilogue::None) {
-            return y;
-        }
-        // (..., in) -> (..., out), flattening leading dims for one matmul.
-        let dims = x.dims().to_vec();
-        let in_dim = *dims.last().expect("a Linear's input has a last dimension");
-        let rows: usize = dims[..dims.len() - 1].iter().product();
-        let x2 = x.reshape((rows, in_dim))?;
-        let y = match blas::active().and_then(|b| self.forward_blas(&x2, rows, in_dim, b)) {
-            Some(y) => y?,
-            None => self.forward_candle(&x2)?,
+        self.forward_then(x, Epilogue::None)
+    }
+}
+
+/// `epilogue(y)` for a product `y` that no other tensor shares: in place at f32 inference
+/// ([`gelu_in_place`]), else candle's exact GELU.
+fn epilogue_in_place(y: Tensor, epilogue: Epilogue) -> Result<Tensor> {
+    match epilogue {
+        Epilogue::None => Ok(y),
+        Epilogue::Gelu if gelu_in_place(&y)? => Ok(y),
+        Epilogue::Gelu => y.gelu_erf(),
+    }
+}
+
+/// `y[r, j] = epilogue(y[r, j] + b[j])` over a contiguous f32 [rows, n] product in place, the
+/// rows split over rayon: one pass instead of candle's `broadcast_add` into a new buffer and the
+/// GELU's own pass. The sum is the one rounding `broadcast_add` makes, so the bits are its.
+struct BiasInPlace(Epilogue);
+
+impl candle_core::InplaceOp2 for BiasInPlace {
+    fn name(&self) -> &'static str {
+        "bias-in-place"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+        let (CpuStorage::F32(y), CpuStorage::F32(b), Some((y0, y1)), Some((b0, b1))) = (s1, s2, l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("bias-in-place: takes contiguous f32 tensors");
         };
-        let mut out = dims;
-        *out.last_mut().expect("a Linear's input has a last dimension") = self.weight.dim(0)?;
-        y.reshape(out)
+        let bias = &b[b0..b1];
+        let gelu = (self.0 == Epilogue::Gelu).then(gelu_kernel);
+        y[y0..y1].par_chunks_mut(bias.len()).with_min_len(16).for_each(|row| {
+            row.iter_mut().zip(bias).for_each(|(v, b)| *v += *b);
+            if let Some(gelu) = gelu {
+                gelu(row);
+            }
+        });
+        Ok(())
     }
 }
 
@@ -790,6 +831,28 @@ mod tests {
 
     /// Where Debian's OpenBLAS is installed (CI installs it), a Linear big enough for it runs
     /// through it, with and without a bias, and agrees with candle's matmul.
+    #[test]
+    fn f32_inference_adds_the_bias_and_gelu_in_place_with_candles_bits() {
+        let (rows, k, n) = (300, 64, 96);
+        let x = Tensor::randn(0f32, 1.0, (2, rows / 2, k), &Device::Cpu).unwrap();
+        let weight = Tensor::randn(0f32, 0.2, (n, k), &Device::Cpu).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, n, &Device::Cpu).unwrap();
+        let product = x.reshape((rows, k)).unwrap().matmul(&weight.t().unwrap()).unwrap().broadcast_add(&bias).unwrap();
+        let linear = Linear { weight: weight.clone(), bias: Some(bias.clone()), lora: None, bf16: None };
+        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let got = linear.forward_candle(&x.reshape((rows, k)).unwrap(), Epilogue::None).unwrap();
+        assert_eq!(bits(&got), bits(&product), "the bias added in place differs from broadcast_add");
+        let want = product.gelu_erf().unwrap().reshape((2, rows / 2, n)).unwrap();
+        let got = linear.forward_gelu(&x).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        let err = (got - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(err < 2e-6, "bias + GELU in place: max error {err} against candle's");
+        // A training graph keeps candle's ops (and its gradient).
+        let w = candle_core::Var::from_tensor(&weight).unwrap();
+        let traced = Linear { weight: w.as_tensor().clone(), bias: Some(bias), lora: None, bf16: None };
+        assert!(traced.forward_gelu(&x).unwrap().track_op());
+    }
+
     #[test]
     fn blas_linear_matches_candle_matmul() {
         let Ok(blas) = Blas::open(std::ffi::OsStr::new("libopenblas.so.0")) else {
