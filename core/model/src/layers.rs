@@ -65,7 +65,7 @@ impl Linear {
     }
 
     /// `gelu(self(x))` (exact GELU): in the bf16 kernel's store where that kernel runs; at f32
-    /// inference on the CPU in place on the product's output ([`GeluInPlace`]).
+    /// inference on the CPU in place on the product's output ([`gelu_in_place`]).
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
         self.forward_then(x, Epilogue::Gelu)
     }
@@ -503,8 +503,8 @@ impl Rope2d {
 
 /// [`Rope2d::apply`] at f32 inference on the CPU: one pass over (B, H, N, D) instead of the
 /// composed ops' ten (2 x narrow, negate, concatenate, two products, a sum, then the halves
-/// concatenated: 21 ms of q and k in each aggregator block of VGGT-1B at 2 x 518 on two
-/// threads). Each output is computed with the composed ops' roundings in their order
+/// concatenated: 14.6 ms of q and k in each aggregator block of VGGT-1B at 2 x 518 on two
+/// threads, against 2.9 in one pass). Each output is computed with the composed ops' roundings in their order
 /// (`u * cos + (-v) * sin`), so the bits are theirs.
 struct RopeOp;
 
@@ -829,8 +829,9 @@ mod tests {
         assert!(!gelu_in_place(&x.to_dtype(DType::F64).unwrap()).unwrap());
     }
 
-    /// Where Debian's OpenBLAS is installed (CI installs it), a Linear big enough for it runs
-    /// through it, with and without a bias, and agrees with candle's matmul.
+    /// At f32 inference the bias goes over candle's product in place with `broadcast_add`'s
+    /// bits, and with the GELU in the same pass within 2e-6 of candle's; a training graph keeps
+    /// candle's ops.
     #[test]
     fn f32_inference_adds_the_bias_and_gelu_in_place_with_candles_bits() {
         let (rows, k, n) = (300, 64, 96);
@@ -853,6 +854,8 @@ mod tests {
         assert!(traced.forward_gelu(&x).unwrap().track_op());
     }
 
+    /// Where Debian's OpenBLAS is installed (CI installs it), a Linear big enough for it runs
+    /// through it, with and without a bias, and agrees with candle's matmul.
     #[test]
     fn blas_linear_matches_candle_matmul() {
         let Ok(blas) = Blas::open(std::ffi::OsStr::new("libopenblas.so.0")) else {
