@@ -4,6 +4,7 @@
 
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+use rayon::prelude::*;
 
 use super::config::DptConfig;
 use super::layers::LayerNorm;
@@ -84,38 +85,46 @@ impl Conv {
 impl Module for Conv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // The tap path works on f32 host buffers, outside candle's graph: training (a tracked
-        // input or weight) takes the differentiable form, other dtypes candle's convolution.
+        // input or weight) takes the differentiable form, other dtypes and devices candle's
+        // convolution.
         if x.track_op() || self.inner.weight().track_op() {
             return self.forward_differentiable(x);
         }
-        let Some(taps) = self.taps.as_ref().filter(|_| x.dtype() == candle_core::DType::F32) else {
+        let Some(taps) = self.taps.as_ref().filter(|_| x.dtype() == candle_core::DType::F32 && x.device().is_cpu()) else {
             return self.inner.forward(x);
         };
         let (n, c, h, w) = x.dims4()?;
         let co = taps[0].dim(0)?;
+        // The input's own buffer, not a copy of it (at 518 x 518 x 128 a copy is 137 MB).
+        let x = x.contiguous()?;
+        let (storage, layout) = x.storage_and_layout();
+        let (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(all)), Some((start, end))) = (&*storage, layout.contiguous_offsets()) else {
+            drop(storage);
+            return self.inner.forward(&x);
+        };
+        let xs = &all[start..end];
+        let bias = self.inner.bias().map(|b| b.to_vec1::<f32>()).transpose()?;
         if let Some(packed) = &self.bf16 {
-            let xs = x.flatten_all()?.to_vec1::<f32>()?;
-            let bias = self.inner.bias().map(|b| b.to_vec1::<f32>()).transpose()?;
             let mut out = vec![0f32; n * co * h * w];
-            packed.forward(&xs, (n, h, w), bias.as_deref(), &mut out);
+            packed.forward(xs, (n, h, w), bias.as_deref(), &mut out);
             return Tensor::from_vec(out, (n, co, h, w), x.device());
         }
         let wp = w + 2;
         // Rows: 1 above, 2 below (the extra row keeps the last tap's columns in bounds).
         let plane = (h + 3) * wp;
         let len = h * wp;
-        let xs = x.flatten_all()?.to_vec1::<f32>()?;
         let tap_w: Vec<Vec<f32>> = taps.iter().map(|t| t.flatten_all()?.to_vec1::<f32>()).collect::<Result<_>>()?;
         let mut out = vec![0f32; n * co * h * w];
+        // The border of each padded plane stays zero: only the interior rows are written.
         let mut padded = vec![0f32; c * plane];
         let mut acc = vec![0f32; co * len];
         for f in 0..n {
-            for ch in 0..c {
-                for r in 0..h {
-                    let src = &xs[((f * c + ch) * h + r) * w..][..w];
-                    padded[ch * plane + (r + 1) * wp + 1..][..w].copy_from_slice(src);
+            // The copies in and out run over the channels in parallel, as the products do.
+            padded.par_chunks_mut(plane).zip(xs[f * c * h * w..][..c * h * w].par_chunks(h * w)).for_each(|(pad, src)| {
+                for (r, row) in src.chunks_exact(w).enumerate() {
+                    pad[(r + 1) * wp + 1..][..w].copy_from_slice(row);
                 }
-            }
+            });
             for (t, wt) in tap_w.iter().enumerate() {
                 let off = (t / 3) * wp + t % 3;
                 // SAFETY: `acc` is co x len (row stride len), `wt` is co x c (row stride c) and
@@ -146,17 +155,18 @@ impl Module for Conv {
                     );
                 }
             }
-            for o in 0..co {
-                for r in 0..h {
-                    out[((f * co + o) * h + r) * w..][..w].copy_from_slice(&acc[o * len + r * wp..][..w]);
+            // The bias is added here, after the nine taps, as candle's broadcast_add did.
+            out[f * co * h * w..][..co * h * w].par_chunks_mut(h * w).zip(acc.par_chunks(len)).enumerate().for_each(|(o, (dst, sums))| {
+                let b = bias.as_ref().map(|b| b[o]);
+                for (d, s) in dst.chunks_exact_mut(w).zip(sums.chunks(wp)) {
+                    match b {
+                        Some(b) => d.iter_mut().zip(s).for_each(|(d, s)| *d = *s + b),
+                        None => d.copy_from_slice(&s[..w]),
+                    }
                 }
-            }
+            });
         }
-        let mut y = Tensor::from_vec(out, (n, co, h, w), x.device())?;
-        if let Some(b) = self.inner.bias() {
-            y = y.broadcast_add(&b.reshape((1, co, 1, 1))?)?;
-        }
-        Ok(y)
+        Tensor::from_vec(out, (n, co, h, w), x.device())
     }
 }
 
@@ -427,5 +437,36 @@ impl DptHead {
             other => candle_core::bail!("DPT confidence activation {other:?} is not supported"),
         };
         Ok(DptOutput { value: value.contiguous()?, conf: conf.contiguous()? })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+    use candle_core::{DType, Device};
+
+    /// The nine-tap 3 x 3 path (the input read in place, the copies over the channels in
+    /// parallel, the bias added after the taps) against candle's own convolution, with and
+    /// without a bias, on two frames.
+    #[test]
+    fn tap_convolution_matches_candles_conv2d() {
+        let dev = Device::Cpu;
+        let (n, c, co, h, w) = (2, 5, 7, 6, 9);
+        for bias in [true, false] {
+            let mut tensors = std::collections::HashMap::from([("weight".to_string(), Tensor::randn(0f32, 0.3, (co, c, 3, 3), &dev).unwrap())]);
+            if bias {
+                tensors.insert("bias".to_string(), Tensor::randn(0f32, 1.0, co, &dev).unwrap());
+            }
+            let conv = conv(c, co, 3, 1, 1, bias, VarBuilder::from_tensors(tensors, DType::F32, &dev)).unwrap();
+            assert!(conv.taps.is_some());
+            let x = Tensor::randn(0f32, 1.0, (n, c, h, w), &dev).unwrap();
+            let want = conv.inner.forward(&x).unwrap();
+            let got = conv.forward(&x).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let err = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 1e-5, "bias {bias}: max error {err}");
+        }
     }
 }
