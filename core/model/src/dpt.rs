@@ -175,6 +175,9 @@ impl Module for Conv {
 /// candle's upsample has no backward pass.
 fn upsample_bilinear(x: &Tensor, th: usize, tw: usize) -> Result<Tensor> {
     if !x.track_op() && x.dtype() == candle_core::DType::F32 {
+        if x.device().is_cpu() {
+            return x.contiguous()?.apply_op1_no_bwd(&BilinearAlignCorners { th, tw });
+        }
         return x.upsample_bilinear2d(th, tw, true);
     }
     let (_, _, h, w) = x.dims4()?;
@@ -193,6 +196,58 @@ fn upsample_bilinear(x: &Tensor, th: usize, tw: usize) -> Result<Tensor> {
     let rows = weights(h, th)?; // (th, h)
     let cols = weights(w, tw)?; // (tw, w)
     rows.broadcast_matmul(&x.contiguous()?)?.broadcast_matmul(&cols.t()?)
+}
+
+/// Bilinear resize of (N, C, H, W) f32 with `align_corners = true` on the CPU: candle's
+/// arithmetic (f64, the same weights in the same order, so the same bits) with the planes split
+/// over rayon's threads; candle's kernel runs on one thread, and the heads' last resize alone
+/// writes 34 M values a frame at 518 x 518.
+struct BilinearAlignCorners {
+    th: usize,
+    tw: usize,
+}
+
+impl candle_core::CustomOp1 for BilinearAlignCorners {
+    fn name(&self) -> &'static str {
+        "upsample-bilinear-align-corners"
+    }
+
+    fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (candle_core::CpuStorage::F32(all), Some((start, end))) = (storage, layout.contiguous_offsets()) else {
+            candle_core::bail!("upsample-bilinear-align-corners: takes a contiguous f32 tensor");
+        };
+        let (n, c, h, w) = layout.shape().dims4()?;
+        let (th, tw) = (self.th, self.tw);
+        let shape = candle_core::Shape::from((n, c, th, tw));
+        let src = &all[start..end];
+        if (h, w) == (th, tw) {
+            return Ok((candle_core::CpuStorage::F32(src.to_vec()), shape));
+        }
+        // Source index pairs and weights along one axis, as candle computes them.
+        let axis = |input: usize, output: usize| -> Vec<(usize, usize, f64)> {
+            let scale = if output > 1 { (input - 1) as f64 / (output - 1) as f64 } else { 0.0 };
+            (0..output)
+                .map(|o| {
+                    let src = (scale * o as f64).max(0.0);
+                    let i0 = src.floor() as usize;
+                    (i0, (i0 + 1).min(input - 1), (src - i0 as f64).clamp(0.0, 1.0))
+                })
+                .collect()
+        };
+        let (rows, cols) = (axis(h, th), axis(w, tw));
+        let mut dst = vec![0f32; n * c * th * tw];
+        dst.par_chunks_mut(th * tw).zip(src.par_chunks(h * w)).for_each(|(out, plane)| {
+            for (out_row, &(h0, h1, wh)) in out.chunks_exact_mut(tw).zip(&rows) {
+                let (top, bottom) = (&plane[h0 * w..][..w], &plane[h1 * w..][..w]);
+                for (o, &(w0, w1, ww)) in out_row.iter_mut().zip(&cols) {
+                    let v_top = top[w0] as f64 * (1.0 - ww) + top[w1] as f64 * ww;
+                    let v_bottom = bottom[w0] as f64 * (1.0 - ww) + bottom[w1] as f64 * ww;
+                    *o = (v_top * (1.0 - wh) + v_bottom * wh) as f32;
+                }
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(dst), shape))
+    }
 }
 
 /// `RCU(x) = relu(x) + conv2(relu(conv1(relu(x))))`: the reference's in-place ReLU overwrites
@@ -446,6 +501,17 @@ mod tests {
 
     use super::*;
     use candle_core::{DType, Device};
+
+    /// The parallel resize gives candle's bits, up and down, to one row or column.
+    #[test]
+    fn parallel_bilinear_resize_matches_candles_bit_for_bit() {
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 5, 7), &Device::Cpu).unwrap();
+        for (th, tw) in [(10, 14), (37, 29), (3, 4), (1, 9), (5, 7)] {
+            let want = x.upsample_bilinear2d(th, tw, true).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let got = upsample_bilinear(&x, th, tw).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{th} x {tw}");
+        }
+    }
 
     /// The nine-tap 3 x 3 path (the input read in place, the copies over the channels in
     /// parallel, the bias added after the taps) against candle's own convolution, with and
