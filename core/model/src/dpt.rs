@@ -95,6 +95,9 @@ impl Module for Conv {
         };
         let (n, c, h, w) = x.dims4()?;
         let co = taps[0].dim(0)?;
+        if n * c * h * w * co == 0 {
+            return self.inner.forward(x);
+        }
         // The input's own buffer, not a copy of it (at 518 x 518 x 128 a copy is 137 MB).
         let x = x.contiguous()?;
         let (storage, layout) = x.storage_and_layout();
@@ -220,8 +223,11 @@ impl candle_core::CustomOp1 for BilinearAlignCorners {
         let (th, tw) = (self.th, self.tw);
         let shape = candle_core::Shape::from((n, c, th, tw));
         let src = &all[start..end];
-        if (h, w) == (th, tw) {
+        if (h, w) == (th, tw) || n * c * th * tw == 0 {
             return Ok((candle_core::CpuStorage::F32(src.to_vec()), shape));
+        }
+        if h * w == 0 {
+            candle_core::bail!("upsample-bilinear-align-corners: an empty {h} x {w} input cannot be resized to {th} x {tw}");
         }
         // Source index pairs and weights along one axis, as candle computes them.
         let axis = |input: usize, output: usize| -> Vec<(usize, usize, f64)> {

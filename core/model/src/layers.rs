@@ -149,7 +149,7 @@ impl Linear {
         }
         let Some(b) = &self.bias else { return epilogue_in_place(y, epilogue) };
         let in_place = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
-        if in_place(&y) && in_place(b) && b.rank() == 1 && y.rank() == 2 && y.dim(1)? == b.dim(0)? {
+        if in_place(&y) && in_place(b) && b.rank() == 1 && b.dim(0)? > 0 && y.rank() == 2 && y.dim(1)? == b.dim(0)? {
             // `y` is the product's own new buffer: nothing else shares it.
             y.inplace_op2(b, &BiasInPlace(epilogue))?;
             return Ok(y);
@@ -486,7 +486,15 @@ impl Rope2d {
     pub fn apply(&self, t: &Tensor) -> Result<Tensor> {
         let d = t.dim(D::Minus1)?;
         let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
-        if t.rank() == 4 && d % 4 == 0 && f32_cpu(t) && f32_cpu(&self.packed) && t.dim(2)? == self.packed.dim(0)? && self.packed.dim(1)? == 2 * d {
+        if t.rank() == 4
+            && d > 0
+            && d % 4 == 0
+            && t.elem_count() > 0
+            && f32_cpu(t)
+            && f32_cpu(&self.packed)
+            && t.dim(2)? == self.packed.dim(0)?
+            && self.packed.dim(1)? == 2 * d
+        {
             return t.apply_op2_no_bwd(&self.packed, &RopeOp);
         }
         self.apply_composed(t)
