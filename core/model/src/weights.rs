@@ -250,8 +250,8 @@ impl RecordingBackend {
 
 /// One random weight: N(0, std^2), but a LayerNorm's weight 1 and bias 0 and a LayerScale's
 /// gamma 0.1 (PyTorch's and the proxy's initialisation). With every weight at std 0.02 the
-/// norms shrank the activations 50-fold, so a benchmark ran each block on inputs a trained
-/// network never sees (libm's `erff`, for one, takes its short path on tiny values).
+/// norms shrank the activations 50-fold, so a benchmark ran each block on activations far
+/// smaller than a trained network's (and than the proxy's, beside which it is timed).
 fn random_weight(name: &str, shape: Shape, std: f64, dev: &Device) -> candle_core::Result<Tensor> {
     let (parent, leaf) = name.rsplit_once('.').unwrap_or(("", name));
     let module = parent.rsplit('.').next().unwrap_or(parent);
