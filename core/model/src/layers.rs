@@ -116,8 +116,7 @@ impl Linear {
     /// (training graphs, LoRA kept beside the weight, other dtypes, small products).
     fn forward_blas(&self, x: &Tensor, rows: usize, in_dim: usize, blas: &'static Blas) -> Option<Result<Tensor>> {
         let n = self.weight.dim(0).ok()?;
-        let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
-        if self.lora.is_some() || !f32_cpu(&self.weight) || !self.bias.as_ref().is_none_or(f32_cpu) {
+        if self.lora.is_some() || !host_f32_inference(&self.weight) || !self.bias.as_ref().is_none_or(host_f32_inference) {
             return None;
         }
         if x.dtype() != DType::F32 || !x.device().is_cpu() || x.track_op() || !blas::worth_it(rows, n, in_dim) {
@@ -148,8 +147,7 @@ impl Linear {
             y = (y + (low * l.scale)?)?;
         }
         let Some(b) = &self.bias else { return epilogue_in_place(y, epilogue) };
-        let in_place = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
-        if in_place(&y) && in_place(b) && b.rank() == 1 && b.dim(0)? > 0 && y.rank() == 2 && y.dim(1)? == b.dim(0)? {
+        if host_f32_inference(&y) && host_f32_inference(b) && b.rank() == 1 && b.dim(0)? > 0 && y.rank() == 2 && y.dim(1)? == b.dim(0)? {
             // `y` is the product's own new buffer: nothing else shares it.
             y.inplace_op2(b, &BiasInPlace(epilogue))?;
             return Ok(y);
@@ -210,12 +208,18 @@ impl CustomOp3 for BlasLinear {
     }
 }
 
+/// Whether `t` is a contiguous f32 CPU tensor outside a training graph: what the host-buffer
+/// kernels of inference (BLAS, in-place bias and GELU, one-pass RoPE) take.
+fn host_f32_inference(t: &Tensor) -> bool {
+    t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous()
+}
+
 /// Exact GELU of `t` written over `t`'s own storage where `t` is a contiguous f32 CPU tensor
 /// outside a training graph (returns `false`, changing nothing, otherwise): every tensor that
 /// shares the storage sees the change, so call it only on a tensor just computed. Inference's
 /// GELU after `fc1` ([`Linear::forward_gelu`]).
 pub fn gelu_in_place(t: &Tensor) -> Result<bool> {
-    if t.dtype() != DType::F32 || !t.device().is_cpu() || t.track_op() || !t.is_contiguous() {
+    if !host_f32_inference(t) {
         return Ok(false);
     }
     t.inplace_op1(&GeluInPlace)?;
@@ -485,13 +489,12 @@ impl Rope2d {
     /// the second.
     pub fn apply(&self, t: &Tensor) -> Result<Tensor> {
         let d = t.dim(D::Minus1)?;
-        let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && !t.track_op() && t.is_contiguous();
         if t.rank() == 4
             && d > 0
             && d % 4 == 0
             && t.elem_count() > 0
-            && f32_cpu(t)
-            && f32_cpu(&self.packed)
+            && host_f32_inference(t)
+            && host_f32_inference(&self.packed)
             && t.dim(2)? == self.packed.dim(0)?
             && self.packed.dim(1)? == 2 * d
         {
