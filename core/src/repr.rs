@@ -223,9 +223,9 @@ pub struct FrameBuilder {
     pub map: PixelMap,
     /// Events dropped because their pixel maps outside the frame (cropped or undistorted away).
     pub dropped_outside: u64,
-    /// Reused voxel buffer for Tencode (fresh allocations of tens of MB per frame cost page
-    /// faults that dominate small windows).
-    scratch: Vec<f32>,
+    /// Reused buffer of Tencode's two live bins per pixel (fresh allocations of MBs per
+    /// frame cost page faults that dominate small windows).
+    scratch: Vec<[f32; 2]>,
 }
 
 impl FrameBuilder {
@@ -242,9 +242,9 @@ impl FrameBuilder {
         let mut mapped = 0usize;
         let data = match self.representation {
             Representation::Tencode { bins } => {
-                let mut voxel = std::mem::take(&mut self.scratch);
-                let out = self.tencode(events, bins, &mut mapped, &mut voxel);
-                self.scratch = voxel;
+                let mut live = std::mem::take(&mut self.scratch);
+                let out = self.tencode(events, bins, &mut mapped, &mut live);
+                self.scratch = live;
                 out
             }
             Representation::Voxel { bins } => {
@@ -305,13 +305,23 @@ impl FrameBuilder {
         }
     }
 
-    /// Tencode of a window, equal to [`tencode_from_voxel`] of its voxel grid, computed with
-    /// the grid pixel-major (`[pixel][bin]`: the two bins an event touches share a cache line,
-    /// where the bin-major grid costs two misses an event) and the pixels split into one
-    /// range per thread, each thread passing over all events and keeping its own. (Tried and
-    /// not kept: partitioning the events into L2-sized blocks of cells first, +12 % on random
-    /// pixels and 2x slower on real recordings, whose events are already local.)
-    fn tencode(&self, events: &EventBatch, bins: usize, mapped: &mut usize, v: &mut Vec<f32>) -> Vec<f32> {
+    /// Tencode of a window, equal to [`tencode_from_voxel`] of its voxel grid bit for bit.
+    ///
+    /// Events come in time order, so bin `b` receives its last addition before the first
+    /// event of bin `b + 1`'s segment: only two bins per pixel are live at a time, held
+    /// pixel-major (`[pixel][2]`: an event touches one 8-byte cell, one cache miss at most).
+    /// At 1280 x 720 that is 7.4 MB against the whole 5-bin grid's 18 MB, which with the
+    /// 11 MB output did not fit beside the streamed events in this machine's 32 MB L3. When
+    /// a segment ends, its bin is final and written out where non-zero (later bins
+    /// overwrite). The additions are the voxel grid's, in the same order, so the sums and
+    /// their signs are the same; an event earlier than one before it (never from an
+    /// [`EventStream`]) sends the window through the grid itself.
+    ///
+    /// The pixels are split into one range per thread, each thread passing over all events
+    /// and keeping its own. (Tried and not kept: partitioning the events into L2-sized
+    /// blocks of cells first, +12 % on random pixels and 2x slower on real recordings, whose
+    /// events are already local; sorting them into per-range buckets; a software prefetch.)
+    fn tencode(&self, events: &EventBatch, bins: usize, mapped: &mut usize, live: &mut Vec<[f32; 2]>) -> Vec<f32> {
         use rayon::prelude::*;
         let pixels = self.map.height * self.map.width;
         let mut out = vec![0f32; 3 * pixels];
@@ -319,8 +329,8 @@ impl FrameBuilder {
         if bins == 0 || pixels == 0 {
             return out;
         }
-        v.clear();
-        v.resize(bins * pixels, 0.0);
+        live.clear();
+        live.resize(pixels, [0.0; 2]);
         // f32 is exact here: offsets within a window are far below 2^24 us.
         let scale = ((bins - 1) as f64 / (t1 - t0).max(1) as f64) as f32;
         let greens: Vec<f32> = (0..bins).map(|i| if bins > 1 { ((255.0 * (1.0 - i as f64 / (bins - 1) as f64)) / 255.0) as f32 } else { 1.0 }).collect();
@@ -339,45 +349,70 @@ impl FrameBuilder {
                 self.map.map(x, y)
             }
         };
-        let counts: Vec<usize> = v
-            .par_chunks_mut(chunk * bins)
+        // Bin `bin` (held in `[0]`) is final: write it where it is non-zero and shift `[1]` down.
+        let finish_bin = |bin: usize, cells: &mut [[f32; 2]], red: &mut [f32], green: &mut [f32], blue: &mut [f32]| {
+            for (k, cell) in cells.iter_mut().enumerate() {
+                if cell[0] != 0.0 {
+                    let positive = cell[0] > 0.0;
+                    red[k] = positive as u8 as f32;
+                    green[k] = greens[bin];
+                    blue[k] = (!positive) as u8 as f32;
+                }
+                *cell = [cell[1], 0.0];
+            }
+        };
+        let counts: Vec<Option<usize>> = live
+            .par_chunks_mut(chunk)
             .zip(red.par_chunks_mut(chunk))
             .zip(green.par_chunks_mut(chunk).zip(blue.par_chunks_mut(chunk)))
             .enumerate()
             .map(|(range, ((cells, red), (green, blue)))| {
                 let first = range * chunk;
-                let len = cells.len() / bins;
+                let len = cells.len();
                 let mut count = 0;
+                // The bin held in `[0]`; `[1]` holds the next one.
+                let mut bin = 0;
                 for i in 0..events.len() {
                     let Some(px) = pixel(events.x[i], events.y[i]) else { continue };
                     let Some(local) = px.checked_sub(first).filter(|&l| l < len) else { continue };
                     count += 1;
                     let tau = (events.t[i] - t0) as f32 * scale;
                     let b = tau as usize; // tau >= 0, so truncation is floor
+                    if b < bin {
+                        return None;
+                    }
+                    while bin < b && bin < bins {
+                        finish_bin(bin, cells, red, green, blue);
+                        bin += 1;
+                    }
                     let d = tau - b as f32;
                     let s = if events.p[i] == 1 { 1.0f32 } else { -1.0 };
-                    let cell = &mut cells[local * bins..(local + 1) * bins];
+                    let cell = &mut cells[local];
                     if b + 1 < bins {
-                        cell[b] += s * (1.0 - d);
-                        cell[b + 1] += s * d;
+                        cell[0] += s * (1.0 - d);
+                        cell[1] += s * d;
                     } else if b < bins {
-                        cell[b] += s * (1.0 - d);
+                        cell[0] += s * (1.0 - d);
                     }
                 }
-                // Later bins overwrite earlier ones: the last non-zero bin decides.
-                for (k, cell) in cells.chunks_exact(bins).enumerate() {
-                    if let Some(i) = cell.iter().rposition(|c| *c != 0.0) {
-                        let positive = cell[i] > 0.0;
-                        red[k] = positive as u8 as f32;
-                        green[k] = greens[i];
-                        blue[k] = (!positive) as u8 as f32;
-                    }
+                while bin < bins {
+                    finish_bin(bin, cells, red, green, blue);
+                    bin += 1;
                 }
-                count
+                Some(count)
             })
             .collect();
-        *mapped = counts.iter().sum();
-        out
+        match counts.into_iter().sum::<Option<usize>>() {
+            Some(count) => {
+                *mapped = count;
+                out
+            }
+            None => {
+                let mut voxel = Vec::new();
+                self.voxel_into(events, bins, mapped, &mut voxel);
+                tencode_from_voxel(&voxel, bins, pixels)
+            }
+        }
     }
 
     /// The unnormalised E2Depth voxel grid (§1) of a window (`bins x pixels`, bilinear in time
@@ -787,6 +822,31 @@ mod tests {
                 assert_eq!(fast.events, mapped);
             }
         }
+        // Out of time order (no stream gives that, a caller's batch may): still the grid's.
+        let mut shuffled = EventBatch::default();
+        for i in (0..events.len()).rev().step_by(3).chain((0..events.len()).step_by(3)) {
+            shuffled.push(events.t[i], events.x[i], events.y[i], events.p[i]);
+        }
+        let mut builder = FrameBuilder::new(Representation::Tencode { bins: 5 }, PixelMap::identity(w, h));
+        let fast = builder.build(&shuffled, 0, 1 << 30);
+        assert_eq!(fast.data, tencode_from_voxel(&builder.voxel_grid(&shuffled, 5), 5, w * h));
+        assert_eq!(fast.events, shuffled.len() - shuffled.x.iter().zip(&shuffled.y).filter(|&(&x, &y)| x as usize >= w || y as usize >= h).count());
+    }
+
+    /// Bins whose additions cancel to exactly zero do not count as events, as in the grid.
+    #[test]
+    fn tencode_skips_bins_that_cancel() {
+        let mut events = EventBatch::default();
+        // Bin 1 of pixel 0 gets +1 and -1 at tau = 1 exactly; bin 0 keeps +1.
+        for (t, p) in [(0, 1), (10, 1), (10, 0)] {
+            events.push(t, 0, 0, p);
+        }
+        events.push(40, 1, 0, 1);
+        let mut builder = FrameBuilder::new(Representation::Tencode { bins: 5 }, PixelMap::identity(2, 1));
+        let out = builder.build(&events, 0, 50).data;
+        assert_eq!(out, tencode_from_voxel(&builder.voxel_grid(&events, 5), 5, 2));
+        // Pixel 0: bin 0, positive (green 1); pixel 1: bin 4, positive (green 0).
+        assert_eq!(out, vec![1., 1., 1., 0., 0., 0.]);
     }
 
     #[test]
