@@ -476,6 +476,7 @@ trait Decoder: Send {
 /// a running maximum or an early exit so that it vectorises (the per-event loop it replaces
 /// was a tenth of reading a DSEC file); a batch it calls unclean goes through the exact pass.
 fn batch_is_clean(batch: &EventBatch, max_t: i64, max_gap_us: i64, w: u16, h: u16) -> bool {
+    use rayon::prelude::*;
     let t = &batch.t;
     if max_gap_us < 0 {
         return false;
@@ -484,9 +485,17 @@ fn batch_is_clean(batch: &EventBatch, max_t: i64, max_gap_us: i64, w: u16, h: u1
     let gap = max_gap_us as u64;
     let step_bad = |a: i64, b: i64| (b < a) | (b.wrapping_sub(a) as u64 > gap);
     let first_ok = max_t == i64::MIN || !step_bad(max_t, t[0]);
-    let steps_bad = t[1..].iter().zip(&t[..t.len() - 1]).fold(false, |bad, (&b, &a)| bad | step_bad(a, b));
-    let pixels_bad = batch.x.iter().zip(&batch.y).fold(false, |bad, (&x, &y)| bad | (x >= w) | (y >= h));
-    first_ok && !steps_bad && !pixels_bad
+    // Events `range` (and the step into its first one) are clean.
+    let clean = |range: std::ops::Range<usize>| {
+        let steps = range.start.max(1)..range.end;
+        let steps_bad = t[steps.clone()].iter().zip(&t[steps.start - 1..steps.end - 1]).fold(false, |bad, (&b, &a)| bad | step_bad(a, b));
+        let pixels_bad = batch.x[range.clone()].iter().zip(&batch.y[range]).fold(false, |bad, (&x, &y)| bad | (x >= w) | (y >= h));
+        !steps_bad && !pixels_bad
+    };
+    // A batch of a million events (the HDF5 readers' slices) is checked on every thread:
+    // alone, this pass kept one of two cores busy while the other waited for it.
+    const PIECE: usize = 1 << 16;
+    first_ok && (0..t.len().div_ceil(PIECE)).into_par_iter().all(|k| clean(k * PIECE..((k + 1) * PIECE).min(t.len())))
 }
 
 /// A decoded recording: its [`StreamInfo`] and its events, batch by batch, in time order.
@@ -882,6 +891,23 @@ mod tests {
             if want { clean += 1 } else { unclean += 1 }
         }
         assert!(clean > 500 && unclean > 500, "{clean} clean, {unclean} unclean cases");
+        // Batches checked in pieces over the threads: a fault on either side of a piece's
+        // first event, or anywhere in the last piece, is still found.
+        let n = 3 * (1 << 16) + 17;
+        let mut b = EventBatch::default();
+        for i in 0..n {
+            b.push(i as i64 / 3, (i % 100) as u16, (i % 80) as u16, 1);
+        }
+        assert!(batch_is_clean(&b, i64::MIN, 1_000, 100, 80));
+        for at in [1 << 16, (1 << 16) - 1, (1 << 16) + 1, 2 << 16, n - 1] {
+            let mut back = b.clone();
+            back.t[at] -= 2;
+            assert_eq!(batch_is_clean(&back, i64::MIN, 1_000, 100, 80), reference(&back, i64::MIN, 1_000, 100, 80), "step back at {at}");
+            assert!(!batch_is_clean(&back, i64::MIN, 1_000, 100, 80), "step back at {at}");
+            let mut outside = b.clone();
+            outside.x[at] = 100;
+            assert!(!batch_is_clean(&outside, i64::MIN, 1_000, 100, 80), "pixel outside at {at}");
+        }
     }
 
     #[test]
