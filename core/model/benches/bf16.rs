@@ -138,10 +138,19 @@ fn elementwise(tokens: usize) {
     let positions: Vec<(u32, u32)> = (0..tokens as u32).map(|i| (i / side, i % side)).collect();
     let rope = Rope2d::new(&positions, d, 100.0, &dev).unwrap();
     let q = Tensor::randn(0f32, 1.0, (1, heads, tokens, d), &dev).unwrap();
+    let attn = evrecon_model::layers::Attention::new(
+        c,
+        heads,
+        true,
+        true,
+        true,
+        evrecon_model::weights::Checkpoint::random(0.02).var_builder(DType::F32, &dev).pp("attn"),
+    )
+    .unwrap();
     let rows: Vec<(&str, usize, f64)> = vec![
         (
-            "qkv split into q, k, v (permute + 3 copies)",
-            1,
+            "qkv split into q, k, v (permute + 3 copies; before the one pass below)",
+            0,
             best_of(5, || {
                 let t = qkv.reshape((1, tokens, 3, heads, d)).unwrap().permute((2, 0, 3, 1, 4)).unwrap();
                 for i in 0..3 {
@@ -149,7 +158,8 @@ fn elementwise(tokens: usize) {
                 }
             }),
         ),
-        ("q / k LayerNorm over the head dim", 2, best_of(5, || drop(q_norm.forward(&q).unwrap()))),
+        ("q / k LayerNorm over the head dim (before the one pass below)", 0, best_of(5, || drop(q_norm.forward(&q).unwrap()))),
+        ("qkv split + q / k LayerNorms in one pass (what the forward runs)", 1, best_of(5, || drop(attn.split_heads(&qkv, heads).unwrap()))),
         ("2D RoPE on q / k", 2, best_of(5, || drop(rope.apply(&q).unwrap()))),
         ("attention output (B, H, N, D) -> (B, N, C)", 1, best_of(5, || drop(q.transpose(1, 2).unwrap().reshape((1, tokens, c)).unwrap()))),
         ("LayerNorm (norm1 / norm2)", 2, best_of(5, || drop(norm.forward(&x).unwrap()))),

@@ -655,14 +655,7 @@ impl Attention {
     pub fn forward(&self, x: &Tensor, rope: Option<&Rope2d>) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
         let h = self.num_heads;
-        let qkv = self.qkv.forward(x)?.reshape((b, n, 3, h, c / h))?.permute((2, 0, 3, 1, 4))?; // (3, B, H, N, D)
-        let mut q = qkv.get(0)?.contiguous()?;
-        let mut k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
-        if let (Some(qn), Some(kn)) = (&self.q_norm, &self.k_norm) {
-            q = qn.forward(&q)?;
-            k = kn.forward(&k)?;
-        }
+        let (mut q, mut k, v) = self.split_heads(&self.qkv.forward(x)?, h)?;
         if let Some(r) = rope {
             q = r.apply(&q)?;
             k = r.apply(&k)?;
@@ -675,6 +668,125 @@ impl Attention {
         };
         let o = o.transpose(1, 2)?.reshape((b, n, c))?;
         self.proj.forward(&o)
+    }
+}
+
+impl Attention {
+    /// `qkv`'s output (B, N, 3C) as q, k, v of shape (B, H, N, D), q and k through their
+    /// LayerNorms where the block has them. At f32 inference on the CPU one pass
+    /// ([`QkvSplitOp`]); otherwise candle's ops. `h` is the number of heads.
+    pub fn split_heads(&self, qkv: &Tensor, h: usize) -> Result<(Tensor, Tensor, Tensor)> {
+        let (b, n, c3) = qkv.dims3()?;
+        let d = c3 / 3 / h;
+        let norms = match (&self.q_norm, &self.k_norm) {
+            (Some(qn), Some(kn)) => Some((qn, kn)),
+            _ => None,
+        };
+        let norm_params = match norms {
+            Some((qn, kn)) => match (&qn.weight, &qn.bias, &kn.weight, &kn.bias) {
+                (Some(qw), Some(qb), Some(kw), Some(kb)) if [qw, qb, kw, kb].iter().all(|t| host_f32_inference(t) && t.elem_count() == d) => {
+                    Some((Tensor::cat(&[qw, qb, kw, kb], 0)?, qn.eps as f32))
+                }
+                _ => None,
+            },
+            None => None,
+        };
+        if host_f32_inference(qkv) && qkv.elem_count() > 0 && c3 == 3 * h * d && (norms.is_none() || norm_params.is_some()) {
+            let out = match norm_params {
+                Some((params, eps)) => qkv.apply_op2_no_bwd(&params, &QkvSplitOp { heads: h, norm_eps: Some(eps) })?,
+                None => qkv.apply_op2_no_bwd(&Tensor::zeros(0, DType::F32, qkv.device())?, &QkvSplitOp { heads: h, norm_eps: None })?,
+            };
+            return Ok((out.get(0)?, out.get(1)?, out.get(2)?));
+        }
+        let qkv = qkv.reshape((b, n, 3, h, d))?.permute((2, 0, 3, 1, 4))?; // (3, B, H, N, D)
+        let mut q = qkv.get(0)?.contiguous()?;
+        let mut k = qkv.get(1)?.contiguous()?;
+        let v = qkv.get(2)?.contiguous()?;
+        if let Some((qn, kn)) = norms {
+            q = qn.forward(&q)?;
+            k = kn.forward(&k)?;
+        }
+        Ok((q, k, v))
+    }
+}
+
+/// [`Attention`]'s head split at f32 inference on the CPU: `qkv`'s output (B, N, 3C) read once
+/// into (3, B, H, N, D), q and k normalised on the way (the second input packs the q / k
+/// LayerNorms' weight, bias, weight, bias; empty without them). Before, three strided copies
+/// and two LayerNorm passes, each into a new buffer (11 ms an aggregator block of VGGT-1B at
+/// 2 x 518). The LayerNorm is candle's fused kernel's arithmetic in its order (f32 sums, `var
+/// = E[x^2] - mean^2`, `(x - mean) * inv_std * w + b`), so the bits are the same.
+struct QkvSplitOp {
+    heads: usize,
+    norm_eps: Option<f32>,
+}
+
+/// The output buffer of [`QkvSplitOp`], shared by its tasks, which write disjoint rows.
+#[derive(Clone, Copy)]
+struct PlanesPtr(*mut f32);
+
+// SAFETY: the tasks write disjoint ranges (see the one use) of a buffer that outlives them.
+unsafe impl Send for PlanesPtr {}
+// SAFETY: as above.
+unsafe impl Sync for PlanesPtr {}
+
+impl PlanesPtr {
+    /// The pointer; a method, so that closures capture the Sync wrapper, not the raw field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+impl CustomOp2 for QkvSplitOp {
+    fn name(&self) -> &'static str {
+        "qkv-split"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(params), Some((x0, x1)), Some((p0, p1))) = (s1, s2, l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("qkv-split: takes contiguous f32 tensors");
+        };
+        let (x, params) = (&x[x0..x1], &params[p0..p1]);
+        let (b, n, c3) = l1.shape().dims3()?;
+        let h = self.heads;
+        let d = c3 / 3 / h;
+        if self.norm_eps.is_some() && params.len() != 4 * d {
+            candle_core::bail!("qkv-split: {} norm parameters for heads of {d}", params.len());
+        }
+        let mut out = vec![0f32; x.len()];
+        // Token-major: each task reads its tokens' rows of 3C floats in order and scatters
+        // them to 3H rows of the planes. (Plane-major tasks read D floats at a stride of 3C,
+        // a new page per row: 3-5x slower than the strided copies they replaced.)
+        let planes = PlanesPtr(out.as_mut_ptr());
+        x.par_chunks(c3).enumerate().with_min_len(16).for_each(|(row, src_row)| {
+            let (bi, ni) = (row / n, row % n);
+            for (group, src) in src_row.chunks_exact(d).enumerate() {
+                let (part, hi) = (group / h, group % h);
+                let at = (((part * b + bi) * h + hi) * n + ni) * d;
+                // SAFETY: `at..at + d` lies inside `out` (part < 3, bi < b, hi < h, ni < n)
+                // and is written by this token's task only: (part, bi, hi, ni) is unique to
+                // it, and `out` outlives the loop.
+                let o = unsafe { std::slice::from_raw_parts_mut(planes.get().add(at), d) };
+                match self.norm_eps.filter(|_| part < 2) {
+                    None => o.copy_from_slice(src),
+                    Some(eps) => {
+                        let (w, bias) = (&params[2 * part * d..][..d], &params[(2 * part + 1) * d..][..d]);
+                        let (mut sum, mut sum2) = (0f32, 0f32);
+                        for &v in src {
+                            sum += v;
+                            sum2 += v * v;
+                        }
+                        let mean = sum / d as f32;
+                        let var = sum2 / d as f32 - mean * mean;
+                        let inv_std = (var + eps).sqrt().recip();
+                        for (((o, &s), &w), &bias) in o.iter_mut().zip(src).zip(w).zip(bias) {
+                            *o = (s - mean) * inv_std * w + bias;
+                        }
+                    }
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((3, b, h, n, d))))
     }
 }
 
@@ -819,6 +931,44 @@ mod tests {
             let var = candle_core::Var::from_tensor(&t).unwrap();
             let traced = rope.apply(var.as_tensor()).unwrap();
             assert!(traced.track_op(), "a training graph lost its gradient through RoPE");
+        }
+    }
+
+    /// The one-pass head split of f32 inference gives the bits of the strided copies and
+    /// candle's fused LayerNorm, with and without q / k norms; a training graph's tensor
+    /// takes candle's ops.
+    #[test]
+    fn one_pass_head_split_matches_candles_ops_bit_for_bit() {
+        let (b, n, h, d) = (2, 37, 3, 16);
+        let dev = Device::Cpu;
+        let mut weights = std::collections::HashMap::new();
+        for name in ["q_norm.weight", "q_norm.bias", "k_norm.weight", "k_norm.bias"] {
+            weights.insert(name.to_string(), (Tensor::randn(0f32, 1.0, d, &dev).unwrap() + 1.0).unwrap());
+        }
+        weights.insert("qkv.weight".into(), Tensor::randn(0f32, 0.1, (3 * h * d, h * d), &dev).unwrap());
+        weights.insert("qkv.bias".into(), Tensor::randn(0f32, 0.1, 3 * h * d, &dev).unwrap());
+        weights.insert("proj.weight".into(), Tensor::randn(0f32, 0.1, (h * d, h * d), &dev).unwrap());
+        weights.insert("proj.bias".into(), Tensor::randn(0f32, 0.1, h * d, &dev).unwrap());
+        // Rows with a large mean, where E[x^2] - mean^2 loses the most.
+        let qkv = (Tensor::randn(0f32, 1.0, (b, n, 3 * h * d), &dev).unwrap() * 3.0).unwrap().broadcast_add(&Tensor::new(5f32, &dev).unwrap()).unwrap();
+        for qk_norm in [true, false] {
+            let vb = VarBuilder::from_tensors(weights.clone(), DType::F32, &dev);
+            let attn = Attention::new(h * d, h, true, true, qk_norm, vb).unwrap();
+            let (q, k, v) = attn.split_heads(&qkv, h).unwrap();
+            let parts = qkv.reshape((b, n, 3, h, d)).unwrap().permute((2, 0, 3, 1, 4)).unwrap();
+            let mut want: Vec<Tensor> = (0..3).map(|i| parts.get(i).unwrap().contiguous().unwrap()).collect();
+            if qk_norm {
+                want[0] = attn.q_norm.as_ref().unwrap().forward(&want[0]).unwrap();
+                want[1] = attn.k_norm.as_ref().unwrap().forward(&want[1]).unwrap();
+            }
+            for (got, want) in [q, k, v].iter().zip(&want) {
+                assert_eq!(got.dims(), &[b, h, n, d]);
+                let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(got), bits(want), "qk_norm {qk_norm}");
+            }
+            let var = candle_core::Var::from_tensor(&qkv).unwrap();
+            let (q, _, _) = attn.split_heads(var.as_tensor(), h).unwrap();
+            assert!(q.track_op(), "a training graph lost its gradient through the head split");
         }
     }
 

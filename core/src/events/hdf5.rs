@@ -526,71 +526,7 @@ impl Hdf5Decoder {
         let n = (end - start) as usize;
         let corrupt = |why: &str| EventError::Corrupt { path: path.clone(), format: self.format, location: format!("rows {start}..{end}"), why: why.into() };
         if !self.t_seconds && self.cols.iter().all(|c| !c.is_float()) {
-            // Integer columns (DSEC, Monash): the four read side by side, each column's
-            // conversion done on the thread that read it (on two cores the conversion, done
-            // after the reads, ran on one while the other waited).
-            debug_assert!(out.is_empty(), "a slice is read into an empty batch");
-            let [ct, cx, cy, cp] = &self.cols;
-            let offset = self.t_offset;
-            let (mut t_out, mut p_out) = (std::mem::take(&mut out.t), std::mem::take(&mut out.p));
-            t_out.clear();
-            p_out.clear();
-            // A coordinate column, and whether it is u16 without the out-of-range 65535.
-            let coords = |c: &Column| -> Result<(Ints, bool)> {
-                let v = c.read_ints(&path, start, end)?;
-                let plain = matches!(&v, Ints::U16(v) if !v.contains(&u16::MAX));
-                Ok((v, plain))
-            };
-            let ((t, x), (y, p)) = rayon::join(
-                || {
-                    rayon::join(
-                        || -> Result<usize> {
-                            match ct.read_ints(&path, start, end)? {
-                                Ints::U32(t) => t_out.extend(t.iter().map(|v| *v as i64 + offset)),
-                                Ints::I64(t) => t_out.extend(t.iter().map(|v| v.saturating_add(offset))),
-                                other => t_out.extend((0..other.len()).map(|i| other.get(i).saturating_add(offset))),
-                            }
-                            Ok(t_out.len())
-                        },
-                        || coords(cx),
-                    )
-                },
-                || {
-                    rayon::join(
-                        || coords(cy),
-                        || -> Result<usize> {
-                            match cp.read_ints(&path, start, end)? {
-                                Ints::U8(p) => p_out.extend(p.iter().map(|v| (*v > 0) as u8)),
-                                other => p_out.extend((0..other.len()).map(|i| (other.get(i) > 0) as u8)),
-                            }
-                            Ok(p_out.len())
-                        },
-                    )
-                },
-            );
-            let (t_len, (x, x_plain), (y, y_plain), p_len) = (t?, x?, y?, p?);
-            if t_len != n || x.len() != n || y.len() != n || p_len != n {
-                return Err(corrupt("columns returned different lengths"));
-            }
-            match (x, y) {
-                (Ints::U16(x), Ints::U16(y)) if x_plain && y_plain => {
-                    // The common case, without a branch per event; x and y handed over as read.
-                    out.t = t_out;
-                    out.x = x;
-                    out.y = y;
-                    out.p = p_out;
-                }
-                (x, y) => {
-                    for i in 0..n {
-                        let (xi, yi) = (x.get(i), y.get(i));
-                        if !(0..u16::MAX as i64).contains(&xi) || !(0..u16::MAX as i64).contains(&yi) {
-                            self.stats.outside_sensor += 1;
-                            continue;
-                        }
-                        out.push(t_out[i], xi as u16, yi as u16, p_out[i]);
-                    }
-                }
-            }
+            self.fill_integer_columns(start, end)?;
             self.pos = end;
             return Ok(true);
         }
@@ -622,6 +558,83 @@ impl Hdf5Decoder {
         }
         self.pos = end;
         Ok(true)
+    }
+
+    /// [`Hdf5Decoder::fill`] for integer columns (DSEC, Monash): rows `start..end`, the four
+    /// columns read side by side, each column's conversion done on the thread that read it (on
+    /// two cores the conversion, done after the reads, ran on one while the other waited).
+    fn fill_integer_columns(&mut self, start: u64, end: u64) -> Result<()> {
+        let out = &mut self.buffered;
+        let path = &self.path;
+        let n = (end - start) as usize;
+        debug_assert!(out.is_empty(), "a slice is read into an empty batch");
+        let [ct, cx, cy, cp] = &self.cols;
+        let offset = self.t_offset;
+        let (mut t_out, mut p_out) = (std::mem::take(&mut out.t), std::mem::take(&mut out.p));
+        t_out.clear();
+        p_out.clear();
+        // A coordinate column, and whether it is u16 without the out-of-range 65535.
+        let coords = |c: &Column| -> Result<(Ints, bool)> {
+            let v = c.read_ints(path, start, end)?;
+            let plain = matches!(&v, Ints::U16(v) if !v.contains(&u16::MAX));
+            Ok((v, plain))
+        };
+        let ((t, x), (y, p)) = rayon::join(
+            || {
+                rayon::join(
+                    || -> Result<usize> {
+                        match ct.read_ints(path, start, end)? {
+                            Ints::U32(t) => t_out.extend(t.iter().map(|v| *v as i64 + offset)),
+                            Ints::I64(t) => t_out.extend(t.iter().map(|v| v.saturating_add(offset))),
+                            other => t_out.extend((0..other.len()).map(|i| other.get(i).saturating_add(offset))),
+                        }
+                        Ok(t_out.len())
+                    },
+                    || coords(cx),
+                )
+            },
+            || {
+                rayon::join(
+                    || coords(cy),
+                    || -> Result<usize> {
+                        match cp.read_ints(path, start, end)? {
+                            Ints::U8(p) => p_out.extend(p.iter().map(|v| (*v > 0) as u8)),
+                            other => p_out.extend((0..other.len()).map(|i| (other.get(i) > 0) as u8)),
+                        }
+                        Ok(p_out.len())
+                    },
+                )
+            },
+        );
+        let (t_len, (x, x_plain), (y, y_plain), p_len) = (t?, x?, y?, p?);
+        if t_len != n || x.len() != n || y.len() != n || p_len != n {
+            return Err(EventError::Corrupt {
+                path: path.clone(),
+                format: self.format,
+                location: format!("rows {start}..{end}"),
+                why: "columns returned different lengths".into(),
+            });
+        }
+        match (x, y) {
+            (Ints::U16(x), Ints::U16(y)) if x_plain && y_plain => {
+                // The common case, without a branch per event; x and y handed over as read.
+                out.t = t_out;
+                out.x = x;
+                out.y = y;
+                out.p = p_out;
+            }
+            (x, y) => {
+                for i in 0..n {
+                    let (xi, yi) = (x.get(i), y.get(i));
+                    if !(0..u16::MAX as i64).contains(&xi) || !(0..u16::MAX as i64).contains(&yi) {
+                        self.stats.outside_sensor += 1;
+                        continue;
+                    }
+                    out.push(t_out[i], xi as u16, yi as u16, p_out[i]);
+                }
+            }
+        }
+        Ok(())
     }
 }
 
