@@ -512,6 +512,15 @@ impl Rope2d {
     }
 }
 
+/// The two inputs of a host-buffer [`CustomOp2`] as f32 slices; an error naming `op` unless
+/// both are contiguous f32.
+fn contiguous_f32_pair<'a>(op: &str, (s1, l1): (&'a CpuStorage, &Layout), (s2, l2): (&'a CpuStorage, &Layout)) -> Result<(&'a [f32], &'a [f32])> {
+    let (CpuStorage::F32(a), CpuStorage::F32(b), Some((a0, a1)), Some((b0, b1))) = (s1, s2, l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+        candle_core::bail!("{op}: takes contiguous f32 tensors");
+    };
+    Ok((&a[a0..a1], &b[b0..b1]))
+}
+
 /// [`Rope2d::apply`] at f32 inference on the CPU: one pass over (B, H, N, D) instead of the
 /// composed ops' ten (2 x narrow, negate, concatenate, two products, a sum, then the halves
 /// concatenated: 14.6 ms of q and k in each aggregator block of VGGT-1B at 2 x 518 on two
@@ -525,10 +534,7 @@ impl CustomOp2 for RopeOp {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(tables), Some((x0, x1)), Some((t0, t1))) = (s1, s2, l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            candle_core::bail!("rope-2d: takes contiguous f32 tensors");
-        };
-        let (x, tables) = (&x[x0..x1], &tables[t0..t1]);
+        let (x, tables) = contiguous_f32_pair("rope-2d", (s1, l1), (s2, l2))?;
         let (_, _, n, d) = l1.shape().dims4()?;
         // Each half of the head dimension rotates pairs (j, j + m/2) of its own m = d/2 values.
         let (half, quarter) = (d / 2, d / 4);
@@ -743,10 +749,7 @@ impl CustomOp2 for QkvSplitOp {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(params), Some((x0, x1)), Some((p0, p1))) = (s1, s2, l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            candle_core::bail!("qkv-split: takes contiguous f32 tensors");
-        };
-        let (x, params) = (&x[x0..x1], &params[p0..p1]);
+        let (x, params) = contiguous_f32_pair("qkv-split", (s1, l1), (s2, l2))?;
         let (b, n, c3) = l1.shape().dims3()?;
         let h = self.heads;
         let d = c3 / 3 / h;
