@@ -44,7 +44,21 @@ fn tune_allocator() {
     }
 }
 
+/// Candle 0.11's pool threads spin 25,000 times after each op before they sleep, on the cores
+/// rayon's threads (our kernels, gemm) work on. In the training step that was ~20 % more CPU
+/// time at the same wall time (user 19.5-23.5 s against 15.8-17.6 s over the train bench's
+/// 14 s; `reconstruct samples/street` level, 3.24-3.49 s against 3.18-3.35 s): CPU that
+/// work beside it (a second run, a build) lost. The user's own setting wins.
+fn quiet_candle_pool() {
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        // SAFETY: called first in main, before any other thread exists, so nothing reads the
+        // environment concurrently.
+        unsafe { std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0") };
+    }
+}
+
 fn main() -> ExitCode {
+    quiet_candle_pool();
     tune_allocator();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
