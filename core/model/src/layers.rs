@@ -675,9 +675,7 @@ impl Attention {
         let o = o.transpose(1, 2)?.reshape((b, n, c))?;
         self.proj.forward(&o)
     }
-}
 
-impl Attention {
     /// `qkv`'s output (B, N, 3C) as q, k, v of shape (B, H, N, D), q and k through their
     /// LayerNorms where the block has them. At f32 inference on the CPU one pass
     /// ([`QkvSplitOp`]); otherwise candle's ops. `h` is the number of heads.
@@ -690,7 +688,9 @@ impl Attention {
         };
         let norm_params = match norms {
             Some((qn, kn)) => match (&qn.weight, &qn.bias, &kn.weight, &kn.bias) {
-                (Some(qw), Some(qb), Some(kw), Some(kb)) if [qw, qb, kw, kb].iter().all(|t| host_f32_inference(t) && t.elem_count() == d) => {
+                (Some(qw), Some(qb), Some(kw), Some(kb))
+                    if qn.eps == kn.eps && [qw, qb, kw, kb].iter().all(|t| host_f32_inference(t) && t.elem_count() == d) =>
+                {
                     Some((Tensor::cat(&[qw, qb, kw, kb], 0)?, qn.eps as f32))
                 }
                 _ => None,
