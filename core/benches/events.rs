@@ -2,7 +2,8 @@
 //!
 //! `cargo bench -p evrecon-core --bench events` prints a table. Set `EVRECON_BENCH_GB` to
 //! change the size of the generated EVT3 file (default 1 GB); peak memory is the process's
-//! VmHWM from /proc (Linux).
+//! VmHWM from /proc (Linux). With `EVRECON_H5PY_PYTHON` set to a Python with h5py, hdf5plugin
+//! and numpy, a whole 52 M-event DSEC-layout file is also read by h5py beside our stream.
 
 #![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
 
@@ -80,6 +81,45 @@ fn make_evt3(path: &Path, bytes: u64) -> u64 {
     n
 }
 
+/// A whole DSEC-layout file of 52 M events (the shared file tiled 100 times with DSEC's codec)
+/// read by our stream and by h5py + hdf5plugin, alternating three times (issue 18). Runs where
+/// `EVRECON_H5PY_PYTHON` names a Python with h5py, hdf5plugin and numpy; the h5py side is
+/// `dsec_vs_h5py.py`, which `scripts/bench-dsec-vs-h5py` also uses.
+fn dsec_beside_h5py(src: &Path) {
+    let Some(python) = std::env::var_os("EVRECON_H5PY_PYTHON") else {
+        println!();
+        println!("(DSEC beside h5py: set EVRECON_H5PY_PYTHON to a Python with h5py, hdf5plugin and numpy)");
+        return;
+    };
+    if !src.exists() {
+        println!("(DSEC beside h5py: {} is missing)", src.display());
+        return;
+    }
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/dsec_vs_h5py.py");
+    let dir = tempfile::tempdir().unwrap();
+    let big = dir.path().join("dsec-big.h5");
+    let python_run = |args: &[&std::ffi::OsStr]| -> String {
+        let out = std::process::Command::new(&python).arg(&script).args(args).output().unwrap();
+        assert!(out.status.success(), "{}: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    python_run(&[std::ffi::OsStr::new("tile"), src.as_os_str(), big.as_os_str(), std::ffi::OsStr::new("100")]);
+    println!();
+    println!("| DSEC-layout file, whole (52 M events, Blosc zstd) | run | seconds | M events/s |");
+    println!("|---|---|---|---|");
+    for run in 1..=3 {
+        let started = Instant::now();
+        let printed = python_run(&[std::ffi::OsStr::new("read"), big.as_os_str()]);
+        let whole = started.elapsed().as_secs_f64();
+        let mut fields = printed.split_whitespace();
+        let n: f64 = fields.next().unwrap().parse().unwrap();
+        let read: f64 = fields.next().unwrap().parse().unwrap();
+        println!("| h5py + hdf5plugin, read (whole process) | {run} | {read:.3} ({whole:.3}) | {:.1} ({:.1}) |", n / read / 1e6, n / whole / 1e6);
+        let (events, s) = time_decode(&big, 1);
+        println!("| evrecon stream (open, decode, check every event) | {run} | {s:.3} | {:.1} |", events as f64 / s / 1e6);
+    }
+}
+
 fn main() {
     if std::env::args().any(|a| a == "--list") {
         return;
@@ -105,6 +145,8 @@ fn main() {
         let (n, s) = time_decode(&path, 5);
         println!("| {rel} | {format} | {n} | {s:.4} | {:.1} |", n as f64 / s / 1e6);
     }
+
+    dsec_beside_h5py(&data.join("derived/dsec_layout_blosc_zstd_from_faery_evt2.h5"));
 
     let gb: f64 = std::env::var("EVRECON_BENCH_GB").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
     let dir = tempfile::tempdir().unwrap();
