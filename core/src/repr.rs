@@ -223,15 +223,40 @@ pub struct FrameBuilder {
     pub map: PixelMap,
     /// Events dropped because their pixel maps outside the frame (cropped or undistorted away).
     pub dropped_outside: u64,
-    /// Reused buffer of Tencode's two live bins per pixel (fresh allocations of MBs per
-    /// frame cost page faults that dominate small windows).
-    scratch: Vec<[f32; 2]>,
+    /// Tencode's reused buffers.
+    scratch: LiveCells,
+}
+
+/// Tencode's reused buffers: fresh allocations of MBs per frame cost page faults that dominate
+/// small windows.
+#[derive(Clone, Debug, Default)]
+struct LiveCells {
+    /// The two live bins of each pixel.
+    cells: Vec<[f32; 2]>,
+    /// Whether every cell is 0 (a finished Tencode pass leaves them so).
+    zeroed: bool,
+    /// Each pixel's last non-zero bin and sign, `(bin + 1) << 1 | negative` (0: none).
+    codes: Vec<u16>,
+}
+
+impl LiveCells {
+    /// `n` zeroed cells and `n` zeroed codes.
+    fn zeroed(&mut self, n: usize) -> (&mut [[f32; 2]], &mut [u16]) {
+        if self.cells.len() != n || !self.zeroed {
+            self.cells.clear();
+            self.cells.resize(n, [0.0; 2]);
+        }
+        self.zeroed = false;
+        self.codes.clear();
+        self.codes.resize(n, 0);
+        (&mut self.cells, &mut self.codes)
+    }
 }
 
 impl FrameBuilder {
     /// A builder for `representation` through `map`.
     pub fn new(representation: Representation, map: PixelMap) -> Self {
-        FrameBuilder { representation, map, dropped_outside: 0, scratch: Vec::new() }
+        FrameBuilder { representation, map, dropped_outside: 0, scratch: LiveCells::default() }
     }
 
     /// Bins the events of a window `[t_start_us, t_end_us)` into a frame. Time is normalised
@@ -307,21 +332,24 @@ impl FrameBuilder {
 
     /// Tencode of a window, equal to [`tencode_from_voxel`] of its voxel grid bit for bit.
     ///
-    /// Events come in time order, so bin `b` receives its last addition before the first
-    /// event of bin `b + 1`'s segment: only two bins per pixel are live at a time, held
-    /// pixel-major (`[pixel][2]`: an event touches one 8-byte cell, one cache miss at most).
-    /// At 1280 x 720 that is 7.4 MB against the whole 5-bin grid's 18 MB, which with the
-    /// 11 MB output did not fit beside the streamed events in this machine's 32 MB L3. When
-    /// a segment ends, its bin is final and written out where non-zero (later bins
-    /// overwrite). The additions are the voxel grid's, in the same order, so the sums and
-    /// their signs are the same; an event earlier than one before it (never from an
-    /// [`EventStream`]) sends the window through the grid itself.
+    /// Events come in time order, so the events of bin `b` (those whose scaled time falls in
+    /// `[b, b + 1)`) are one contiguous segment, found by binary search, and bin `b` receives
+    /// its last addition before bin `b + 1`'s segment starts: only two bins per pixel are live
+    /// at a time, held pixel-major (`[pixel][2]`: an event touches one 8-byte cell, one cache
+    /// miss at most). At 1280 x 720 that is 7.4 MB against the whole 5-bin grid's 18 MB, which
+    /// with the 11 MB output did not fit beside the streamed events in this machine's 32 MB
+    /// L3. When a segment ends, its bin is final: where it is non-zero, a 2-byte code per
+    /// pixel notes the bin and its sign (later bins overwrite), and the three planes are
+    /// written from the codes once at the end. The additions are the voxel grid's, in the
+    /// same order, so the sums and their signs are the same; a batch out of time order
+    /// (which no [`EventStream`] gives) goes through the grid itself.
     ///
     /// The pixels are split into one range per thread, each thread passing over all events
-    /// and keeping its own. (Tried and not kept: partitioning the events into L2-sized
+    /// ([`TencodeSegments::add`]). (Tried and not kept: partitioning the events into L2-sized
     /// blocks of cells first, +12 % on random pixels and 2x slower on real recordings, whose
-    /// events are already local; sorting them into per-range buckets; a software prefetch.)
-    fn tencode(&self, events: &EventBatch, bins: usize, mapped: &mut usize, live: &mut Vec<[f32; 2]>) -> Vec<f32> {
+    /// events are already local; sorting them into per-range buckets; a software prefetch;
+    /// 2 MB pages for the cells, level within this VM's drift.)
+    fn tencode(&self, events: &EventBatch, bins: usize, mapped: &mut usize, scratch: &mut LiveCells) -> Vec<f32> {
         use rayon::prelude::*;
         let pixels = self.map.height * self.map.width;
         let mut out = vec![0f32; 3 * pixels];
@@ -329,90 +357,61 @@ impl FrameBuilder {
         if bins == 0 || pixels == 0 {
             return out;
         }
-        live.clear();
-        live.resize(pixels, [0.0; 2]);
         // f32 is exact here: offsets within a window are far below 2^24 us.
         let scale = ((bins - 1) as f64 / (t1 - t0).max(1) as f64) as f32;
+        let tau = |t: i64| (t - t0) as f32 * scale;
+        // Segment `b` is `starts[b]..starts[b + 1]`. In time order the segments cover every
+        // event (the last one's time scales to `bins - 1`); out of order, the segments'
+        // events are checked below.
+        let starts: Vec<usize> = (0..=bins).map(|b| events.t.partition_point(|&t| tau(t) < b as f32)).collect();
+        // The cells and codes index in 32 and 16 bits.
+        let covered = starts[0] == 0 && starts[bins] == events.len() && pixels < u32::MAX as usize && bins < 1 << 14;
+        if !covered {
+            let mut voxel = Vec::new();
+            self.voxel_into(events, bins, mapped, &mut voxel);
+            return tencode_from_voxel(&voxel, bins, pixels);
+        }
+        let (live, codes) = scratch.zeroed(pixels);
         let greens: Vec<f32> = (0..bins).map(|i| if bins > 1 { ((255.0 * (1.0 - i as f64 / (bins - 1) as f64)) / 255.0) as f32 } else { 1.0 }).collect();
         // Small windows are not worth a second pass over the events.
         let ranges = if events.len() < 1 << 16 { 1 } else { rayon::current_num_threads().clamp(1, 8) };
         let chunk = pixels.div_ceil(ranges);
-        let (red, rest) = out.split_at_mut(pixels);
-        let (green, blue) = rest.split_at_mut(pixels);
-        let identity = self.map.is_identity();
+        let lut = (!self.map.is_identity()).then_some(&self.map.lut[..]);
         let (sw, sh) = (self.map.src_width, self.map.src_height);
-        let pixel = |x: u16, y: u16| -> Option<usize> {
-            if identity {
-                let (x, y) = (x as usize, y as usize);
-                (x < sw && y < sh).then_some(y * sw + x)
-            } else {
-                self.map.map(x, y)
-            }
-        };
-        // Bin `bin` (held in `[0]`) is final: write it where it is non-zero and shift `[1]` down.
-        let finish_bin = |bin: usize, cells: &mut [[f32; 2]], red: &mut [f32], green: &mut [f32], blue: &mut [f32]| {
-            for (k, cell) in cells.iter_mut().enumerate() {
-                if cell[0] != 0.0 {
-                    let positive = cell[0] > 0.0;
-                    red[k] = positive as u8 as f32;
-                    green[k] = greens[bin];
-                    blue[k] = (!positive) as u8 as f32;
-                }
-                *cell = [cell[1], 0.0];
-            }
-        };
+        let segments = TencodeSegments { events, starts: &starts, t0, scale, stride: ranges };
         let counts: Vec<Option<usize>> = live
             .par_chunks_mut(chunk)
-            .zip(red.par_chunks_mut(chunk))
-            .zip(green.par_chunks_mut(chunk).zip(blue.par_chunks_mut(chunk)))
+            .zip(codes.par_chunks_mut(chunk))
             .enumerate()
-            .map(|(range, ((cells, red), (green, blue)))| {
-                let first = range * chunk;
-                let len = cells.len();
-                let mut count = 0;
-                // The bin held in `[0]`; `[1]` holds the next one.
-                let mut bin = 0;
-                for i in 0..events.len() {
-                    let Some(px) = pixel(events.x[i], events.y[i]) else { continue };
-                    let Some(local) = px.checked_sub(first).filter(|&l| l < len) else { continue };
-                    count += 1;
-                    let tau = (events.t[i] - t0) as f32 * scale;
-                    let b = tau as usize; // tau >= 0, so truncation is floor
-                    if b < bin {
-                        return None;
-                    }
-                    while bin < b && bin < bins {
-                        finish_bin(bin, cells, red, green, blue);
-                        bin += 1;
-                    }
-                    let d = tau - b as f32;
-                    let s = if events.p[i] == 1 { 1.0f32 } else { -1.0 };
-                    let cell = &mut cells[local];
-                    if b + 1 < bins {
-                        cell[0] += s * (1.0 - d);
-                        cell[1] += s * d;
-                    } else if b < bins {
-                        cell[0] += s * (1.0 - d);
-                    }
-                }
-                while bin < bins {
-                    finish_bin(bin, cells, red, green, blue);
-                    bin += 1;
-                }
-                Some(count)
+            .map(|(range, (cells, codes))| match lut {
+                None => segments.add(range, range * chunk, cells, codes, |x, y| if x < sw && y < sh { y * sw + x } else { usize::MAX }),
+                Some(lut) => segments.add(range, range * chunk, cells, codes, |x, y| match (x < sw && y < sh).then(|| lut[y * sw + x]) {
+                    Some(v) if v != u32::MAX => v as usize,
+                    _ => usize::MAX,
+                }),
             })
             .collect();
-        match counts.into_iter().sum::<Option<usize>>() {
-            Some(count) => {
-                *mapped = count;
-                out
+        let Some(count) = counts.into_iter().sum::<Option<usize>>() else {
+            let mut voxel = Vec::new();
+            self.voxel_into(events, bins, mapped, &mut voxel);
+            return tencode_from_voxel(&voxel, bins, pixels);
+        };
+        *mapped = count;
+        let (red, rest) = out.split_at_mut(pixels);
+        let (green, blue) = rest.split_at_mut(pixels);
+        red.par_chunks_mut(chunk).zip(green.par_chunks_mut(chunk)).zip(blue.par_chunks_mut(chunk)).zip(codes.par_chunks(chunk)).for_each(|(((red, green), blue), codes)| {
+            for (((red, green), blue), &code) in red.iter_mut().zip(green).zip(blue).zip(codes) {
+                if code != 0 {
+                    let negative = code & 1 == 1;
+                    *red = (!negative) as u8 as f32;
+                    *green = greens[usize::from(code >> 1) - 1];
+                    *blue = negative as u8 as f32;
+                }
             }
-            None => {
-                let mut voxel = Vec::new();
-                self.voxel_into(events, bins, mapped, &mut voxel);
-                tencode_from_voxel(&voxel, bins, pixels)
-            }
-        }
+        });
+        // Every range finished all its bins, which leaves its cells at 0.
+        scratch.zeroed = true;
+        out
     }
 
     /// The unnormalised E2Depth voxel grid (§1) of a window (`bins x pixels`, bilinear in time
@@ -471,6 +470,90 @@ impl FrameBuilder {
             }
         }
         *mapped = count;
+    }
+}
+
+/// The events of one Tencode window cut into its bins' segments, for
+/// [`FrameBuilder::tencode`]'s threads.
+struct TencodeSegments<'a> {
+    events: &'a EventBatch,
+    /// Segment `b` is `starts[b]..starts[b + 1]`.
+    starts: &'a [usize],
+    t0: i64,
+    /// Window time to bin units.
+    scale: f32,
+    /// The number of threads: thread `r` checks the time order of blocks `r`, `r + stride`, ...
+    stride: usize,
+}
+
+impl TencodeSegments<'_> {
+    /// Events handled per block: their cells and weights stay in L1 / L2 between the passes.
+    const BLOCK: usize = 2048;
+
+    /// Adds the events whose frame pixel (`pixel(x, y)`, `usize::MAX` for none) lies in
+    /// `first..first + cells.len()` into `cells`, bin by bin, and records in `codes` each
+    /// pixel's last non-zero bin and sign (`(bin + 1) << 1 | negative`). Returns how many
+    /// events were added, or `None` where this thread's share of the blocks is out of time
+    /// order.
+    ///
+    /// A block goes through three passes: the events of this thread's pixels, then their
+    /// weights, then the additions. The split is for the memory system: with random pixels
+    /// nearly every addition misses the cache, and how many misses overlap is set by how
+    /// many events fit in the core's reorder window, so the loop that misses must be a few
+    /// instructions an event and branch-free (measured on this project's VM: one loop doing
+    /// it all ran at 50 M events/s on one core, the additions alone at 375).
+    fn add(&self, thread: usize, first: usize, cells: &mut [[f32; 2]], codes: &mut [u16], pixel: impl Fn(usize, usize) -> usize) -> Option<usize> {
+        let events = self.events;
+        let len = cells.len();
+        let bins = self.starts.len() - 1;
+        let mut count = 0;
+        let mut in_order = true;
+        let mut staged_event = [0u32; Self::BLOCK];
+        let mut staged_cell = [0u32; Self::BLOCK];
+        let mut staged_weights = [[0f32; 2]; Self::BLOCK];
+        for (bin, segment) in self.starts.windows(2).enumerate() {
+            let low = bin as f32;
+            let last = bin + 1 == bins;
+            for (block_index, block) in (segment[0]..segment[1]).step_by(Self::BLOCK).enumerate() {
+                let end = (block + Self::BLOCK).min(segment[1]);
+                let (xs, ys) = (&events.x[block..end], &events.y[block..end]);
+                if (block_index + bin) % self.stride == thread % self.stride {
+                    let ts = &events.t[block.saturating_sub(1)..end];
+                    in_order &= ts.windows(2).fold(true, |ok, w| ok & (w[0] <= w[1]));
+                }
+                let mut staged = 0;
+                for (i, (&x, &y)) in xs.iter().zip(ys).enumerate() {
+                    let local = pixel(x as usize, y as usize).wrapping_sub(first);
+                    staged_event[staged] = i as u32;
+                    staged_cell[staged] = local as u32;
+                    staged += (local < len) as usize;
+                }
+                count += staged;
+                let (ts, ps) = (&events.t[block..end], &events.p[block..end]);
+                for (&i, weights) in staged_event[..staged].iter().zip(&mut staged_weights[..staged]) {
+                    let i = i as usize;
+                    let d = (ts[i] - self.t0) as f32 * self.scale - low;
+                    let s = if ps[i] == 1 { 1.0f32 } else { -1.0 };
+                    // The last bin's second weight is 0: adding it to that cell's +0 changes
+                    // nothing, and keeps the next loop branch-free.
+                    *weights = [s * (1.0 - d), if last { 0.0 } else { s * d }];
+                }
+                for (&local, &[w0, w1]) in staged_cell[..staged].iter().zip(&staged_weights[..staged]) {
+                    let cell = &mut cells[local as usize];
+                    cell[0] += w0;
+                    cell[1] += w1;
+                }
+            }
+            // Bin `bin` (held in `[0]`) is final: note it where it is non-zero and shift `[1]`
+            // down.
+            let set = ((bin + 1) << 1) as u16;
+            for (cell, code) in cells.iter_mut().zip(codes.iter_mut()) {
+                let value = cell[0];
+                *code = if value != 0.0 { set | (value < 0.0) as u16 } else { *code };
+                *cell = [cell[1], 0.0];
+            }
+        }
+        in_order.then_some(count)
     }
 }
 
@@ -831,6 +914,22 @@ mod tests {
         let fast = builder.build(&shuffled, 0, 1 << 30);
         assert_eq!(fast.data, tencode_from_voxel(&builder.voxel_grid(&shuffled, 5), 5, w * h));
         assert_eq!(fast.events, shuffled.len() - shuffled.x.iter().zip(&shuffled.y).filter(|&(&x, &y)| x as usize >= w || y as usize >= h).count());
+        // One event of bin 3 moved into bins 0 / 1 at several places (the threads share the
+        // order check block by block), alone at its pixel so that misplacing it would show,
+        // and the builder reused after each: still the grid's.
+        for at in [1, 2047, 2048, 4097, 60_001] {
+            let mut disordered = events.clone();
+            for k in 0..disordered.len() {
+                if (disordered.x[k], disordered.y[k]) == (5, 7) {
+                    disordered.x[k] = w as u16 + 1;
+                }
+            }
+            (disordered.t[at], disordered.x[at], disordered.y[at]) = (events.t[events.len() - 2], 5, 7);
+            let fast = builder.build(&disordered, 0, 1 << 30);
+            assert_eq!(fast.data, tencode_from_voxel(&builder.voxel_grid(&disordered, 5), 5, w * h), "moved to {at}");
+            let again = builder.build(&events, 0, 1 << 30);
+            assert_eq!(again.data, tencode_from_voxel(&builder.voxel_grid(&events, 5), 5, w * h), "after the move to {at}");
+        }
     }
 
     /// Bins whose additions cancel to exactly zero do not count as events, as in the grid.
