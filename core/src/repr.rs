@@ -399,16 +399,18 @@ impl FrameBuilder {
         *mapped = count;
         let (red, rest) = out.split_at_mut(pixels);
         let (green, blue) = rest.split_at_mut(pixels);
-        red.par_chunks_mut(chunk).zip(green.par_chunks_mut(chunk)).zip(blue.par_chunks_mut(chunk)).zip(codes.par_chunks(chunk)).for_each(|(((red, green), blue), codes)| {
-            for (((red, green), blue), &code) in red.iter_mut().zip(green).zip(blue).zip(codes) {
-                if code != 0 {
-                    let negative = code & 1 == 1;
-                    *red = (!negative) as u8 as f32;
-                    *green = greens[usize::from(code >> 1) - 1];
-                    *blue = negative as u8 as f32;
+        red.par_chunks_mut(chunk).zip(green.par_chunks_mut(chunk)).zip(blue.par_chunks_mut(chunk)).zip(codes.par_chunks(chunk)).for_each(
+            |(((red, green), blue), codes)| {
+                for (((red, green), blue), &code) in red.iter_mut().zip(green).zip(blue).zip(codes) {
+                    if code != 0 {
+                        let negative = code & 1 == 1;
+                        *red = (!negative) as u8 as f32;
+                        *green = greens[usize::from(code >> 1) - 1];
+                        *blue = negative as u8 as f32;
+                    }
                 }
-            }
-        });
+            },
+        );
         // Every range finished all its bins, which leaves its cells at 0.
         scratch.zeroed = true;
         out
