@@ -273,7 +273,9 @@ impl FrameBuilder {
                 out
             }
             Representation::Voxel { bins } => {
-                let mut v = self.voxel(events, bins, &mut mapped);
+                let mut live = std::mem::take(&mut self.scratch);
+                let mut v = self.voxel_by_segments(events, bins, &mut mapped, &mut live);
+                self.scratch = live;
                 normalize_nonzero(&mut v);
                 v
             }
@@ -353,50 +355,35 @@ impl FrameBuilder {
         use rayon::prelude::*;
         let pixels = self.map.height * self.map.width;
         let mut out = vec![0f32; 3 * pixels];
-        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return out };
-        if bins == 0 || pixels == 0 {
+        if events.is_empty() || bins == 0 || pixels == 0 {
             return out;
         }
-        // f32 is exact here: offsets within a window are far below 2^24 us.
-        let scale = ((bins - 1) as f64 / (t1 - t0).max(1) as f64) as f32;
-        let tau = |t: i64| (t - t0) as f32 * scale;
-        // Segment `b` is `starts[b]..starts[b + 1]`. In time order the segments cover every
-        // event (the last one's time scales to `bins - 1`); out of order, the segments'
-        // events are checked below.
-        let starts: Vec<usize> = (0..=bins).map(|b| events.t.partition_point(|&t| tau(t) < b as f32)).collect();
-        // The cells and codes index in 32 and 16 bits.
-        let covered = starts[0] == 0 && starts[bins] == events.len() && pixels < u32::MAX as usize && bins < 1 << 14;
-        if !covered {
-            let mut voxel = Vec::new();
-            self.voxel_into(events, bins, mapped, &mut voxel);
-            return tencode_from_voxel(&voxel, bins, pixels);
-        }
+        // The codes hold the bin in 15 bits.
+        let Some(segments) = BinSegments::new(events, bins, pixels).filter(|_| bins < 1 << 14) else {
+            return self.tencode_of_the_grid(events, bins, mapped);
+        };
         let (live, codes) = scratch.zeroed(pixels);
-        let greens: Vec<f32> = (0..bins).map(|i| if bins > 1 { ((255.0 * (1.0 - i as f64 / (bins - 1) as f64)) / 255.0) as f32 } else { 1.0 }).collect();
-        // Small windows are not worth a second pass over the events.
-        let ranges = if events.len() < 1 << 16 { 1 } else { rayon::current_num_threads().clamp(1, 8) };
-        let chunk = pixels.div_ceil(ranges);
-        let lut = (!self.map.is_identity()).then_some(&self.map.lut[..]);
-        let (sw, sh) = (self.map.src_width, self.map.src_height);
-        let segments = TencodeSegments { events, starts: &starts, t0, scale, stride: ranges };
+        let chunk = pixels.div_ceil(segments.threads);
         let counts: Vec<Option<usize>> = live
             .par_chunks_mut(chunk)
             .zip(codes.par_chunks_mut(chunk))
             .enumerate()
-            .map(|(range, (cells, codes))| match lut {
-                None => segments.add(range, range * chunk, cells, codes, |x, y| if x < sw && y < sh { y * sw + x } else { usize::MAX }),
-                Some(lut) => segments.add(range, range * chunk, cells, codes, |x, y| match (x < sw && y < sh).then(|| lut[y * sw + x]) {
-                    Some(v) if v != u32::MAX => v as usize,
-                    _ => usize::MAX,
-                }),
+            .map(|(range, (cells, codes))| {
+                self.add_segments(&segments, range, range * chunk, cells, |bin, cells| {
+                    let set = (bin as u16 + 1) << 1;
+                    for (cell, code) in cells.iter_mut().zip(codes.iter_mut()) {
+                        // A select, not a branch: with random pixels about half the cells are set.
+                        *code = if cell[0] != 0.0 { set | (cell[0] < 0.0) as u16 } else { *code };
+                        *cell = [cell[1], 0.0];
+                    }
+                })
             })
             .collect();
         let Some(count) = counts.into_iter().sum::<Option<usize>>() else {
-            let mut voxel = Vec::new();
-            self.voxel_into(events, bins, mapped, &mut voxel);
-            return tencode_from_voxel(&voxel, bins, pixels);
+            return self.tencode_of_the_grid(events, bins, mapped);
         };
         *mapped = count;
+        let greens: Vec<f32> = (0..bins).map(|i| if bins > 1 { ((255.0 * (1.0 - i as f64 / (bins - 1) as f64)) / 255.0) as f32 } else { 1.0 }).collect();
         let (red, rest) = out.split_at_mut(pixels);
         let (green, blue) = rest.split_at_mut(pixels);
         red.par_chunks_mut(chunk).zip(green.par_chunks_mut(chunk)).zip(blue.par_chunks_mut(chunk)).zip(codes.par_chunks(chunk)).for_each(
@@ -414,6 +401,80 @@ impl FrameBuilder {
         // Every range finished all its bins, which leaves its cells at 0.
         scratch.zeroed = true;
         out
+    }
+
+    /// Tencode through the whole voxel grid (the definition), for batches out of time order.
+    fn tencode_of_the_grid(&self, events: &EventBatch, bins: usize, mapped: &mut usize) -> Vec<f32> {
+        let mut voxel = Vec::new();
+        self.voxel_into(events, bins, mapped, &mut voxel);
+        tencode_from_voxel(&voxel, bins, self.map.height * self.map.width)
+    }
+
+    /// The raw voxel grid of a window over the threads, equal to [`FrameBuilder::voxel_grid`]
+    /// bit for bit: the same segments and passes as [`FrameBuilder::tencode`], each bin's
+    /// plane written as it becomes final.
+    fn voxel_by_segments(&self, events: &EventBatch, bins: usize, mapped: &mut usize, scratch: &mut LiveCells) -> Vec<f32> {
+        use rayon::prelude::*;
+        let pixels = self.map.height * self.map.width;
+        let Some(segments) = BinSegments::new(events, bins, pixels) else {
+            return self.voxel(events, bins, mapped);
+        };
+        let mut grid = vec![0f32; bins * pixels];
+        let chunk = pixels.div_ceil(segments.threads);
+        // Each thread's part of every plane.
+        let mut parts: Vec<Vec<&mut [f32]>> = (0..segments.threads).map(|_| Vec::with_capacity(bins)).collect();
+        for plane in grid.chunks_mut(pixels) {
+            for (range, part) in plane.chunks_mut(chunk).enumerate() {
+                parts[range].push(part);
+            }
+        }
+        let (live, _) = scratch.zeroed(pixels);
+        let counts: Vec<Option<usize>> = live
+            .par_chunks_mut(chunk)
+            .zip(parts.par_iter_mut())
+            .enumerate()
+            .map(|(range, (cells, planes))| {
+                self.add_segments(&segments, range, range * chunk, cells, |bin, cells| {
+                    for (cell, value) in cells.iter_mut().zip(planes[bin].iter_mut()) {
+                        *value = cell[0];
+                        *cell = [cell[1], 0.0];
+                    }
+                })
+            })
+            .collect();
+        let Some(count) = counts.into_iter().sum::<Option<usize>>() else {
+            return self.voxel(events, bins, mapped);
+        };
+        *mapped = count;
+        scratch.zeroed = true;
+        grid
+    }
+
+    /// [`BinSegments::add`] through this builder's pixel map, one loop for each kind of map.
+    fn add_segments(
+        &self,
+        segments: &BinSegments,
+        thread: usize,
+        first: usize,
+        cells: &mut [[f32; 2]],
+        finish: impl FnMut(usize, &mut [[f32; 2]]),
+    ) -> Option<usize> {
+        let (sw, sh) = (self.map.src_width, self.map.src_height);
+        if self.map.is_identity() {
+            segments.add(thread, first, cells, |x, y| if x < sw && y < sh { y * sw + x } else { usize::MAX }, finish)
+        } else {
+            let lut = &self.map.lut;
+            segments.add(
+                thread,
+                first,
+                cells,
+                |x, y| match (x < sw && y < sh).then(|| lut[y * sw + x]) {
+                    Some(v) if v != u32::MAX => v as usize,
+                    _ => usize::MAX,
+                },
+                finish,
+            )
+        }
     }
 
     /// The unnormalised E2Depth voxel grid (§1) of a window (`bins x pixels`, bilinear in time
@@ -475,36 +536,68 @@ impl FrameBuilder {
     }
 }
 
-/// The events of one Tencode window cut into its bins' segments, for
-/// [`FrameBuilder::tencode`]'s threads.
-struct TencodeSegments<'a> {
+/// The events of one window cut into its time bins' segments, for the threads of
+/// [`FrameBuilder::tencode`] and the voxel grid.
+struct BinSegments<'a> {
     events: &'a EventBatch,
     /// Segment `b` is `starts[b]..starts[b + 1]`.
-    starts: &'a [usize],
+    starts: Vec<usize>,
     t0: i64,
     /// Window time to bin units.
     scale: f32,
-    /// The number of threads: thread `r` checks the time order of blocks `r`, `r + stride`, ...
-    stride: usize,
+    /// Threads, each with its range of pixels; thread `r` also checks the time order of the
+    /// blocks `r`, `r + threads`, ...
+    threads: usize,
 }
 
-impl TencodeSegments<'_> {
+impl<'a> BinSegments<'a> {
     /// Events handled per block: their cells and weights stay in L1 / L2 between the passes.
     const BLOCK: usize = 2048;
 
+    /// The segments of a non-empty window for `bins >= 1` bilinear time bins between its first
+    /// and last event (as in [`FrameBuilder::voxel_grid`]), or `None` where they do not
+    /// cover the events (a batch out of time order) or `pixels` does not fit in 32 bits.
+    fn new(events: &'a EventBatch, bins: usize, pixels: usize) -> Option<Self> {
+        let (&t0, &t1) = (events.t.first()?, events.t.last()?);
+        if bins == 0 || pixels >= u32::MAX as usize {
+            return None;
+        }
+        // f32 is exact here: offsets within a window are far below 2^24 us.
+        let scale = ((bins - 1) as f64 / (t1 - t0).max(1) as f64) as f32;
+        // In time order the segments cover every event (the last one's time scales to
+        // `bins - 1`); that the order holds is checked as the threads pass.
+        let starts: Vec<usize> = (0..=bins).map(|b| events.t.partition_point(|&t| (t - t0) as f32 * scale < b as f32)).collect();
+        if starts[0] != 0 || starts[bins] != events.len() {
+            return None;
+        }
+        // Small windows are not worth a second pass over the events.
+        let threads = if events.len() < 1 << 16 { 1 } else { rayon::current_num_threads().clamp(1, 8) };
+        Some(BinSegments { events, starts, t0, scale, threads })
+    }
+
     /// Adds the events whose frame pixel (`pixel(x, y)`, `usize::MAX` for none) lies in
-    /// `first..first + cells.len()` into `cells`, bin by bin, and records in `codes` each
-    /// pixel's last non-zero bin and sign (`(bin + 1) << 1 | negative`). Returns how many
-    /// events were added, or `None` where this thread's share of the blocks is out of time
-    /// order.
+    /// `first..first + cells.len()` into `cells`, bin by bin, the bins' bilinear weights as in
+    /// [`FrameBuilder::voxel_grid`] and in its order. As each bin becomes final (held in each
+    /// cell's `[0]`, the next bin in `[1]`), `finish(bin, cells)` takes it and shifts every
+    /// cell down to `[cell[1], 0]`. Returns how many events were
+    /// added, or `None` where this thread's share of the blocks is out of time order.
     ///
-    /// A block goes through three passes: the events of this thread's pixels, then their
-    /// weights, then the additions. The split is for the memory system: with random pixels
-    /// nearly every addition misses the cache, and how many misses overlap is set by how
-    /// many events fit in the core's reorder window, so the loop that misses must be a few
-    /// instructions an event and branch-free (measured on this project's VM: one loop doing
-    /// it all ran at 50 M events/s on one core, the additions alone at 375).
-    fn add(&self, thread: usize, first: usize, cells: &mut [[f32; 2]], codes: &mut [u16], pixel: impl Fn(usize, usize) -> usize) -> Option<usize> {
+    /// Only two bins per pixel are live at a time: a bin receives its last addition before
+    /// the segment after next starts. A block goes through three passes: the events of this
+    /// thread's pixels, then their weights, then the additions. The split is for the memory
+    /// system: with random pixels nearly every addition misses the cache, and how many misses
+    /// overlap is set by how many events fit in the core's reorder window, so the loop that
+    /// misses must be a few instructions an event and branch-free (measured on this
+    /// project's VM: one loop doing it all ran at 50 M events/s on one core, the additions
+    /// alone at 375).
+    fn add(
+        &self,
+        thread: usize,
+        first: usize,
+        cells: &mut [[f32; 2]],
+        pixel: impl Fn(usize, usize) -> usize,
+        mut finish: impl FnMut(usize, &mut [[f32; 2]]),
+    ) -> Option<usize> {
         let events = self.events;
         let len = cells.len();
         let bins = self.starts.len() - 1;
@@ -518,13 +611,12 @@ impl TencodeSegments<'_> {
             let last = bin + 1 == bins;
             for (block_index, block) in (segment[0]..segment[1]).step_by(Self::BLOCK).enumerate() {
                 let end = (block + Self::BLOCK).min(segment[1]);
-                let (xs, ys) = (&events.x[block..end], &events.y[block..end]);
-                if (block_index + bin) % self.stride == thread % self.stride {
+                if (block_index + bin) % self.threads == thread % self.threads {
                     let ts = &events.t[block.saturating_sub(1)..end];
                     in_order &= ts.windows(2).fold(true, |ok, w| ok & (w[0] <= w[1]));
                 }
                 let mut staged = 0;
-                for (i, (&x, &y)) in xs.iter().zip(ys).enumerate() {
+                for (i, (&x, &y)) in events.x[block..end].iter().zip(&events.y[block..end]).enumerate() {
                     let local = pixel(x as usize, y as usize).wrapping_sub(first);
                     staged_event[staged] = i as u32;
                     staged_cell[staged] = local as u32;
@@ -546,14 +638,7 @@ impl TencodeSegments<'_> {
                     cell[1] += w1;
                 }
             }
-            // Bin `bin` (held in `[0]`) is final: note it where it is non-zero and shift `[1]`
-            // down.
-            let set = ((bin + 1) << 1) as u16;
-            for (cell, code) in cells.iter_mut().zip(codes.iter_mut()) {
-                let value = cell[0];
-                *code = if value != 0.0 { set | (value < 0.0) as u16 } else { *code };
-                *cell = [cell[1], 0.0];
-            }
+            finish(bin, cells);
         }
         in_order.then_some(count)
     }
@@ -561,15 +646,19 @@ impl TencodeSegments<'_> {
 
 /// Normalises the non-zero cells to zero mean and unit (population) standard deviation;
 /// zero cells stay 0; nothing changes when the std is 0 (the numpy reference).
+///
+/// Over the threads, in pieces of a fixed size whose sums are added in order, so the result
+/// does not depend on the number of threads.
 pub fn normalize_nonzero(v: &mut [f32]) {
-    let (mut n, mut sum, mut sum2) = (0usize, 0f64, 0f64);
-    for &x in v.iter() {
-        if x != 0.0 {
-            n += 1;
-            sum += x as f64;
-            sum2 += (x as f64) * (x as f64);
-        }
-    }
+    use rayon::prelude::*;
+    const PIECE: usize = 1 << 16;
+    let sums: Vec<(usize, f64, f64)> = v
+        .par_chunks(PIECE)
+        .map(|piece| {
+            piece.iter().filter(|&&x| x != 0.0).fold((0usize, 0f64, 0f64), |(n, sum, sum2), &x| (n + 1, sum + x as f64, sum2 + (x as f64) * (x as f64)))
+        })
+        .collect();
+    let (n, sum, sum2) = sums.into_iter().fold((0usize, 0f64, 0f64), |(n, s, s2), (pn, ps, ps2)| (n + pn, s + ps, s2 + ps2));
     if n == 0 {
         return;
     }
@@ -579,11 +668,11 @@ pub fn normalize_nonzero(v: &mut [f32]) {
     if std <= 0.0 {
         return;
     }
-    for x in v.iter_mut() {
-        if *x != 0.0 {
+    v.par_chunks_mut(PIECE).for_each(|piece| {
+        for x in piece.iter_mut().filter(|x| **x != 0.0) {
             *x = ((*x as f64 - mean) / std) as f32;
         }
-    }
+    });
 }
 
 /// Tencode from a `bins`-bin voxel grid (§2b), divided by 255: later bins overwrite; a
@@ -884,7 +973,7 @@ mod tests {
     /// for bit, on a window large enough for the parallel path, through the identity map and
     /// through a table that drops and merges pixels.
     #[test]
-    fn fast_tencode_equals_tencode_of_the_voxel_grid() {
+    fn fast_tencode_and_voxel_equal_the_voxel_grid() {
         let (w, h) = (97usize, 61usize);
         let mut events = EventBatch::default();
         let mut s = 12345u64;
@@ -905,6 +994,11 @@ mod tests {
                 let mut mapped = 0;
                 builder.voxel_into(&events, bins, &mut mapped, &mut Vec::new());
                 assert_eq!(fast.events, mapped);
+                let mut normalized = voxel.clone();
+                normalize_nonzero(&mut normalized);
+                let grid = FrameBuilder::new(Representation::Voxel { bins }, map.clone()).build(&events, 0, 1 << 30);
+                assert_eq!(grid.data, normalized, "voxel, bins {bins}, identity {}", map.is_identity());
+                assert_eq!(grid.events, mapped);
             }
         }
         // Out of time order (no stream gives that, a caller's batch may): still the grid's.
@@ -919,6 +1013,7 @@ mod tests {
         // One event of bin 3 moved into bins 0 / 1 at several places (the threads share the
         // order check block by block), alone at its pixel so that misplacing it would show,
         // and the builder reused after each: still the grid's.
+        let mut voxel_builder = FrameBuilder::new(Representation::Voxel { bins: 5 }, PixelMap::identity(w, h));
         for at in [1, 2047, 2048, 4097, 60_001] {
             let mut disordered = events.clone();
             for k in 0..disordered.len() {
@@ -931,6 +1026,9 @@ mod tests {
             assert_eq!(fast.data, tencode_from_voxel(&builder.voxel_grid(&disordered, 5), 5, w * h), "moved to {at}");
             let again = builder.build(&events, 0, 1 << 30);
             assert_eq!(again.data, tencode_from_voxel(&builder.voxel_grid(&events, 5), 5, w * h), "after the move to {at}");
+            let mut normalized = builder.voxel_grid(&disordered, 5);
+            normalize_nonzero(&mut normalized);
+            assert_eq!(voxel_builder.build(&disordered, 0, 1 << 30).data, normalized, "voxel, moved to {at}");
         }
     }
 
