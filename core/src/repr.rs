@@ -279,31 +279,8 @@ impl FrameBuilder {
                 normalize_nonzero(&mut v);
                 v
             }
-            Representation::TencodeRaw => {
-                let mut out = vec![0f32; 3 * pixels];
-                if let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) {
-                    let scale = if t1 > t0 { 1.0 / (t1 - t0) as f64 } else { 0.0 };
-                    for i in 0..events.len() {
-                        let Some(px) = self.map.map(events.x[i], events.y[i]) else { continue };
-                        mapped += 1;
-                        let on = events.p[i] == 1;
-                        out[px] = on as u8 as f32;
-                        out[pixels + px] = (1.0 - (events.t[i] - t0) as f64 * scale) as f32;
-                        out[2 * pixels + px] = (!on) as u8 as f32;
-                    }
-                }
-                out
-            }
-            Representation::Histogram => {
-                let mut out = vec![0f32; 2 * pixels];
-                for i in 0..events.len() {
-                    let Some(px) = self.map.map(events.x[i], events.y[i]) else { continue };
-                    mapped += 1;
-                    let c = &mut out[(events.p[i] as usize & 1) * pixels + px];
-                    *c = (*c + 1.0).min(200.0);
-                }
-                out
-            }
+            Representation::TencodeRaw => self.tencode_raw(events, &mut mapped),
+            Representation::Histogram => self.histogram(events, &mut mapped),
             Representation::StackedHistogram { bins } => {
                 let mut out = vec![0f32; 2 * bins * pixels];
                 if let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) {
@@ -363,13 +340,14 @@ impl FrameBuilder {
             return self.tencode_of_the_grid(events, bins, mapped);
         };
         let (live, codes) = scratch.zeroed(pixels);
+        let pixel = self.frame_pixel();
         let chunk = pixels.div_ceil(segments.threads);
         let counts: Vec<Option<usize>> = live
             .par_chunks_mut(chunk)
             .zip(codes.par_chunks_mut(chunk))
             .enumerate()
             .map(|(range, (cells, codes))| {
-                self.add_segments(&segments, range, range * chunk, cells, |bin, cells| {
+                segments.add(range, range * chunk, cells, pixel, |bin, cells| {
                     let set = (bin as u16 + 1) << 1;
                     for (cell, code) in cells.iter_mut().zip(codes.iter_mut()) {
                         // A select, not a branch: with random pixels about half the cells are set.
@@ -410,6 +388,94 @@ impl FrameBuilder {
         tencode_from_voxel(&voxel, bins, self.map.height * self.map.width)
     }
 
+    /// Tencode from raw events (the last event at a pixel sets it) over the threads: each
+    /// thread notes the last event of each of its pixels, then the planes are written once.
+    fn tencode_raw(&self, events: &EventBatch, mapped: &mut usize) -> Vec<f32> {
+        use rayon::prelude::*;
+        let pixels = self.map.height * self.map.width;
+        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return vec![0f32; 3 * pixels] };
+        if events.len() >= u32::MAX as usize || pixels >= u32::MAX as usize {
+            return self.tencode_raw_one_pass(events, mapped);
+        }
+        let scale = if t1 > t0 { 1.0 / (t1 - t0) as f64 } else { 0.0 };
+        let pixel = self.frame_pixel();
+        let threads = threads_for(events);
+        let chunk = pixels.div_ceil(threads);
+        let mut last = vec![u32::MAX; pixels];
+        *mapped = last
+            .par_chunks_mut(chunk)
+            .enumerate()
+            .map(|(range, last)| for_each_in_range(events, pixel, range * chunk, last, |last, i, local| last[local] = i as u32))
+            .sum();
+        let mut out = vec![0f32; 3 * pixels];
+        let (red, rest) = out.split_at_mut(pixels);
+        let (green, blue) = rest.split_at_mut(pixels);
+        red.par_chunks_mut(chunk).zip(green.par_chunks_mut(chunk)).zip(blue.par_chunks_mut(chunk)).zip(last.par_chunks(chunk)).for_each(
+            |(((red, green), blue), last)| {
+                for (((red, green), blue), &i) in red.iter_mut().zip(green).zip(blue).zip(last) {
+                    if i != u32::MAX {
+                        let i = i as usize;
+                        let on = events.p[i] == 1;
+                        *red = on as u8 as f32;
+                        *green = (1.0 - (events.t[i] - t0) as f64 * scale) as f32;
+                        *blue = (!on) as u8 as f32;
+                    }
+                }
+            },
+        );
+        out
+    }
+
+    /// [`FrameBuilder::tencode_raw`] in one pass over the events (the definition; and for
+    /// windows of 4 G events or more).
+    fn tencode_raw_one_pass(&self, events: &EventBatch, mapped: &mut usize) -> Vec<f32> {
+        let pixels = self.map.height * self.map.width;
+        let mut out = vec![0f32; 3 * pixels];
+        if let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) {
+            let scale = if t1 > t0 { 1.0 / (t1 - t0) as f64 } else { 0.0 };
+            for i in 0..events.len() {
+                let Some(px) = self.map.map(events.x[i], events.y[i]) else { continue };
+                *mapped += 1;
+                let on = events.p[i] == 1;
+                out[px] = on as u8 as f32;
+                out[pixels + px] = (1.0 - (events.t[i] - t0) as f64 * scale) as f32;
+                out[2 * pixels + px] = (!on) as u8 as f32;
+            }
+        }
+        out
+    }
+
+    /// ON / OFF counts per pixel, clipped at 200, over the threads (counts do not depend on
+    /// the order).
+    fn histogram(&self, events: &EventBatch, mapped: &mut usize) -> Vec<f32> {
+        use rayon::prelude::*;
+        let pixels = self.map.height * self.map.width;
+        let pixel = self.frame_pixel();
+        let threads = threads_for(events);
+        let chunk = pixels.div_ceil(threads).max(1);
+        let mut counts = vec![[0u32; 2]; pixels];
+        *mapped = counts
+            .par_chunks_mut(chunk)
+            .enumerate()
+            .map(|(range, counts)| for_each_in_range(events, pixel, range * chunk, counts, |counts, i, local| counts[local][events.p[i] as usize & 1] += 1))
+            .sum();
+        let mut out = vec![0f32; 2 * pixels];
+        let (off, on) = out.split_at_mut(pixels);
+        for (plane, polarity) in [(off, 0), (on, 1)] {
+            plane.par_chunks_mut(chunk).zip(counts.par_chunks(chunk)).for_each(|(plane, counts)| {
+                for (value, count) in plane.iter_mut().zip(counts) {
+                    *value = count[polarity].min(200) as f32;
+                }
+            });
+        }
+        out
+    }
+
+    /// This builder's pixel map for the threads.
+    fn frame_pixel(&self) -> FramePixel<'_> {
+        FramePixel { src_width: self.map.src_width, src_height: self.map.src_height, lut: (!self.map.is_identity()).then_some(&self.map.lut[..]) }
+    }
+
     /// The raw voxel grid of a window over the threads, equal to [`FrameBuilder::voxel_grid`]
     /// bit for bit: the same segments and passes as [`FrameBuilder::tencode`], each bin's
     /// plane written as it becomes final.
@@ -429,12 +495,13 @@ impl FrameBuilder {
             }
         }
         let (live, _) = scratch.zeroed(pixels);
+        let pixel = self.frame_pixel();
         let counts: Vec<Option<usize>> = live
             .par_chunks_mut(chunk)
             .zip(parts.par_iter_mut())
             .enumerate()
             .map(|(range, (cells, planes))| {
-                self.add_segments(&segments, range, range * chunk, cells, |bin, cells| {
+                segments.add(range, range * chunk, cells, pixel, |bin, cells| {
                     for (cell, value) in cells.iter_mut().zip(planes[bin].iter_mut()) {
                         *value = cell[0];
                         *cell = [cell[1], 0.0];
@@ -448,33 +515,6 @@ impl FrameBuilder {
         *mapped = count;
         scratch.zeroed = true;
         grid
-    }
-
-    /// [`BinSegments::add`] through this builder's pixel map, one loop for each kind of map.
-    fn add_segments(
-        &self,
-        segments: &BinSegments,
-        thread: usize,
-        first: usize,
-        cells: &mut [[f32; 2]],
-        finish: impl FnMut(usize, &mut [[f32; 2]]),
-    ) -> Option<usize> {
-        let (sw, sh) = (self.map.src_width, self.map.src_height);
-        if self.map.is_identity() {
-            segments.add(thread, first, cells, |x, y| if x < sw && y < sh { y * sw + x } else { usize::MAX }, finish)
-        } else {
-            let lut = &self.map.lut;
-            segments.add(
-                thread,
-                first,
-                cells,
-                |x, y| match (x < sw && y < sh).then(|| lut[y * sw + x]) {
-                    Some(v) if v != u32::MAX => v as usize,
-                    _ => usize::MAX,
-                },
-                finish,
-            )
-        }
     }
 
     /// The unnormalised E2Depth voxel grid (§1) of a window (`bins x pixels`, bilinear in time
@@ -536,6 +576,83 @@ impl FrameBuilder {
     }
 }
 
+/// A builder's pixel map as a small copyable function of sensor coordinates, for the threads.
+#[derive(Clone, Copy)]
+struct FramePixel<'a> {
+    src_width: usize,
+    src_height: usize,
+    /// `None` for the identity.
+    lut: Option<&'a [u32]>,
+}
+
+/// Threads for a window's frame: small windows are not worth a pass over the events each.
+fn threads_for(events: &EventBatch) -> usize {
+    if events.len() < 1 << 16 { 1 } else { rayon::current_num_threads().clamp(1, 8) }
+}
+
+/// Events handled per block by the threads' passes: their cells stay in L1 / L2 between them.
+const BLOCK: usize = 2048;
+
+/// Keeps, of the events `xs` / `ys`, those whose frame pixel lies in `first..first + len`:
+/// their offsets in the block in `staged_event` and their local pixels in `staged_cell`, in
+/// order, without a branch per event. Returns how many. One loop for each kind of map (a test
+/// of the kind in the loop cost 15 % on random pixels).
+fn stage(xs: &[u16], ys: &[u16], pixel: FramePixel, first: usize, len: usize, staged_event: &mut [u32; BLOCK], staged_cell: &mut [u32; BLOCK]) -> usize {
+    #[inline(always)]
+    fn keep(
+        xs: &[u16],
+        ys: &[u16],
+        at: impl Fn(usize, usize) -> usize,
+        first: usize,
+        len: usize,
+        staged_event: &mut [u32; BLOCK],
+        staged_cell: &mut [u32; BLOCK],
+    ) -> usize {
+        let mut staged = 0;
+        for (i, (&x, &y)) in xs.iter().zip(ys).enumerate() {
+            let local = at(x as usize, y as usize).wrapping_sub(first);
+            staged_event[staged] = i as u32;
+            staged_cell[staged] = local as u32;
+            staged += (local < len) as usize;
+        }
+        staged
+    }
+    let (sw, sh) = (pixel.src_width, pixel.src_height);
+    match pixel.lut {
+        None => keep(xs, ys, |x, y| if x < sw && y < sh { y * sw + x } else { usize::MAX }, first, len, staged_event, staged_cell),
+        Some(lut) => keep(
+            xs,
+            ys,
+            |x, y| match (x < sw && y < sh).then(|| lut[y * sw + x]) {
+                Some(v) if v != u32::MAX => v as usize,
+                _ => usize::MAX,
+            },
+            first,
+            len,
+            staged_event,
+            staged_cell,
+        ),
+    }
+}
+
+/// Calls `add(cells, i, local)` for each event `i`, in order, whose frame pixel lies in
+/// `first..first + cells.len()` (`local` its offset there), block by block in a loop that does
+/// nothing else (why: [`BinSegments::add`]). Returns how many.
+fn for_each_in_range<T>(events: &EventBatch, pixel: FramePixel, first: usize, cells: &mut [T], mut add: impl FnMut(&mut [T], usize, usize)) -> usize {
+    let mut staged_event = [0u32; BLOCK];
+    let mut staged_cell = [0u32; BLOCK];
+    let mut count = 0;
+    for block in (0..events.len()).step_by(BLOCK) {
+        let end = (block + BLOCK).min(events.len());
+        let staged = stage(&events.x[block..end], &events.y[block..end], pixel, first, cells.len(), &mut staged_event, &mut staged_cell);
+        count += staged;
+        for (&i, &local) in staged_event[..staged].iter().zip(&staged_cell[..staged]) {
+            add(cells, block + i as usize, local as usize);
+        }
+    }
+    count
+}
+
 /// The events of one window cut into its time bins' segments, for the threads of
 /// [`FrameBuilder::tencode`] and the voxel grid.
 struct BinSegments<'a> {
@@ -551,9 +668,6 @@ struct BinSegments<'a> {
 }
 
 impl<'a> BinSegments<'a> {
-    /// Events handled per block: their cells and weights stay in L1 / L2 between the passes.
-    const BLOCK: usize = 2048;
-
     /// The segments of a non-empty window for `bins >= 1` bilinear time bins between its first
     /// and last event (as in [`FrameBuilder::voxel_grid`]), or `None` where they do not
     /// cover the events (a batch out of time order) or `pixels` does not fit in 32 bits.
@@ -570,12 +684,10 @@ impl<'a> BinSegments<'a> {
         if starts[0] != 0 || starts[bins] != events.len() {
             return None;
         }
-        // Small windows are not worth a second pass over the events.
-        let threads = if events.len() < 1 << 16 { 1 } else { rayon::current_num_threads().clamp(1, 8) };
-        Some(BinSegments { events, starts, t0, scale, threads })
+        Some(BinSegments { events, starts, t0, scale, threads: threads_for(events) })
     }
 
-    /// Adds the events whose frame pixel (`pixel(x, y)`, `usize::MAX` for none) lies in
+    /// Adds the events whose frame pixel lies in
     /// `first..first + cells.len()` into `cells`, bin by bin, the bins' bilinear weights as in
     /// [`FrameBuilder::voxel_grid`] and in its order. As each bin becomes final (held in each
     /// cell's `[0]`, the next bin in `[1]`), `finish(bin, cells)` takes it and shifts every
@@ -590,38 +702,25 @@ impl<'a> BinSegments<'a> {
     /// misses must be a few instructions an event and branch-free (measured on this
     /// project's VM: one loop doing it all ran at 50 M events/s on one core, the additions
     /// alone at 375).
-    fn add(
-        &self,
-        thread: usize,
-        first: usize,
-        cells: &mut [[f32; 2]],
-        pixel: impl Fn(usize, usize) -> usize,
-        mut finish: impl FnMut(usize, &mut [[f32; 2]]),
-    ) -> Option<usize> {
+    fn add(&self, thread: usize, first: usize, cells: &mut [[f32; 2]], pixel: FramePixel, mut finish: impl FnMut(usize, &mut [[f32; 2]])) -> Option<usize> {
         let events = self.events;
         let len = cells.len();
         let bins = self.starts.len() - 1;
         let mut count = 0;
         let mut in_order = true;
-        let mut staged_event = [0u32; Self::BLOCK];
-        let mut staged_cell = [0u32; Self::BLOCK];
-        let mut staged_weights = [[0f32; 2]; Self::BLOCK];
+        let mut staged_event = [0u32; BLOCK];
+        let mut staged_cell = [0u32; BLOCK];
+        let mut staged_weights = [[0f32; 2]; BLOCK];
         for (bin, segment) in self.starts.windows(2).enumerate() {
             let low = bin as f32;
             let last = bin + 1 == bins;
-            for (block_index, block) in (segment[0]..segment[1]).step_by(Self::BLOCK).enumerate() {
-                let end = (block + Self::BLOCK).min(segment[1]);
+            for (block_index, block) in (segment[0]..segment[1]).step_by(BLOCK).enumerate() {
+                let end = (block + BLOCK).min(segment[1]);
                 if (block_index + bin) % self.threads == thread % self.threads {
                     let ts = &events.t[block.saturating_sub(1)..end];
                     in_order &= ts.windows(2).fold(true, |ok, w| ok & (w[0] <= w[1]));
                 }
-                let mut staged = 0;
-                for (i, (&x, &y)) in events.x[block..end].iter().zip(&events.y[block..end]).enumerate() {
-                    let local = pixel(x as usize, y as usize).wrapping_sub(first);
-                    staged_event[staged] = i as u32;
-                    staged_cell[staged] = local as u32;
-                    staged += (local < len) as usize;
-                }
+                let staged = stage(&events.x[block..end], &events.y[block..end], pixel, first, len, &mut staged_event, &mut staged_cell);
                 count += staged;
                 let (ts, ps) = (&events.t[block..end], &events.p[block..end]);
                 for (&i, weights) in staged_event[..staged].iter().zip(&mut staged_weights[..staged]) {
@@ -969,12 +1068,9 @@ mod tests {
         close(&out[12..18], &[0., 1., 0., 0., 0., 0.], 1e-6);
     }
 
-    /// The pixel-major, thread-split Tencode equals Tencode of the bin-major voxel grid, bit
-    /// for bit, on a window large enough for the parallel path, through the identity map and
-    /// through a table that drops and merges pixels.
-    #[test]
-    fn fast_tencode_and_voxel_equal_the_voxel_grid() {
-        let (w, h) = (97usize, 61usize);
+    /// 200,000 events in time order on a `w x h` sensor, some outside it, and the two kinds of
+    /// pixel map: the identity and a table that halves the size and drops every 11th pixel.
+    fn random_events_and_maps(w: usize, h: usize) -> (EventBatch, [PixelMap; 2]) {
         let mut events = EventBatch::default();
         let mut s = 12345u64;
         for i in 0..200_000i64 {
@@ -984,7 +1080,47 @@ mod tests {
         }
         let lut: Vec<u32> =
             (0..w * h).map(|i| if i % 11 == 0 { u32::MAX } else { ((i / w / 2) * (w / 2) + (i % w) / 2).min((w / 2) * (h / 2) - 1) as u32 }).collect();
-        for map in [PixelMap::identity(w, h), PixelMap::from_lut(w, h, w / 2, h / 2, lut)] {
+        (events, [PixelMap::identity(w, h), PixelMap::from_lut(w, h, w / 2, h / 2, lut)])
+    }
+
+    /// Tencode-raw and the histogram over the threads equal their one-pass definitions bit
+    /// for bit, in time order and out of it.
+    #[test]
+    fn threaded_tencode_raw_and_histogram_equal_one_pass() {
+        let (events, maps) = random_events_and_maps(97, 61);
+        let mut shuffled = EventBatch::default();
+        for i in (0..events.len()).rev().step_by(3).chain((0..events.len()).step_by(3)) {
+            shuffled.push(events.t[i], events.x[i], events.y[i], events.p[i]);
+        }
+        for map in maps {
+            for batch in [&events, &shuffled] {
+                let mut raw = FrameBuilder::new(Representation::TencodeRaw, map.clone());
+                let (mut mapped, fast) = (0, raw.build(batch, 0, 1 << 30));
+                assert_eq!(fast.data, raw.tencode_raw_one_pass(batch, &mut mapped), "tencode-raw, identity {}", map.is_identity());
+                assert_eq!(fast.events, mapped);
+                let pixels = map.width * map.height;
+                let mut want = vec![0f32; 2 * pixels];
+                for i in 0..batch.len() {
+                    if let Some(px) = map.map(batch.x[i], batch.y[i]) {
+                        let c = &mut want[(batch.p[i] as usize & 1) * pixels + px];
+                        *c = (*c + 1.0).min(200.0);
+                    }
+                }
+                let histogram = FrameBuilder::new(Representation::Histogram, map.clone()).build(batch, 0, 1 << 30);
+                assert_eq!(histogram.data, want, "histogram, identity {}", map.is_identity());
+                assert_eq!(histogram.events, mapped);
+            }
+        }
+    }
+
+    /// The thread-split Tencode and voxel grid equal the one-pass voxel grid (and Tencode of
+    /// it), bit for bit, on a window large enough for the parallel path, through the identity
+    /// map and through a table that drops and merges pixels.
+    #[test]
+    fn fast_tencode_and_voxel_equal_the_voxel_grid() {
+        let (w, h) = (97usize, 61usize);
+        let (events, maps) = random_events_and_maps(w, h);
+        for map in maps {
             for bins in [1, 2, 5, 9] {
                 let mut builder = FrameBuilder::new(Representation::Tencode { bins }, map.clone());
                 let fast = builder.build(&events, 0, 1 << 30);
