@@ -165,7 +165,13 @@ fn main() {
     println!();
     println!("| representation | frames | events | seconds | M events/s |");
     println!("|---|---|---|---|---|");
-    for repr in [Representation::default(), Representation::Voxel { bins: 5 }, Representation::TencodeRaw, Representation::Histogram] {
+    for repr in [
+        Representation::default(),
+        Representation::Voxel { bins: 5 },
+        Representation::TencodeRaw,
+        Representation::Histogram,
+        Representation::StackedHistogram { bins: 10 },
+    ] {
         let stream = events::open(&big).unwrap();
         let mut builder = FrameBuilder::new(repr, PixelMap::identity(1280, 720));
         let mut windows = Windows::new(stream, WindowSchedule::FixedRate { length_us: 50_000, start_us: None, end_us: Some(2_000_000) });

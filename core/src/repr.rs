@@ -263,7 +263,6 @@ impl FrameBuilder {
     /// over the window's first and last event (as E2Depth and DepthAnyEvent do).
     pub fn build(&mut self, events: &EventBatch, t_start_us: i64, t_end_us: i64) -> EventFrame {
         let (h, w) = (self.map.height, self.map.width);
-        let pixels = h * w;
         let mut mapped = 0usize;
         let data = match self.representation {
             Representation::Tencode { bins } => {
@@ -281,20 +280,7 @@ impl FrameBuilder {
             }
             Representation::TencodeRaw => self.tencode_raw(events, &mut mapped),
             Representation::Histogram => self.histogram(events, &mut mapped),
-            Representation::StackedHistogram { bins } => {
-                let mut out = vec![0f32; 2 * bins * pixels];
-                if let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) {
-                    let dt = (t1 - t0 + 1) as f64;
-                    for i in 0..events.len() {
-                        let Some(px) = self.map.map(events.x[i], events.y[i]) else { continue };
-                        mapped += 1;
-                        let b = ((((events.t[i] - t0) as f64 / dt) * bins as f64) as usize).min(bins - 1);
-                        let c = &mut out[(2 * b + (events.p[i] as usize & 1)) * pixels + px];
-                        *c = (*c + 1.0).min(10.0);
-                    }
-                }
-                out
-            }
+            Representation::StackedHistogram { bins } => self.stacked_histogram(events, bins, &mut mapped),
         };
         self.dropped_outside += (events.len() - mapped) as u64;
         EventFrame {
@@ -394,7 +380,7 @@ impl FrameBuilder {
         use rayon::prelude::*;
         let pixels = self.map.height * self.map.width;
         let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return vec![0f32; 3 * pixels] };
-        if events.len() >= u32::MAX as usize || pixels >= u32::MAX as usize {
+        if events.len() >= u32::MAX as usize || pixels >= u32::MAX as usize || pixels == 0 {
             return self.tencode_raw_one_pass(events, mapped);
         }
         let scale = if t1 > t0 { 1.0 / (t1 - t0) as f64 } else { 0.0 };
@@ -405,7 +391,7 @@ impl FrameBuilder {
         *mapped = last
             .par_chunks_mut(chunk)
             .enumerate()
-            .map(|(range, last)| for_each_in_range(events, pixel, range * chunk, last, |last, i, local| last[local] = i as u32))
+            .map(|(range, last)| for_each_in_range(events, pixel, range * chunk, last.len(), last, |last, i, local| last[local] = i as u32))
             .sum();
         let mut out = vec![0f32; 3 * pixels];
         let (red, rest) = out.split_at_mut(pixels);
@@ -457,7 +443,9 @@ impl FrameBuilder {
         *mapped = counts
             .par_chunks_mut(chunk)
             .enumerate()
-            .map(|(range, counts)| for_each_in_range(events, pixel, range * chunk, counts, |counts, i, local| counts[local][events.p[i] as usize & 1] += 1))
+            .map(|(range, counts)| {
+                for_each_in_range(events, pixel, range * chunk, counts.len(), counts, |counts, i, local| counts[local][events.p[i] as usize & 1] += 1)
+            })
             .sum();
         let mut out = vec![0f32; 2 * pixels];
         let (off, on) = out.split_at_mut(pixels);
@@ -468,6 +456,66 @@ impl FrameBuilder {
                 }
             });
         }
+        out
+    }
+
+    /// ON / OFF counts per pixel in `bins` equal slices of the window, clipped at 10, over the
+    /// threads: each thread counts its pixels' events pixel-major (one cache line an event),
+    /// then writes its part of every plane.
+    fn stacked_histogram(&self, events: &EventBatch, bins: usize, mapped: &mut usize) -> Vec<f32> {
+        use rayon::prelude::*;
+        let pixels = self.map.height * self.map.width;
+        let channels = 2 * bins;
+        let mut out = vec![0f32; channels * pixels];
+        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return out };
+        if bins == 0 || pixels == 0 {
+            return out;
+        }
+        let dt = (t1 - t0 + 1) as f64;
+        let pixel = self.frame_pixel();
+        let chunk = pixels.div_ceil(threads_for(events));
+        let mut counts = vec![0u8; pixels * channels];
+        let bin = |t: i64| ((((t - t0) as f64 / dt) * bins as f64) as usize).min(bins - 1);
+        *mapped = counts
+            .par_chunks_mut(chunk * channels)
+            .enumerate()
+            .map(|(range, counts)| {
+                let (first, len) = (range * chunk, counts.len() / channels);
+                let mut staged_event = [0u32; BLOCK];
+                let mut staged_cell = [0u32; BLOCK];
+                let mut count = 0;
+                for block in (0..events.len()).step_by(BLOCK) {
+                    let end = (block + BLOCK).min(events.len());
+                    let staged = stage(&events.x[block..end], &events.y[block..end], pixel, first, len, &mut staged_event, &mut staged_cell);
+                    count += staged;
+                    let (ts, ps) = (&events.t[block..end], &events.p[block..end]);
+                    // The bin grows with the time, so a block whose earliest and latest events
+                    // share a bin is all in it (nearly every block): no division an event.
+                    let (earliest, latest) = ts.iter().fold((i64::MAX, i64::MIN), |(lo, hi), &t| (lo.min(t), hi.max(t)));
+                    let shared = (bin(earliest) == bin(latest)).then(|| bin(earliest));
+                    for (&i, &local) in staged_event[..staged].iter().zip(&staged_cell[..staged]) {
+                        let i = i as usize;
+                        let b = shared.unwrap_or_else(|| bin(ts[i]));
+                        let c = &mut counts[local as usize * channels + 2 * b + (ps[i] as usize & 1)];
+                        *c = c.saturating_add(1);
+                    }
+                }
+                count
+            })
+            .sum();
+        // Transposed in tiles of 256 pixels: a tile's counts stay in L1 while each plane gets
+        // one contiguous run (pixel by pixel, ten planes at once, ran at 1 GB/s).
+        const TILE: usize = 256;
+        plane_parts(&mut out, pixels, chunk).into_par_iter().zip(counts.par_chunks(chunk * channels)).for_each(|(mut planes, counts)| {
+            for (tile, counts) in counts.chunks(TILE * channels).enumerate() {
+                for (channel, plane) in planes.iter_mut().enumerate() {
+                    let run = &mut plane[tile * TILE..tile * TILE + counts.len() / channels];
+                    for (value, pixel_counts) in run.iter_mut().zip(counts.chunks_exact(channels)) {
+                        *value = pixel_counts[channel].min(10) as f32;
+                    }
+                }
+            }
+        });
         out
     }
 
@@ -482,18 +530,12 @@ impl FrameBuilder {
     fn voxel_by_segments(&self, events: &EventBatch, bins: usize, mapped: &mut usize, scratch: &mut LiveCells) -> Vec<f32> {
         use rayon::prelude::*;
         let pixels = self.map.height * self.map.width;
-        let Some(segments) = BinSegments::new(events, bins, pixels) else {
+        let Some(segments) = BinSegments::new(events, bins, pixels).filter(|_| pixels > 0) else {
             return self.voxel(events, bins, mapped);
         };
         let mut grid = vec![0f32; bins * pixels];
         let chunk = pixels.div_ceil(segments.threads);
-        // Each thread's part of every plane.
-        let mut parts: Vec<Vec<&mut [f32]>> = (0..segments.threads).map(|_| Vec::with_capacity(bins)).collect();
-        for plane in grid.chunks_mut(pixels) {
-            for (range, part) in plane.chunks_mut(chunk).enumerate() {
-                parts[range].push(part);
-            }
-        }
+        let mut parts = plane_parts(&mut grid, pixels, chunk);
         let (live, _) = scratch.zeroed(pixels);
         let pixel = self.frame_pixel();
         let counts: Vec<Option<usize>> = live
@@ -585,6 +627,17 @@ struct FramePixel<'a> {
     lut: Option<&'a [u32]>,
 }
 
+/// Each thread's part (`chunk` pixels) of every plane of `pixels` in `grid`.
+fn plane_parts(grid: &mut [f32], pixels: usize, chunk: usize) -> Vec<Vec<&mut [f32]>> {
+    let mut parts: Vec<Vec<&mut [f32]>> = (0..pixels.div_ceil(chunk.max(1))).map(|_| Vec::new()).collect();
+    for plane in grid.chunks_mut(pixels.max(1)) {
+        for (range, part) in plane.chunks_mut(chunk.max(1)).enumerate() {
+            parts[range].push(part);
+        }
+    }
+    parts
+}
+
 /// Threads for a window's frame: small windows are not worth a pass over the events each.
 fn threads_for(events: &EventBatch) -> usize {
     if events.len() < 1 << 16 { 1 } else { rayon::current_num_threads().clamp(1, 8) }
@@ -636,15 +689,22 @@ fn stage(xs: &[u16], ys: &[u16], pixel: FramePixel, first: usize, len: usize, st
 }
 
 /// Calls `add(cells, i, local)` for each event `i`, in order, whose frame pixel lies in
-/// `first..first + cells.len()` (`local` its offset there), block by block in a loop that does
+/// `first..first + len` (`local` its offset there), block by block in a loop that does
 /// nothing else (why: [`BinSegments::add`]). Returns how many.
-fn for_each_in_range<T>(events: &EventBatch, pixel: FramePixel, first: usize, cells: &mut [T], mut add: impl FnMut(&mut [T], usize, usize)) -> usize {
+fn for_each_in_range<C: ?Sized>(
+    events: &EventBatch,
+    pixel: FramePixel,
+    first: usize,
+    len: usize,
+    cells: &mut C,
+    mut add: impl FnMut(&mut C, usize, usize),
+) -> usize {
     let mut staged_event = [0u32; BLOCK];
     let mut staged_cell = [0u32; BLOCK];
     let mut count = 0;
     for block in (0..events.len()).step_by(BLOCK) {
         let end = (block + BLOCK).min(events.len());
-        let staged = stage(&events.x[block..end], &events.y[block..end], pixel, first, cells.len(), &mut staged_event, &mut staged_cell);
+        let staged = stage(&events.x[block..end], &events.y[block..end], pixel, first, len, &mut staged_event, &mut staged_cell);
         count += staged;
         for (&i, &local) in staged_event[..staged].iter().zip(&staged_cell[..staged]) {
             add(cells, block + i as usize, local as usize);
@@ -1083,11 +1143,22 @@ mod tests {
         (events, [PixelMap::identity(w, h), PixelMap::from_lut(w, h, w / 2, h / 2, lut)])
     }
 
-    /// Tencode-raw and the histogram over the threads equal their one-pass definitions bit
-    /// for bit, in time order and out of it.
+    /// Tencode-raw and the histograms over the threads equal their one-pass definitions bit
+    /// for bit, in time order and out of it; a frame of no pixels is empty, whatever the
+    /// representation.
     #[test]
-    fn threaded_tencode_raw_and_histogram_equal_one_pass() {
+    fn threaded_tencode_raw_and_histograms_equal_one_pass() {
         let (events, maps) = random_events_and_maps(97, 61);
+        for repr in [
+            Representation::default(),
+            Representation::Voxel { bins: 5 },
+            Representation::TencodeRaw,
+            Representation::Histogram,
+            Representation::StackedHistogram { bins: 3 },
+        ] {
+            let frame = FrameBuilder::new(repr, PixelMap::identity(0, 0)).build(&events, 0, 1 << 30);
+            assert!(frame.data.is_empty() && frame.events == 0, "{}", repr.name());
+        }
         let mut shuffled = EventBatch::default();
         for i in (0..events.len()).rev().step_by(3).chain((0..events.len()).step_by(3)) {
             shuffled.push(events.t[i], events.x[i], events.y[i], events.p[i]);
@@ -1109,6 +1180,20 @@ mod tests {
                 let histogram = FrameBuilder::new(Representation::Histogram, map.clone()).build(batch, 0, 1 << 30);
                 assert_eq!(histogram.data, want, "histogram, identity {}", map.is_identity());
                 assert_eq!(histogram.events, mapped);
+                for bins in [1, 3, 10] {
+                    let mut want = vec![0f32; 2 * bins * pixels];
+                    let (t0, t1) = (batch.t[0], batch.t[batch.len() - 1]);
+                    for i in 0..batch.len() {
+                        if let Some(px) = map.map(batch.x[i], batch.y[i]) {
+                            let b = ((((batch.t[i] - t0) as f64 / (t1 - t0 + 1) as f64) * bins as f64) as usize).min(bins - 1);
+                            let c = &mut want[(2 * b + (batch.p[i] as usize & 1)) * pixels + px];
+                            *c = (*c + 1.0).min(10.0);
+                        }
+                    }
+                    let stacked = FrameBuilder::new(Representation::StackedHistogram { bins }, map.clone()).build(batch, 0, 1 << 30);
+                    assert_eq!(stacked.data, want, "stacked histogram of {bins}, identity {}", map.is_identity());
+                    assert_eq!(stacked.events, mapped);
+                }
             }
         }
     }
