@@ -391,7 +391,13 @@ impl FrameBuilder {
         *mapped = last
             .par_chunks_mut(chunk)
             .enumerate()
-            .map(|(range, last)| for_each_in_range(events, pixel, range * chunk, last.len(), last, |last, i, local| last[local] = i as u32))
+            .map(|(range, last)| {
+                for_each_block_in_range(events, pixel, range * chunk, last.len(), last, |last, block, offsets, locals| {
+                    for (&i, &local) in offsets.iter().zip(locals) {
+                        last[local as usize] = (block + i as usize) as u32;
+                    }
+                })
+            })
             .sum();
         let mut out = vec![0f32; 3 * pixels];
         let (red, rest) = out.split_at_mut(pixels);
@@ -444,7 +450,11 @@ impl FrameBuilder {
             .par_chunks_mut(chunk)
             .enumerate()
             .map(|(range, counts)| {
-                for_each_in_range(events, pixel, range * chunk, counts.len(), counts, |counts, i, local| counts[local][events.p[i] as usize & 1] += 1)
+                for_each_block_in_range(events, pixel, range * chunk, counts.len(), counts, |counts, block, offsets, locals| {
+                    for (&i, &local) in offsets.iter().zip(locals) {
+                        counts[local as usize][events.p[block + i as usize] as usize & 1] += 1;
+                    }
+                })
             })
             .sum();
         let mut out = vec![0f32; 2 * pixels];
@@ -480,27 +490,20 @@ impl FrameBuilder {
             .par_chunks_mut(chunk * channels)
             .enumerate()
             .map(|(range, counts)| {
-                let (first, len) = (range * chunk, counts.len() / channels);
-                let mut staged_event = [0u32; BLOCK];
-                let mut staged_cell = [0u32; BLOCK];
-                let mut count = 0;
-                for block in (0..events.len()).step_by(BLOCK) {
+                for_each_block_in_range(events, pixel, range * chunk, counts.len() / channels, counts, |counts, block, offsets, locals| {
                     let end = (block + BLOCK).min(events.len());
-                    let staged = stage(&events.x[block..end], &events.y[block..end], pixel, first, len, &mut staged_event, &mut staged_cell);
-                    count += staged;
                     let (ts, ps) = (&events.t[block..end], &events.p[block..end]);
                     // The bin grows with the time, so a block whose earliest and latest events
                     // share a bin is all in it (nearly every block): no division an event.
                     let (earliest, latest) = ts.iter().fold((i64::MAX, i64::MIN), |(lo, hi), &t| (lo.min(t), hi.max(t)));
                     let shared = (bin(earliest) == bin(latest)).then(|| bin(earliest));
-                    for (&i, &local) in staged_event[..staged].iter().zip(&staged_cell[..staged]) {
+                    for (&i, &local) in offsets.iter().zip(locals) {
                         let i = i as usize;
                         let b = shared.unwrap_or_else(|| bin(ts[i]));
                         let c = &mut counts[local as usize * channels + 2 * b + (ps[i] as usize & 1)];
                         *c = c.saturating_add(1);
                     }
-                }
-                count
+                })
             })
             .sum();
         // Transposed in tiles of 256 pixels: a tile's counts stay in L1 while each plane gets
@@ -688,16 +691,17 @@ fn stage(xs: &[u16], ys: &[u16], pixel: FramePixel, first: usize, len: usize, st
     }
 }
 
-/// Calls `add(cells, i, local)` for each event `i`, in order, whose frame pixel lies in
-/// `first..first + len` (`local` its offset there), block by block in a loop that does
-/// nothing else (why: [`BinSegments::add`]). Returns how many.
-fn for_each_in_range<C: ?Sized>(
+/// Hands `add(cells, block, events, locals)` each block of 2,048 events from `block` on, with
+/// the offsets in the block (`events`) and the local pixels (`locals`) of those, in order,
+/// whose frame pixel lies in `first..first + len`; `add` loops over them doing nothing else
+/// (why: [`BinSegments::add`]). Returns how many events were handed over.
+fn for_each_block_in_range<C: ?Sized>(
     events: &EventBatch,
     pixel: FramePixel,
     first: usize,
     len: usize,
     cells: &mut C,
-    mut add: impl FnMut(&mut C, usize, usize),
+    mut add: impl FnMut(&mut C, usize, &[u32], &[u32]),
 ) -> usize {
     let mut staged_event = [0u32; BLOCK];
     let mut staged_cell = [0u32; BLOCK];
@@ -706,9 +710,7 @@ fn for_each_in_range<C: ?Sized>(
         let end = (block + BLOCK).min(events.len());
         let staged = stage(&events.x[block..end], &events.y[block..end], pixel, first, len, &mut staged_event, &mut staged_cell);
         count += staged;
-        for (&i, &local) in staged_event[..staged].iter().zip(&staged_cell[..staged]) {
-            add(cells, block + i as usize, local as usize);
-        }
+        add(cells, block, &staged_event[..staged], &staged_cell[..staged]);
     }
     count
 }
