@@ -223,32 +223,33 @@ pub struct FrameBuilder {
     pub map: PixelMap,
     /// Events dropped because their pixel maps outside the frame (cropped or undistorted away).
     pub dropped_outside: u64,
-    /// Tencode's reused buffers.
+    /// The reused buffers of Tencode and the voxel grid.
     scratch: LiveCells,
 }
 
-/// Tencode's reused buffers: fresh allocations of MBs per frame cost page faults that dominate
-/// small windows.
+/// The reused buffers of Tencode and the voxel grid: fresh allocations of MBs per frame cost
+/// page faults that dominate small windows.
 #[derive(Clone, Debug, Default)]
 struct LiveCells {
     /// The two live bins of each pixel.
     cells: Vec<[f32; 2]>,
-    /// Whether every cell is 0 (a finished Tencode pass leaves them so).
+    /// Whether every cell is 0 (a finished pass over the bins leaves them so).
     zeroed: bool,
-    /// Each pixel's last non-zero bin and sign, `(bin + 1) << 1 | negative` (0: none).
+    /// Tencode's record of each pixel's last non-zero bin and sign, `(bin + 1) << 1 |
+    /// negative` (0: none).
     codes: Vec<u16>,
 }
 
 impl LiveCells {
-    /// `n` zeroed cells and `n` zeroed codes.
-    fn zeroed(&mut self, n: usize) -> (&mut [[f32; 2]], &mut [u16]) {
+    /// `n` zeroed cells, and `codes` zeroed codes beside them.
+    fn zeroed(&mut self, n: usize, codes: usize) -> (&mut [[f32; 2]], &mut [u16]) {
         if self.cells.len() != n || !self.zeroed {
             self.cells.clear();
             self.cells.resize(n, [0.0; 2]);
         }
         self.zeroed = false;
         self.codes.clear();
-        self.codes.resize(n, 0);
+        self.codes.resize(codes, 0);
         (&mut self.cells, &mut self.codes)
     }
 }
@@ -325,7 +326,7 @@ impl FrameBuilder {
         let Some(segments) = BinSegments::new(events, bins, pixels).filter(|_| bins < 1 << 14) else {
             return self.tencode_of_the_grid(events, bins, mapped);
         };
-        let (live, codes) = scratch.zeroed(pixels);
+        let (live, codes) = scratch.zeroed(pixels, pixels);
         let pixel = self.frame_pixel();
         let chunk = pixels.div_ceil(segments.threads);
         let counts: Vec<Option<usize>> = live
@@ -539,7 +540,7 @@ impl FrameBuilder {
         let mut grid = vec![0f32; bins * pixels];
         let chunk = pixels.div_ceil(segments.threads);
         let mut parts = plane_parts(&mut grid, pixels, chunk);
-        let (live, _) = scratch.zeroed(pixels);
+        let (live, _) = scratch.zeroed(pixels, 0);
         let pixel = self.frame_pixel();
         let counts: Vec<Option<usize>> = live
             .par_chunks_mut(chunk)
