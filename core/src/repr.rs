@@ -327,7 +327,7 @@ impl FrameBuilder {
             return self.tencode_of_the_grid(events, bins, mapped);
         };
         let (live, codes) = scratch.zeroed(pixels, pixels);
-        let pixel = self.frame_pixel();
+        let pixel = &self.map;
         let chunk = pixels.div_ceil(segments.threads);
         let counts: Vec<Option<usize>> = live
             .par_chunks_mut(chunk)
@@ -385,7 +385,7 @@ impl FrameBuilder {
             return self.tencode_raw_one_pass(events, mapped);
         }
         let scale = if t1 > t0 { 1.0 / (t1 - t0) as f64 } else { 0.0 };
-        let pixel = self.frame_pixel();
+        let pixel = &self.map;
         let threads = threads_for(events);
         let chunk = pixels.div_ceil(threads);
         let mut last = vec![u32::MAX; pixels];
@@ -443,7 +443,7 @@ impl FrameBuilder {
     fn histogram(&self, events: &EventBatch, mapped: &mut usize) -> Vec<f32> {
         use rayon::prelude::*;
         let pixels = self.map.height * self.map.width;
-        let pixel = self.frame_pixel();
+        let pixel = &self.map;
         let threads = threads_for(events);
         let chunk = pixels.div_ceil(threads).max(1);
         let mut counts = vec![[0u32; 2]; pixels];
@@ -483,7 +483,7 @@ impl FrameBuilder {
             return out;
         }
         let dt = (t1 - t0 + 1) as f64;
-        let pixel = self.frame_pixel();
+        let pixel = &self.map;
         let chunk = pixels.div_ceil(threads_for(events));
         let mut counts = vec![0u8; pixels * channels];
         let bin = |t: i64| ((((t - t0) as f64 / dt) * bins as f64) as usize).min(bins - 1);
@@ -523,11 +523,6 @@ impl FrameBuilder {
         out
     }
 
-    /// This builder's pixel map for the threads.
-    fn frame_pixel(&self) -> FramePixel<'_> {
-        FramePixel { src_width: self.map.src_width, src_height: self.map.src_height, lut: (!self.map.is_identity()).then_some(&self.map.lut[..]) }
-    }
-
     /// The raw voxel grid of a window over the threads, equal to [`FrameBuilder::voxel_grid`]
     /// bit for bit: the same segments and passes as [`FrameBuilder::tencode`], each bin's
     /// plane written as it becomes final.
@@ -541,7 +536,7 @@ impl FrameBuilder {
         let chunk = pixels.div_ceil(segments.threads);
         let mut parts = plane_parts(&mut grid, pixels, chunk);
         let (live, _) = scratch.zeroed(pixels, 0);
-        let pixel = self.frame_pixel();
+        let pixel = &self.map;
         let counts: Vec<Option<usize>> = live
             .par_chunks_mut(chunk)
             .zip(parts.par_iter_mut())
@@ -622,15 +617,6 @@ impl FrameBuilder {
     }
 }
 
-/// A builder's pixel map as a small copyable function of sensor coordinates, for the threads.
-#[derive(Clone, Copy)]
-struct FramePixel<'a> {
-    src_width: usize,
-    src_height: usize,
-    /// `None` for the identity.
-    lut: Option<&'a [u32]>,
-}
-
 /// Each thread's part (`chunk` pixels) of every plane of `pixels` in `grid`.
 fn plane_parts(grid: &mut [f32], pixels: usize, chunk: usize) -> Vec<Vec<&mut [f32]>> {
     let mut parts: Vec<Vec<&mut [f32]>> = (0..pixels.div_ceil(chunk.max(1))).map(|_| Vec::new()).collect();
@@ -654,12 +640,12 @@ const BLOCK: usize = 2048;
 /// their offsets in the block in `staged_event` and their local pixels in `staged_cell`, in
 /// order, without a branch per event. Returns how many. One loop for each kind of map (a test
 /// of the kind in the loop cost 15 % on random pixels).
-fn stage(xs: &[u16], ys: &[u16], pixel: FramePixel, first: usize, len: usize, staged_event: &mut [u32; BLOCK], staged_cell: &mut [u32; BLOCK]) -> usize {
+fn stage(xs: &[u16], ys: &[u16], pixel: &PixelMap, first: usize, len: usize, staged_event: &mut [u32; BLOCK], staged_cell: &mut [u32; BLOCK]) -> usize {
     #[inline(always)]
     fn keep(
         xs: &[u16],
         ys: &[u16],
-        at: impl Fn(usize, usize) -> usize,
+        at: impl Fn(u16, u16) -> usize,
         first: usize,
         len: usize,
         staged_event: &mut [u32; BLOCK],
@@ -667,28 +653,26 @@ fn stage(xs: &[u16], ys: &[u16], pixel: FramePixel, first: usize, len: usize, st
     ) -> usize {
         let mut staged = 0;
         for (i, (&x, &y)) in xs.iter().zip(ys).enumerate() {
-            let local = at(x as usize, y as usize).wrapping_sub(first);
+            let local = at(x, y).wrapping_sub(first);
             staged_event[staged] = i as u32;
             staged_cell[staged] = local as u32;
             staged += (local < len) as usize;
         }
         staged
     }
-    let (sw, sh) = (pixel.src_width, pixel.src_height);
-    match pixel.lut {
-        None => keep(xs, ys, |x, y| if x < sw && y < sh { y * sw + x } else { usize::MAX }, first, len, staged_event, staged_cell),
-        Some(lut) => keep(
+    if pixel.is_identity() {
+        let (sw, sh) = (pixel.src_width, pixel.src_height);
+        keep(
             xs,
             ys,
-            |x, y| match (x < sw && y < sh).then(|| lut[y * sw + x]) {
-                Some(v) if v != u32::MAX => v as usize,
-                _ => usize::MAX,
-            },
+            |x, y| if (x as usize) < sw && (y as usize) < sh { y as usize * sw + x as usize } else { usize::MAX },
             first,
             len,
             staged_event,
             staged_cell,
-        ),
+        )
+    } else {
+        keep(xs, ys, |x, y| pixel.map(x, y).unwrap_or(usize::MAX), first, len, staged_event, staged_cell)
     }
 }
 
@@ -698,7 +682,7 @@ fn stage(xs: &[u16], ys: &[u16], pixel: FramePixel, first: usize, len: usize, st
 /// (why: [`BinSegments::add`]). Returns how many events were handed over.
 fn for_each_block_in_range<C: ?Sized>(
     events: &EventBatch,
-    pixel: FramePixel,
+    pixel: &PixelMap,
     first: usize,
     len: usize,
     cells: &mut C,
@@ -765,7 +749,7 @@ impl<'a> BinSegments<'a> {
     /// misses must be a few instructions an event and branch-free (measured on this
     /// project's VM: one loop doing it all ran at 50 M events/s on one core, the additions
     /// alone at 375).
-    fn add(&self, thread: usize, first: usize, cells: &mut [[f32; 2]], pixel: FramePixel, mut finish: impl FnMut(usize, &mut [[f32; 2]])) -> Option<usize> {
+    fn add(&self, thread: usize, first: usize, cells: &mut [[f32; 2]], pixel: &PixelMap, mut finish: impl FnMut(usize, &mut [[f32; 2]])) -> Option<usize> {
         let events = self.events;
         let len = cells.len();
         let bins = self.starts.len() - 1;
