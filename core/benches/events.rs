@@ -4,6 +4,7 @@
 //! change the size of the generated EVT3 file (default 1 GB); peak memory is the process's
 //! VmHWM from /proc (Linux). With `EVRECON_H5PY_PYTHON` set to a Python with h5py, hdf5plugin
 //! and numpy, a whole 52 M-event DSEC-layout file is also read by h5py beside our stream.
+//! `-- frames` runs the frame tables only (the decode tables skipped).
 
 #![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
 
@@ -125,18 +126,23 @@ fn main() {
         return;
     }
     let data = shared().join("data");
+    let frames_only = std::env::args().skip(1).any(|a| a == "frames");
     println!("| input | format | events | best of 5 (s) | M events/s |");
     println!("|---|---|---|---|---|");
-    for (rel, format) in [
-        ("expelliarmus/evt3_sample.raw", "evt3"),
-        ("expelliarmus/evt2_sample.raw", "evt2"),
-        ("faery/evt2.raw", "evt2"),
-        ("tonic/sample.aedat4", "aedat4 (lz4)"),
-        ("derived/dsec_layout_blosc_zstd_from_faery_evt2.h5", "dsec h5 (blosc zstd)"),
-        ("tonic/sample_ncars.dat", "dat"),
-        ("tub-rip-ecd-rotation/boxes_rotation/events.txt", "text"),
-        ("expelliarmus/evt3_sample.npy", "npy"),
-    ] {
+    for (rel, format) in if frames_only {
+        &[][..]
+    } else {
+        &[
+            ("expelliarmus/evt3_sample.raw", "evt3"),
+            ("expelliarmus/evt2_sample.raw", "evt2"),
+            ("faery/evt2.raw", "evt2"),
+            ("tonic/sample.aedat4", "aedat4 (lz4)"),
+            ("derived/dsec_layout_blosc_zstd_from_faery_evt2.h5", "dsec h5 (blosc zstd)"),
+            ("tonic/sample_ncars.dat", "dat"),
+            ("tub-rip-ecd-rotation/boxes_rotation/events.txt", "text"),
+            ("expelliarmus/evt3_sample.npy", "npy"),
+        ][..]
+    } {
         let path = data.join(rel);
         if !path.exists() {
             println!("| {rel} | {format} | missing ../shared | - | - |");
@@ -146,7 +152,9 @@ fn main() {
         println!("| {rel} | {format} | {n} | {s:.4} | {:.1} |", n as f64 / s / 1e6);
     }
 
-    dsec_beside_h5py(&data.join("derived/dsec_layout_blosc_zstd_from_faery_evt2.h5"));
+    if !frames_only {
+        dsec_beside_h5py(&data.join("derived/dsec_layout_blosc_zstd_from_faery_evt2.h5"));
+    }
 
     let gb: f64 = std::env::var("EVRECON_BENCH_GB").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
     let dir = tempfile::tempdir().unwrap();

@@ -318,9 +318,8 @@ impl FrameBuilder {
     fn tencode(&self, events: &EventBatch, bins: usize, mapped: &mut usize, scratch: &mut LiveCells) -> Vec<f32> {
         use rayon::prelude::*;
         let pixels = self.map.height * self.map.width;
-        let mut out = vec![0f32; 3 * pixels];
         if events.is_empty() || bins == 0 || pixels == 0 {
-            return out;
+            return vec![0f32; 3 * pixels];
         }
         // The codes hold the bin in 15 bits.
         let Some(segments) = BinSegments::new(events, bins, pixels).filter(|_| bins < 1 << 14) else {
@@ -348,21 +347,17 @@ impl FrameBuilder {
             return self.tencode_of_the_grid(events, bins, mapped);
         };
         *mapped = count;
-        let greens: Vec<f32> = (0..bins).map(|i| if bins > 1 { ((255.0 * (1.0 - i as f64 / (bins - 1) as f64)) / 255.0) as f32 } else { 1.0 }).collect();
-        let (red, rest) = out.split_at_mut(pixels);
-        let (green, blue) = rest.split_at_mut(pixels);
-        red.par_chunks_mut(chunk).zip(green.par_chunks_mut(chunk)).zip(blue.par_chunks_mut(chunk)).zip(codes.par_chunks(chunk)).for_each(
-            |(((red, green), blue), codes)| {
-                for (((red, green), blue), &code) in red.iter_mut().zip(green).zip(blue).zip(codes) {
-                    if code != 0 {
-                        let negative = code & 1 == 1;
-                        *red = (!negative) as u8 as f32;
-                        *green = greens[usize::from(code >> 1) - 1];
-                        *blue = negative as u8 as f32;
-                    }
-                }
-            },
-        );
+        // Green by code (`code >> 1` is the bin + 1; 0: no event, green 0).
+        let greens: Vec<f32> = std::iter::once(0.0)
+            .chain((0..bins).map(|i| if bins > 1 { ((255.0 * (1.0 - i as f64 / (bins - 1) as f64)) / 255.0) as f32 } else { 1.0 }))
+            .collect();
+        let out = unzeroed_frame(3 * pixels, |out| {
+            out.plane_parts(pixels, chunk).into_par_iter().zip(codes.par_chunks(chunk)).for_each(|(planes, codes)| {
+                let negative = |code: u16| (code & 1) as f32;
+                let positive = |code: u16| (code != 0 && code & 1 == 0) as u8 as f32;
+                fill_planes(planes, codes.iter().map(|&code| [positive(code), greens[usize::from(code >> 1)], negative(code)]));
+            })
+        });
         // Every range finished all its bins, which leaves its cells at 0.
         scratch.zeroed = true;
         out
@@ -400,23 +395,21 @@ impl FrameBuilder {
                 })
             })
             .sum();
-        let mut out = vec![0f32; 3 * pixels];
-        let (red, rest) = out.split_at_mut(pixels);
-        let (green, blue) = rest.split_at_mut(pixels);
-        red.par_chunks_mut(chunk).zip(green.par_chunks_mut(chunk)).zip(blue.par_chunks_mut(chunk)).zip(last.par_chunks(chunk)).for_each(
-            |(((red, green), blue), last)| {
-                for (((red, green), blue), &i) in red.iter_mut().zip(green).zip(blue).zip(last) {
-                    if i != u32::MAX {
+        unzeroed_frame(3 * pixels, |out| {
+            out.plane_parts(pixels, chunk).into_par_iter().zip(last.par_chunks(chunk)).for_each(|(planes, last)| {
+                fill_planes(
+                    planes,
+                    last.iter().map(|&i| {
+                        if i == u32::MAX {
+                            return [0.0; 3];
+                        }
                         let i = i as usize;
                         let on = events.p[i] == 1;
-                        *red = on as u8 as f32;
-                        *green = (1.0 - (events.t[i] - t0) as f64 * scale) as f32;
-                        *blue = (!on) as u8 as f32;
-                    }
-                }
-            },
-        );
-        out
+                        [on as u8 as f32, (1.0 - (events.t[i] - t0) as f64 * scale) as f32, (!on) as u8 as f32]
+                    }),
+                );
+            })
+        })
     }
 
     /// [`FrameBuilder::tencode_raw`] in one pass over the events (the definition; and for
@@ -458,29 +451,26 @@ impl FrameBuilder {
                 })
             })
             .sum();
-        let mut out = vec![0f32; 2 * pixels];
-        let (off, on) = out.split_at_mut(pixels);
-        for (plane, polarity) in [(off, 0), (on, 1)] {
-            plane.par_chunks_mut(chunk).zip(counts.par_chunks(chunk)).for_each(|(plane, counts)| {
-                for (value, count) in plane.iter_mut().zip(counts) {
-                    *value = count[polarity].min(200) as f32;
-                }
-            });
-        }
-        out
+        unzeroed_frame(2 * pixels, |out| {
+            out.plane_parts(pixels, chunk).into_par_iter().zip(counts.par_chunks(chunk)).for_each(|(planes, counts)| {
+                fill_planes(planes, counts.iter().map(|count| [count[0].min(200) as f32, count[1].min(200) as f32]));
+            })
+        })
     }
 
     /// ON / OFF counts per pixel in `bins` equal slices of the window, clipped at 10, over the
-    /// threads: each thread counts its pixels' events pixel-major (one cache line an event),
-    /// then writes its part of every plane.
+    /// threads. Each thread counts its pixels' events into its own block of counts, channel
+    /// by channel (`[channel][its pixels]`): while one bin's events pass, which is nearly every
+    /// block, only that bin's two channels are touched (1.8 MB at 1280 x 720, against all 20
+    /// channels' 18 MB when the counts were pixel-major). The planes are then written from
+    /// the counts once, never zeroed first ([`unzeroed_frame`]).
     fn stacked_histogram(&self, events: &EventBatch, bins: usize, mapped: &mut usize) -> Vec<f32> {
         use rayon::prelude::*;
         let pixels = self.map.height * self.map.width;
         let channels = 2 * bins;
-        let mut out = vec![0f32; channels * pixels];
-        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return out };
+        let (Some(&t0), Some(&t1)) = (events.t.first(), events.t.last()) else { return vec![0f32; channels * pixels] };
         if bins == 0 || pixels == 0 {
-            return out;
+            return vec![0f32; channels * pixels];
         }
         let dt = (t1 - t0 + 1) as f64;
         let pixel = &self.map;
@@ -491,36 +481,39 @@ impl FrameBuilder {
             .par_chunks_mut(chunk * channels)
             .enumerate()
             .map(|(range, counts)| {
-                for_each_block_in_range(events, pixel, range * chunk, counts.len() / channels, counts, |counts, block, offsets, locals| {
+                let len = counts.len() / channels;
+                for_each_block_in_range(events, pixel, range * chunk, len, counts, |counts, block, offsets, locals| {
                     let end = (block + BLOCK).min(events.len());
                     let (ts, ps) = (&events.t[block..end], &events.p[block..end]);
                     // The bin grows with the time, so a block whose earliest and latest events
                     // share a bin is all in it (nearly every block): no division an event.
                     let (earliest, latest) = ts.iter().fold((i64::MAX, i64::MIN), |(lo, hi), &t| (lo.min(t), hi.max(t)));
-                    let shared = (bin(earliest) == bin(latest)).then(|| bin(earliest));
-                    for (&i, &local) in offsets.iter().zip(locals) {
-                        let i = i as usize;
-                        let b = shared.unwrap_or_else(|| bin(ts[i]));
-                        let c = &mut counts[local as usize * channels + 2 * b + (ps[i] as usize & 1)];
-                        *c = c.saturating_add(1);
+                    if bin(earliest) == bin(latest) {
+                        let (off, on) = counts[2 * bin(earliest) * len..].split_at_mut(len);
+                        let on = &mut on[..len];
+                        for (&i, &local) in offsets.iter().zip(locals) {
+                            // (An index on the polarity instead of the choice: 4 % slower.)
+                            let c = if ps[i as usize] & 1 == 1 { &mut on[local as usize] } else { &mut off[local as usize] };
+                            *c = c.saturating_add(1);
+                        }
+                    } else {
+                        for (&i, &local) in offsets.iter().zip(locals) {
+                            let i = i as usize;
+                            let c = &mut counts[(2 * bin(ts[i]) + (ps[i] as usize & 1)) * len + local as usize];
+                            *c = c.saturating_add(1);
+                        }
                     }
                 })
             })
             .sum();
-        // Transposed in tiles of 256 pixels: a tile's counts stay in L1 while each plane gets
-        // one contiguous run (pixel by pixel, ten planes at once, ran at 1 GB/s).
-        const TILE: usize = 256;
-        plane_parts(&mut out, pixels, chunk).into_par_iter().zip(counts.par_chunks(chunk * channels)).for_each(|(mut planes, counts)| {
-            for (tile, counts) in counts.chunks(TILE * channels).enumerate() {
-                for (channel, plane) in planes.iter_mut().enumerate() {
-                    let run = &mut plane[tile * TILE..tile * TILE + counts.len() / channels];
-                    for (value, pixel_counts) in run.iter_mut().zip(counts.chunks_exact(channels)) {
-                        *value = pixel_counts[channel].min(10) as f32;
-                    }
+        unzeroed_frame(channels * pixels, |out| {
+            // Thread `range`'s part of plane `channel` is the run `channel` of its counts.
+            out.plane_parts(pixels, chunk).into_par_iter().zip(counts.par_chunks(chunk * channels)).for_each(|(planes, counts)| {
+                for (plane, counts) in planes.into_iter().zip(counts.chunks(counts.len() / channels)) {
+                    plane.fill(counts.iter().map(|&n| n.min(10) as f32));
                 }
-            }
-        });
-        out
+            })
+        })
     }
 
     /// The raw voxel grid of a window over the threads, equal to [`FrameBuilder::voxel_grid`]
@@ -532,24 +525,29 @@ impl FrameBuilder {
         let Some(segments) = BinSegments::new(events, bins, pixels).filter(|_| pixels > 0) else {
             return self.voxel(events, bins, mapped);
         };
-        let mut grid = vec![0f32; bins * pixels];
         let chunk = pixels.div_ceil(segments.threads);
-        let mut parts = plane_parts(&mut grid, pixels, chunk);
         let (live, _) = scratch.zeroed(pixels, 0);
         let pixel = &self.map;
-        let counts: Vec<Option<usize>> = live
-            .par_chunks_mut(chunk)
-            .zip(parts.par_iter_mut())
-            .enumerate()
-            .map(|(range, (cells, planes))| {
-                segments.add(range, range * chunk, cells, pixel, |bin, cells| {
-                    for (cell, value) in cells.iter_mut().zip(planes[bin].iter_mut()) {
-                        *value = cell[0];
-                        *cell = [cell[1], 0.0];
-                    }
+        let mut counts: Vec<Option<usize>> = Vec::new();
+        // Each bin's plane is written once, as it becomes final: the grid is not zeroed first.
+        let grid = unzeroed_frame(bins * pixels, |grid| {
+            counts = live
+                .par_chunks_mut(chunk)
+                .zip(grid.plane_parts(pixels, chunk))
+                .enumerate()
+                .map(|(range, (cells, planes))| {
+                    let mut planes: Vec<Option<Slots>> = planes.into_iter().map(Some).collect();
+                    segments.add(range, range * chunk, cells, pixel, |bin, cells| {
+                        let plane = planes[bin].take().expect("each bin is finished once");
+                        plane.fill(cells.iter_mut().map(|cell| {
+                            let value = cell[0];
+                            *cell = [cell[1], 0.0];
+                            value
+                        }));
+                    })
                 })
-            })
-            .collect();
+                .collect();
+        });
         let Some(count) = counts.into_iter().sum::<Option<usize>>() else {
             return self.voxel(events, bins, mapped);
         };
@@ -617,15 +615,77 @@ impl FrameBuilder {
     }
 }
 
-/// Each thread's part (`chunk` pixels) of every plane of `pixels` in `grid`.
-fn plane_parts(grid: &mut [f32], pixels: usize, chunk: usize) -> Vec<Vec<&mut [f32]>> {
-    let mut parts: Vec<Vec<&mut [f32]>> = (0..pixels.div_ceil(chunk.max(1))).map(|_| Vec::new()).collect();
-    for plane in grid.chunks_mut(pixels.max(1)) {
-        for (range, part) in plane.chunks_mut(chunk.max(1)).enumerate() {
-            parts[range].push(part);
-        }
+/// A frame of `len` values that `write` fills in full through [`Slots`], without zeroing it
+/// first: at 1280 x 720 a frame is 11-74 MB, and zeroing it cost as much as writing it (the
+/// stacked histogram of 10 bins: 74 MB a window, at 3.7 M events a window).
+///
+/// Panics, before anything is read, where `write` has not filled every value.
+fn unzeroed_frame(len: usize, write: impl FnOnce(Slots)) -> Vec<f32> {
+    let mut frame: Vec<f32> = Vec::with_capacity(len);
+    let filled = std::sync::atomic::AtomicUsize::new(0);
+    write(Slots { values: &mut frame.spare_capacity_mut()[..len], filled: &filled });
+    assert_eq!(filled.into_inner(), len, "a frame's values were not all written");
+    // SAFETY: `Slots` are only split into disjoint parts (each taken by value), and only
+    // `Slots::fill` and `fill_planes` write, each every value of the parts it takes (by
+    // value), adding their number to `filled` after; so `filled == len` means that each of
+    // the `len` values was written.
+    unsafe { frame.set_len(len) };
+    frame
+}
+
+/// Values of a frame not written yet: split it into parts, then fill each part once.
+struct Slots<'a> {
+    values: &'a mut [std::mem::MaybeUninit<f32>],
+    filled: &'a std::sync::atomic::AtomicUsize,
+}
+
+impl<'a> Slots<'a> {
+    /// The parts of `size` values (the last one shorter).
+    fn chunks(self, size: usize) -> impl Iterator<Item = Slots<'a>> {
+        let filled = self.filled;
+        self.values.chunks_mut(size.max(1)).map(move |values| Slots { values, filled })
     }
-    parts
+
+    /// Writes `values`, which must be as many as this part holds (panics otherwise).
+    fn fill(self, values: impl Iterator<Item = f32>) {
+        let written = self.values.iter_mut().zip(values).fold(0usize, |n, (slot, v)| {
+            slot.write(v);
+            n + 1
+        });
+        assert_eq!(written, self.values.len(), "a part of a frame was not filled");
+        self.filled.fetch_add(written, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Each thread's part (`chunk` pixels) of every plane of `pixels` values.
+    fn plane_parts(self, pixels: usize, chunk: usize) -> Vec<Vec<Slots<'a>>> {
+        let mut parts: Vec<Vec<Slots>> = (0..pixels.div_ceil(chunk.max(1))).map(|_| Vec::new()).collect();
+        for plane in self.chunks(pixels) {
+            for (range, part) in plane.chunks(chunk).enumerate() {
+                parts[range].push(part);
+            }
+        }
+        parts
+    }
+}
+
+/// Fills `N` parts of the same length (a thread's part of each of a frame's planes) from
+/// `values`, the `N` values of each pixel in turn, which must be as many as the parts hold
+/// (panics otherwise).
+fn fill_planes<const N: usize>(planes: Vec<Slots>, values: impl Iterator<Item = [f32; N]>) {
+    let Ok(mut planes) = <[Slots; N]>::try_from(planes) else { panic!("{N} planes expected") };
+    let len = planes[0].values.len();
+    assert!(planes.iter().all(|plane| plane.values.len() == len), "planes' parts of different lengths");
+    let mut written = 0;
+    for (pixel, values) in values.take(len).enumerate() {
+        for (plane, value) in planes.iter_mut().zip(values) {
+            plane.values[pixel].write(value);
+        }
+        written += 1;
+    }
+    assert_eq!(written, len, "a part of a frame was not filled");
+    for plane in planes {
+        plane.filled.fetch_add(len, std::sync::atomic::Ordering::Relaxed);
+    }
 }
 
 /// Threads for a window's frame: small windows are not worth a pass over the events each.
@@ -798,10 +858,31 @@ impl<'a> BinSegments<'a> {
 pub fn normalize_nonzero(v: &mut [f32]) {
     use rayon::prelude::*;
     const PIECE: usize = 1 << 16;
+    // Eight sums a piece side by side (they vectorise; one running sum is a chain of
+    // dependent additions), added up in a fixed order. No branch on zero: a zero adds 0 to
+    // the sums and 0 to the count (with random pixels about half the cells are zero, and
+    // the branch mispredicted half the time).
+    const LANES: usize = 8;
     let sums: Vec<(usize, f64, f64)> = v
         .par_chunks(PIECE)
         .map(|piece| {
-            piece.iter().filter(|&&x| x != 0.0).fold((0usize, 0f64, 0f64), |(n, sum, sum2), &x| (n + 1, sum + x as f64, sum2 + (x as f64) * (x as f64)))
+            let (mut n, mut sum, mut sum2) = ([0usize; LANES], [0f64; LANES], [0f64; LANES]);
+            let mut lanes = piece.chunks_exact(LANES);
+            for xs in &mut lanes {
+                for lane in 0..LANES {
+                    let x = xs[lane] as f64;
+                    n[lane] += (x != 0.0) as usize;
+                    sum[lane] += x;
+                    sum2[lane] += x * x;
+                }
+            }
+            for (lane, &x) in lanes.remainder().iter().enumerate() {
+                let x = x as f64;
+                n[lane] += (x != 0.0) as usize;
+                sum[lane] += x;
+                sum2[lane] += x * x;
+            }
+            (n.iter().sum(), sum.iter().sum(), sum2.iter().sum())
         })
         .collect();
     let (n, sum, sum2) = sums.into_iter().fold((0usize, 0f64, 0f64), |(n, s, s2), (pn, ps, ps2)| (n + pn, s + ps, s2 + ps2));
@@ -815,8 +896,9 @@ pub fn normalize_nonzero(v: &mut [f32]) {
         return;
     }
     v.par_chunks_mut(PIECE).for_each(|piece| {
-        for x in piece.iter_mut().filter(|x| **x != 0.0) {
-            *x = ((*x as f64 - mean) / std) as f32;
+        for x in piece.iter_mut() {
+            // A select, not a branch (see above).
+            *x = if *x != 0.0 { ((*x as f64 - mean) / std) as f32 } else { *x };
         }
     });
 }
