@@ -67,6 +67,11 @@ pub struct TrainRunArgs {
     /// Where training runs: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: crate::device::ComputeDevice,
+    /// Number format of the transformer blocks' Linear products, forward and backward: auto
+    /// (bf16 where the CPU has AMX), f32, bf16 (PyTorch autocast's split: the weights, the
+    /// optimizer, norms, softmax and attention stay f32).
+    #[arg(long, value_enum, default_value_t)]
+    pub dtype: crate::device::DtypeChoice,
     /// Mirror half of the training sequences left-right (images, events, depth and poses), so
     /// that depth cannot be learnt from pixel position alone.
     #[arg(long)]

@@ -83,7 +83,10 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     let loss = distill_loss(&args)?;
     let device = run.device.open()?;
     prepare_out(run)?;
-    let teacher = Vggt::load_dir(&args.teacher, &device)?;
+    let precision = run.dtype.resolve(run.device)?;
+    // The teacher only infers: its products in `precision` at inference.
+    let mut teacher = Vggt::load_dir(&args.teacher, &device)?;
+    teacher.set_precision(precision)?;
     let mut config = teacher.config.clone();
     if args.camera_patch_pool > 0 {
         if !args.full {
@@ -107,10 +110,13 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     // The student: a trainable copy of the teacher (full) or the teacher plus LoRA variables.
     let (student_full, student_lora) = if args.full {
         let base = candle_core::safetensors::load(&weights_path, &device).with_context(|| format!("reading {}", weights_path.display()))?;
-        (Some(TrainableModel::from_weights(&config, &base, run.seed, DType::F32, &device)?), None)
+        let mut student = TrainableModel::from_weights(&config, &base, run.seed, DType::F32, &device)?;
+        student.model.set_training_precision(precision);
+        (Some(student), None)
     } else {
         let mut m = Vggt::load_dir(&args.teacher, &device)?;
         let lora = LoraTrainer::attach(&mut m, args.rank, args.alpha, run.seed)?;
+        m.set_training_precision(precision);
         (None, Some((m, lora)))
     };
     let (student, vars): (&Vggt, Vec<(String, Var)>) = match (&student_full, &student_lora) {
@@ -159,7 +165,7 @@ pub fn distill(args: DistillArgs, quiet: bool) -> anyhow::Result<()> {
     }
     let mut summary = serde_json::json!({
         "command": "distill", "teacher": args.teacher.display().to_string(), "full": args.full, "rank": args.rank, "alpha": args.alpha,
-        "trainable_parameters": params, "steps": run.steps, "frames": run.frames, "seconds_this_session": seconds, "options": options(run), "loss": loss,
+        "trainable_parameters": params, "steps": run.steps, "frames": run.frames, "seconds_this_session": seconds, "precision": precision, "options": options(run), "loss": loss,
         "data": data.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>(), "plot_colours": plot_legend(&run.out.join("losses.csv")),
     });
     if !run.eval.is_empty() {

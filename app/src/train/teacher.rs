@@ -27,7 +27,8 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
     let device = run.device.open()?;
     prepare_out(run)?;
     let data = load_recordings(&run.data, &config, run.window_ms, run.repr)?;
-    let model = match &args.init {
+    let precision = run.dtype.resolve(run.device)?;
+    let mut model = match &args.init {
         Some(dir) => {
             let path = dir.join(WEIGHTS_FILE);
             let weights = candle_core::safetensors::load(&path, &device).map_err(|e| user_error(format!("{}: {e}", path.display())))?;
@@ -35,6 +36,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
         }
         None => TrainableModel::init(&config, run.seed, DType::F32, &device)?,
     };
+    model.model.set_training_precision(precision);
     let vars = model.named_vars();
     let params: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
     let loss = TeacherLossConfig {
@@ -61,7 +63,7 @@ pub fn train_teacher(args: TrainTeacherArgs, quiet: bool) -> anyhow::Result<()> 
     }
     let mut summary = serde_json::json!({
         "command": "train-teacher", "parameters": params, "steps": run.steps, "frames": run.frames, "seconds_this_session": seconds,
-        "options": options(run), "loss": loss, "data": data.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>(),
+        "precision": precision, "options": options(run), "loss": loss, "data": data.iter().map(|d| d.dir.display().to_string()).collect::<Vec<_>>(),
         "plot_colours": plot_legend(&run.out.join("losses.csv")),
     });
     if !run.eval.is_empty() {

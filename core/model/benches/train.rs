@@ -2,7 +2,10 @@
 //! optimizer step of teacher training (VGGT losses) and of distillation (CMFM + STFD + TCD +
 //! camera, full fine-tuning), and the process's peak memory, on synthetic frames.
 //!
-//! `cargo bench -p evrecon-core --bench train [-- FRAMES]` (default 8 frames per sequence).
+//! The teacher's step also runs with the blocks' Linear products in bf16 (`--dtype bf16`:
+//! AMX where the CPU has it, else the portable kernel).
+//!
+//! `cargo bench -p evrecon-model --bench train [-- FRAMES]` (default 8 frames per sequence).
 
 use std::time::Instant;
 
@@ -55,6 +58,16 @@ fn main() {
         opt.step(&l.total.backward().expect("backward")).expect("step");
     });
     println!("| teacher (VGGT losses) | {frames} | {w}x{h} | {params} | {s:.2} | {:.0} |", evrecon_tests::peak_rss_mib());
+    // The same step with the blocks' Linear products in bf16, forward and backward.
+    let mut teacher = teacher;
+    teacher.model.set_training_precision(evrecon_model::Precision::Bf16);
+    let s = time(&mut || {
+        let l = train::teacher_loss(&teacher.model, &batch, &loss).expect("loss");
+        opt.step(&l.total.backward().expect("backward")).expect("step");
+    });
+    let kernel = evrecon_model::bf16::Kernel::best();
+    println!("| teacher, bf16 Linear products ({kernel:?} kernel) | {frames} | {w}x{h} | {params} | {s:.2} | {:.0} |", evrecon_tests::peak_rss_mib());
+    teacher.model.set_training_precision(evrecon_model::Precision::F32);
     let frozen = evrecon_model::Vggt::from_var_builder(
         &cfg,
         candle_nn::VarBuilder::from_tensors(teacher.weights(DType::F32).expect("weights"), DType::F32, &Device::Cpu),

@@ -25,6 +25,8 @@ pub struct Linear {
     pub lora: Option<LoraPair>,
     /// The weight in bf16, packed for the bf16 kernels ([`Linear::use_bf16`]); inference only.
     bf16: Option<Arc<Bf16Linear>>,
+    /// The kernel of this layer's bf16 product in training graphs ([`Linear::train_in_bf16`]).
+    training_bf16: Option<Kernel>,
 }
 
 impl Linear {
@@ -32,7 +34,7 @@ impl Linear {
     pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get((out_dim, in_dim), "weight")?;
         let bias = if bias { Some(vb.get(out_dim, "bias")?) } else { None };
-        Ok(Linear { weight, bias, lora: None, bf16: None })
+        Ok(Linear { weight, bias, lora: None, bf16: None, training_bf16: None })
     }
 
     /// Runs this layer's product in bf16 x bf16 -> f32 from now on (f32 inputs on the CPU
@@ -64,6 +66,17 @@ impl Linear {
         Ok(())
     }
 
+    /// In training graphs (an input or a weight that records gradients, f32 on the CPU), runs
+    /// the product `x W^T` as bf16 x bf16 -> f32 through `kernel` (`None`: f32), the way
+    /// PyTorch's autocast trains: both operands rounded to bf16, and in the backward pass the
+    /// input's gradient `g W` and the weight's `g^T x` likewise, on bf16-rounded operands.
+    /// The bias, an unmerged LoRA pair and the GELU stay f32. The weight is packed on every
+    /// call, as it changes every step (a pass over the weight, against the product's
+    /// `rows` passes).
+    pub fn train_in_bf16(&mut self, kernel: Option<Kernel>) {
+        self.training_bf16 = kernel;
+    }
+
     /// `gelu(self(x))` (exact GELU): in the bf16 kernel's store where that kernel runs; at f32
     /// inference on the CPU in place on the product's output ([`gelu_in_place`]).
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
@@ -73,6 +86,9 @@ impl Linear {
     /// `epilogue(x W^T + b)` for `x` (..., in): the bf16 kernel, the BLAS or candle's matmul.
     fn forward_then(&self, x: &Tensor, epilogue: Epilogue) -> Result<Tensor> {
         if let Some(y) = self.forward_bf16(x, epilogue) {
+            return y;
+        }
+        if let Some(y) = self.forward_bf16_training(x, epilogue) {
             return y;
         }
         // (..., in) -> (..., out), flattening leading dims for one matmul.
@@ -106,6 +122,35 @@ impl Linear {
                 Epilogue::None => x2.apply_op1_no_bwd(op.as_ref())?,
                 Epilogue::Gelu => x2.apply_op1_no_bwd(&Bf16LinearGelu(op.as_ref()))?,
             };
+            y.reshape(dims)
+        };
+        Some(run())
+    }
+
+    /// The bf16 product of a training graph ([`Linear::train_in_bf16`]), or `None` where the
+    /// f32 path must run.
+    fn forward_bf16_training(&self, x: &Tensor, epilogue: Epilogue) -> Option<Result<Tensor>> {
+        let kernel = self.training_bf16?;
+        let graph = x.track_op() || self.weight.track_op();
+        if !graph || x.dtype() != DType::F32 || self.weight.dtype() != DType::F32 || !x.device().is_cpu() {
+            return None;
+        }
+        let run = || -> Result<Tensor> {
+            let mut dims = x.dims().to_vec();
+            let in_dim = *dims.last().expect("a Linear's input has a last dimension");
+            let rows: usize = dims[..dims.len() - 1].iter().product();
+            let x2 = x.reshape((rows, in_dim))?.contiguous()?;
+            let mut y = x2.apply_op2(&self.weight.contiguous()?, Bf16Product { kernel })?;
+            if let Some(l) = &self.lora {
+                y = (y + (x2.matmul(&l.a.t()?)?.matmul(&l.b.t()?)? * l.scale)?)?;
+            }
+            if let Some(b) = &self.bias {
+                y = y.broadcast_add(b)?;
+            }
+            if epilogue == Epilogue::Gelu {
+                y = y.gelu_erf()?;
+            }
+            *dims.last_mut().expect("a Linear's input has a last dimension") = self.weight.dim(0)?;
             y.reshape(dims)
         };
         Some(run())
@@ -313,6 +358,50 @@ impl Bf16Linear {
         let mut out = vec![0f32; m * n];
         self.weight.matmul_then(&data[start..end], m, self.bias.as_deref(), epilogue, &mut out);
         Ok((CpuStorage::F32(out), Shape::from((m, n))))
+    }
+}
+
+/// The product `a b^T` of f32 matrices `a` [m, k] and `b` [n, k] in bf16 x bf16 -> f32
+/// ([`PackedWeight`], `b` packed per call), with its backward pass in the same kernel: the
+/// training graphs' Linear ([`Linear::train_in_bf16`]).
+struct Bf16Product {
+    kernel: Kernel,
+}
+
+impl Bf16Product {
+    /// `a b^T` outside the graph: the backward pass's products.
+    fn apply(&self, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, self)
+    }
+}
+
+impl CustomOp2 for Bf16Product {
+    fn name(&self) -> &'static str {
+        "bf16-product"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn dense<'a>(what: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
+            let CpuStorage::F32(data) = storage else { candle_core::bail!("bf16-product: {what} is not f32") };
+            let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("bf16-product: {what} is not contiguous") };
+            Ok(&data[start..end])
+        }
+        let ((m, k), (n, b_k)) = (l1.shape().dims2()?, l2.shape().dims2()?);
+        if k != b_k {
+            candle_core::bail!("bf16-product: [{m}, {k}] times [{n}, {b_k}]^T");
+        }
+        let packed = PackedWeight::new(dense("the weight", s2, l2)?, n, k, self.kernel);
+        let mut out = vec![0f32; m * n];
+        packed.matmul(dense("the input", s1, l1)?, m, None, &mut out);
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
+    }
+
+    /// `y = a b^T`: `da = g b`, `db = g^T a`, each a bf16 product; a gradient nobody records
+    /// is not computed.
+    fn bwd(&self, a: &Tensor, b: &Tensor, _y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let da = if a.track_op() { Some(self.apply(g, &b.t()?)?) } else { None };
+        let db = if b.track_op() { Some(self.apply(&g.t()?, &a.t()?)?) } else { None };
+        Ok((da, db))
     }
 }
 
@@ -1003,7 +1092,7 @@ mod tests {
         let weight = Tensor::randn(0f32, 0.2, (n, k), &Device::Cpu).unwrap();
         let bias = Tensor::randn(0f32, 1.0, n, &Device::Cpu).unwrap();
         let product = x.reshape((rows, k)).unwrap().matmul(&weight.t().unwrap()).unwrap().broadcast_add(&bias).unwrap();
-        let linear = Linear { weight: weight.clone(), bias: Some(bias.clone()), lora: None, bf16: None };
+        let linear = Linear { weight: weight.clone(), bias: Some(bias.clone()), lora: None, bf16: None, training_bf16: None };
         let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         let got = linear.forward_candle(&x.reshape((rows, k)).unwrap(), Epilogue::None).unwrap();
         assert_eq!(bits(&got), bits(&product), "the bias added in place differs from broadcast_add");
@@ -1014,8 +1103,75 @@ mod tests {
         assert!(err < 2e-6, "bias + GELU in place: max error {err} against candle's");
         // A training graph keeps candle's ops (and its gradient).
         let w = candle_core::Var::from_tensor(&weight).unwrap();
-        let traced = Linear { weight: w.as_tensor().clone(), bias: Some(bias), lora: None, bf16: None };
+        let traced = Linear { weight: w.as_tensor().clone(), bias: Some(bias), lora: None, bf16: None, training_bf16: None };
         assert!(traced.forward_gelu(&x).unwrap().track_op());
+    }
+
+    /// A training graph's bf16 Linear trains as PyTorch's autocast does: its output (plain and
+    /// with the GELU) and its gradients for the input, the weight and the bias equal f32
+    /// products of bf16-rounded operands (to the f32 sums' order), and stay within bf16's
+    /// rounding of f32's; a LoRA pair beside it gets its f32 gradient.
+    #[test]
+    fn bf16_training_linear_is_autocast() {
+        let dev = Device::Cpu;
+        let (m, k, n) = (150, 45, 70);
+        let var = |shape: &[usize], std: f32| candle_core::Var::from_tensor(&Tensor::randn(0f32, std, shape, &dev).unwrap()).unwrap();
+        let (x, w, b) = (var(&[2, m / 2, k], 1.0), var(&[n, k], 0.3), var(&[n], 1.0));
+        let upstream = Tensor::randn(0f32, 1.0, (2, m / 2, n), &dev).unwrap();
+        let round = |t: &Tensor| t.to_dtype(DType::BF16).unwrap().to_dtype(DType::F32).unwrap();
+        let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let relative_l2 = |a: &Tensor, b: &Tensor| {
+            let (a, b) = (values(a), values(b));
+            let d: f32 = a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum();
+            (d / b.iter().map(|y| y * y).sum::<f32>()).sqrt()
+        };
+        let worst = |a: &Tensor, b: &Tensor| {
+            let (a, b) = (values(a), values(b));
+            let size = b.iter().map(|v| v.abs()).fold(0f32, f32::max);
+            a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max) / size
+        };
+        let mut linear = Linear { weight: w.as_tensor().clone(), bias: Some(b.as_tensor().clone()), lora: None, bf16: None, training_bf16: None };
+        let gradients = |linear: &Linear, gelu: bool| {
+            let y = if gelu { linear.forward_gelu(x.as_tensor()).unwrap() } else { linear.forward(x.as_tensor()).unwrap() };
+            let g = (&y * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+            let [gx, gw, gb] = [&x, &w, &b].map(|v| g.get(v.as_tensor()).expect("a gradient").clone());
+            (y, gx, gw, gb)
+        };
+        let f32_run = gradients(&linear, false);
+        let kernels = if crate::bf16::amx_available() { vec![Kernel::Portable, Kernel::Amx] } else { vec![Kernel::Portable] };
+        for kernel in kernels {
+            linear.train_in_bf16(Some(kernel));
+            let (y, gx, gw, gb) = gradients(&linear, false);
+            let x2 = x.as_tensor().reshape((m, k)).unwrap();
+            let up2 = upstream.reshape((m, n)).unwrap();
+            let y_want = round(&x2).matmul(&round(w.as_tensor()).t().unwrap()).unwrap().broadcast_add(b.as_tensor()).unwrap();
+            let gx_want = round(&up2).matmul(&round(w.as_tensor())).unwrap();
+            let gw_want = round(&up2).t().unwrap().matmul(&round(&x2)).unwrap();
+            let gb_want = up2.sum(0).unwrap();
+            for (what, got, want) in
+                [("output", &y, &y_want), ("input gradient", &gx, &gx_want), ("weight gradient", &gw, &gw_want), ("bias gradient", &gb, &gb_want)]
+            {
+                let err = worst(got, want);
+                assert!(err < 1e-5, "{kernel:?} {what}: {err} of its largest value off the rounded operands' product");
+            }
+            for (what, got, want) in [("output", &y, &f32_run.0), ("input gradient", &gx, &f32_run.1), ("weight gradient", &gw, &f32_run.2)] {
+                let err = relative_l2(got, want);
+                assert!(err > 1e-5 && err < 1e-2, "{kernel:?} {what}: relative L2 {err} from f32 (bf16 rounds at 4e-3)");
+            }
+            let (y, gx, ..) = gradients(&linear, true);
+            let gelu_want = y_want.gelu_erf().unwrap();
+            assert!(worst(&y, &gelu_want) < 1e-5, "{kernel:?}: the GELU output");
+            assert!(relative_l2(&gx, &gradients(&Linear { training_bf16: None, ..linear.clone() }, true).1) < 1e-2, "{kernel:?}: the GELU's input gradient");
+        }
+        // With a LoRA pair beside it the pair trains in f32 beside the bf16 product.
+        let (a, bb) = (var(&[4, k], 0.3), var(&[n, 4], 0.3));
+        linear.lora = Some(LoraPair { a: a.as_tensor().clone(), b: bb.as_tensor().clone(), scale: 2.0 });
+        let y = linear.forward(x.as_tensor()).unwrap();
+        let g = (&y * &upstream).unwrap().sum_all().unwrap().backward().unwrap();
+        let up2 = upstream.reshape((m, n)).unwrap();
+        let x2 = x.as_tensor().reshape((m, k)).unwrap();
+        let gb_want = (up2.t().unwrap().matmul(&x2.matmul(&a.as_tensor().t().unwrap()).unwrap()).unwrap() * 2.0).unwrap();
+        assert!(worst(g.get(bb.as_tensor()).expect("the LoRA B gradient"), &gb_want) < 1e-5, "LoRA B's gradient");
     }
 
     /// Where Debian's OpenBLAS is installed (CI installs it), a Linear big enough for it runs
@@ -1037,13 +1193,13 @@ mod tests {
                 Some(b) => want.broadcast_add(b).unwrap(),
                 None => want.clone(),
             };
-            let linear = Linear { weight: weight.clone(), bias, lora: None, bf16: None };
+            let linear = Linear { weight: weight.clone(), bias, lora: None, bf16: None, training_bf16: None };
             let got = linear.forward_blas(&x, rows, k, blas).expect("a product this size takes the BLAS").unwrap();
             assert_eq!(got.dims(), &[rows, n]);
             let err = (got - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(err < 1e-5, "max error {err}");
         }
-        let small = Linear { weight: weight.narrow(1, 0, 16).unwrap().contiguous().unwrap(), bias: None, lora: None, bf16: None };
+        let small = Linear { weight: weight.narrow(1, 0, 16).unwrap().contiguous().unwrap(), bias: None, lora: None, bf16: None, training_bf16: None };
         assert!(small.forward_blas(&x.narrow(1, 0, 16).unwrap(), rows, 16, blas).is_none(), "a small product went to the BLAS");
     }
 }

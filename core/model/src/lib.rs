@@ -260,6 +260,28 @@ impl Vggt {
         Ok(())
     }
 
+    /// Sets the number format of the transformer blocks' Linear layers in training graphs
+    /// ([`layers::Linear::train_in_bf16`]): bf16 runs their products, forward and backward,
+    /// in bf16 x bf16 -> f32 through the best kernel of this CPU, on the f32 weights the
+    /// optimizer updates (packed on every call). The attention's score products, LayerNorm,
+    /// softmax and the heads stay f32: the bf16 flash kernel has no backward pass. Inference
+    /// keeps [`Vggt::set_precision`]'s format.
+    pub fn set_training_precision(&mut self, precision: Precision) {
+        let kernel = (precision == Precision::Bf16).then(bf16::Kernel::best);
+        let blocks = self
+            .aggregator
+            .frame_blocks
+            .iter_mut()
+            .chain(self.aggregator.global_blocks.iter_mut())
+            .chain(self.aggregator.patch_embed.blocks.iter_mut())
+            .chain(self.camera_head.trunk.iter_mut());
+        for block in blocks {
+            for (_, linear) in block.linears_mut() {
+                linear.train_in_bf16(kernel);
+            }
+        }
+    }
+
     /// The number format of the Linear layers ([`Vggt::set_precision`]).
     pub fn precision(&self) -> Precision {
         self.precision

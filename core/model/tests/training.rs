@@ -480,3 +480,51 @@ fn flash_attention_gradients_match_the_composed_ops() {
         assert!(worst < 1e-5 * size.max(1.0), "d{name}: flash and composed differ by {worst} (largest {size})");
     }
 }
+
+/// A training step in bf16 (`Vggt::set_training_precision`: the blocks' Linear products,
+/// forward and backward, as bf16 x bf16 -> f32) stays as close to the f32 step as bf16's
+/// rounding allows, on the tiny network's teacher losses: the loss within 0.1 %, every
+/// parameter's gradient within a relative L2 of 2.5 % (the blocks' Linear weights within
+/// 1.5 %; measured 0.9 % and 0.6 %), and not bit-equal to f32 (the bf16 products ran).
+#[test]
+fn bf16_training_step_stays_near_the_f32_step() {
+    let cfg = tiny_config();
+    let mut model = TrainableModel::init(&cfg, 3, DType::F32, &Device::Cpu).unwrap();
+    let batch = SequenceBatch::new(&recording(1), 0, 3, DType::F32, &Device::Cpu).unwrap();
+    let loss_cfg = TeacherLossConfig { geometry: 1.0, ..Default::default() };
+    let step = |model: &TrainableModel| {
+        let l = train::teacher_loss(&model.model, &batch, &loss_cfg).unwrap();
+        let g = l.total.backward().unwrap();
+        let grads: Vec<(String, Vec<f32>)> = model
+            .named_vars()
+            .into_iter()
+            .filter_map(|(name, v)| Some((name, g.get(v.as_tensor())?.flatten_all().unwrap().to_vec1::<f32>().unwrap())))
+            .collect();
+        (l.total.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap(), grads)
+    };
+    let (loss_f32, grads_f32) = step(&model);
+    model.model.set_training_precision(evrecon_model::Precision::Bf16);
+    let (loss_bf16, grads_bf16) = step(&model);
+    assert!((loss_bf16 - loss_f32).abs() < 1e-3 * loss_f32.abs(), "loss bf16 {loss_bf16} against f32 {loss_f32}");
+    assert_eq!(grads_f32.len(), grads_bf16.len());
+    let (mut differ, mut worst, mut worst_block) = (false, (0f64, String::new()), 0f64);
+    for ((name, a), (_, b)) in grads_bf16.iter().zip(&grads_f32) {
+        let d: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+        let n: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+        if n < 1e-24 {
+            continue;
+        }
+        let rel = (d / n).sqrt();
+        differ |= d > 0.0;
+        if rel > worst.0 {
+            worst = (rel, name.clone());
+        }
+        if name.contains("blocks.") && (name.contains(".qkv.") || name.contains(".proj.") || name.contains(".fc")) {
+            worst_block = worst_block.max(rel);
+        }
+    }
+    assert!(differ, "the bf16 step gave f32's gradients bit for bit: the bf16 products did not run");
+    assert!(worst.0 < 0.025, "gradient of {}: relative L2 {} from f32", worst.1, worst.0);
+    assert!(worst_block < 0.015, "a block's Linear gradient: relative L2 {worst_block} from f32");
+    eprintln!("bf16 step: loss {loss_bf16} against {loss_f32}; worst gradient {} ({}), blocks' Linear {worst_block}", worst.0, worst.1);
+}
