@@ -66,6 +66,24 @@ fn assert_teacher_outputs(teacher: &Path) -> Vec<Vec<f64>> {
     rows
 }
 
+/// The run in `f32_run` again with the blocks' Linear products in bf16: it trains (its total
+/// loss stays within 5 % of f32's over the 12 steps) and says it ran in bf16.
+fn assert_bf16_run_tracks(cfg: &Path, street: &Path, f32_run: &Path, tmp: &Path, common: &[&str]) {
+    let bf16 = tmp.join("bf16");
+    let mut a = vec!["train-teacher", "--model-config", s(cfg), "--data", s(street), "--out", s(&bf16), "--steps", "12", "--dtype", "bf16"];
+    a.extend(common);
+    ok(evrecon(&a));
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(bf16.join("train.json")).unwrap()).unwrap();
+    assert_eq!(summary["precision"], "bf16");
+    let (f32_rows, bf16_rows) = (losses(f32_run), losses(&bf16));
+    assert_eq!(f32_rows.len(), bf16_rows.len());
+    for (a, b) in bf16_rows.iter().zip(&f32_rows) {
+        // step, lr, total, ...
+        assert!((a[2] - b[2]).abs() <= 0.05 * b[2].abs(), "step {}: bf16 loss {} against f32's {}", b[0], a[2], b[2]);
+    }
+    assert_ne!(bf16_rows, f32_rows, "the bf16 run gave f32's losses bit for bit");
+}
+
 #[test]
 fn teacher_then_student_train_resume_and_load() {
     let tmp = tempfile::tempdir().unwrap();
@@ -98,21 +116,7 @@ fn teacher_then_student_train_resume_and_load() {
     );
     assert_eq!(losses(&split), rows);
 
-    // The same run with the blocks' Linear products in bf16: it trains (its total loss stays
-    // within 5 % of f32's over the 12 steps) and says it ran in bf16.
-    let bf16 = tmp.path().join("bf16");
-    let mut a = vec!["train-teacher", "--model-config", s(&cfg), "--data", s(&street), "--out", s(&bf16), "--steps", "12", "--dtype", "bf16"];
-    a.extend(common);
-    ok(evrecon(&a));
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(bf16.join("train.json")).unwrap()).unwrap();
-    assert_eq!(summary["precision"], "bf16");
-    let (f32_rows, bf16_rows) = (losses(&split), losses(&bf16));
-    assert_eq!(f32_rows.len(), bf16_rows.len());
-    for (a, b) in bf16_rows.iter().zip(&f32_rows) {
-        // step, lr, total, ...
-        assert!((a[2] - b[2]).abs() <= 0.05 * b[2].abs(), "step {}: bf16 loss {} against f32's {}", b[0], a[2], b[2]);
-    }
-    assert_ne!(bf16_rows, f32_rows, "the bf16 run gave f32's losses bit for bit");
+    assert_bf16_run_tracks(&cfg, &street, &split, tmp.path(), &common);
 
     // Distillation with LoRA, merged model written, loadable by the model loader.
     let student = tmp.path().join("student");
