@@ -4,7 +4,8 @@
 //! change the size of the generated EVT3 file (default 1 GB); peak memory is the process's
 //! VmHWM from /proc (Linux). With `EVRECON_H5PY_PYTHON` set to a Python with h5py, hdf5plugin
 //! and numpy, a whole 52 M-event DSEC-layout file is also read by h5py beside our stream.
-//! `-- frames` runs the frame tables only (the decode tables skipped).
+//! `-- frames [NAMES]` runs the frame tables only (the decode tables skipped), for the
+//! representations named (`tencode voxel ...`; all when none is).
 
 #![allow(clippy::unwrap_used)] // test code: a failed unwrap is a failed test, with its line
 
@@ -180,6 +181,10 @@ fn main() {
         Representation::Histogram,
         Representation::StackedHistogram { bins: 10 },
     ] {
+        let named: Vec<String> = std::env::args().skip(1).filter(|a| Representation::from_name(a).is_some()).collect();
+        if !named.is_empty() && !named.iter().any(|n| n == repr.name()) {
+            continue;
+        }
         let stream = events::open(&big).unwrap();
         let mut builder = FrameBuilder::new(repr, PixelMap::identity(1280, 720));
         let mut windows = Windows::new(stream, WindowSchedule::FixedRate { length_us: 50_000, start_us: None, end_us: Some(2_000_000) });
