@@ -333,12 +333,25 @@ impl FrameBuilder {
             .zip(codes.par_chunks_mut(chunk))
             .enumerate()
             .map(|(range, (cells, codes))| {
-                segments.add(range, range * chunk, cells, pixel, |bin, cells| {
+                segments.add(range, range * chunk, cells, pixel, true, |bin, cells, touched| {
                     let set = (bin as u16 + 1) << 1;
-                    for (cell, code) in cells.iter_mut().zip(codes.iter_mut()) {
-                        // A select, not a branch: with random pixels about half the cells are set.
-                        *code = if cell[0] != 0.0 { set | (cell[0] < 0.0) as u16 } else { *code };
-                        *cell = [cell[1], 0.0];
+                    let slot = bin % 2;
+                    match touched {
+                        // Only the cells of these events can hold the bin: each one's code, then
+                        // its slot cleared (both idempotent, as a pixel may come more than once).
+                        Some(touched) => {
+                            for &local in touched.iter().flat_map(|events| events.iter()) {
+                                let value = cells[local as usize][slot];
+                                if value != 0.0 {
+                                    codes[local as usize] = set | (value < 0.0) as u16;
+                                }
+                            }
+                            for &local in touched.iter().flat_map(|events| events.iter()) {
+                                cells[local as usize][slot] = 0.0;
+                            }
+                        }
+                        None if slot == 0 => finish_codes::<0>(cells, codes, set),
+                        None => finish_codes::<1>(cells, codes, set),
                     }
                 })
             })
@@ -352,10 +365,13 @@ impl FrameBuilder {
             .chain((0..bins).map(|i| if bins > 1 { ((255.0 * (1.0 - i as f64 / (bins - 1) as f64)) / 255.0) as f32 } else { 1.0 }))
             .collect();
         let out = unzeroed_frame(3 * pixels, |out| {
+            // Plane by plane, each a pass over the codes that vectorises (one pass writing the
+            // three planes pixel by pixel was 60 % of a sparse window's time).
             out.plane_parts(pixels, chunk).into_par_iter().zip(codes.par_chunks(chunk)).for_each(|(planes, codes)| {
-                let negative = |code: u16| (code & 1) as f32;
-                let positive = |code: u16| (code != 0 && code & 1 == 0) as u8 as f32;
-                fill_planes(planes, codes.iter().map(|&code| [positive(code), greens[usize::from(code >> 1)], negative(code)]));
+                let [red, green, blue] = <[Slots; 3]>::try_from(planes).unwrap_or_else(|_| panic!("three planes"));
+                red.fill(codes.iter().map(|&code| (code != 0 && code & 1 == 0) as u8 as f32));
+                green.fill(codes.iter().map(|&code| greens[usize::from(code >> 1)]));
+                blue.fill(codes.iter().map(|&code| (code & 1) as f32));
             })
         });
         // Every range finished all its bins, which leaves its cells at 0.
@@ -453,7 +469,9 @@ impl FrameBuilder {
             .sum();
         unzeroed_frame(2 * pixels, |out| {
             out.plane_parts(pixels, chunk).into_par_iter().zip(counts.par_chunks(chunk)).for_each(|(planes, counts)| {
-                fill_planes(planes, counts.iter().map(|count| [count[0].min(200) as f32, count[1].min(200) as f32]));
+                for (polarity, plane) in planes.into_iter().enumerate() {
+                    plane.fill(counts.iter().map(|count| count[polarity].min(200) as f32));
+                }
             })
         })
     }
@@ -537,13 +555,10 @@ impl FrameBuilder {
                 .enumerate()
                 .map(|(range, (cells, planes))| {
                     let mut planes: Vec<Option<Slots>> = planes.into_iter().map(Some).collect();
-                    segments.add(range, range * chunk, cells, pixel, |bin, cells| {
+                    segments.add(range, range * chunk, cells, pixel, false, |bin, cells, _| {
                         let plane = planes[bin].take().expect("each bin is finished once");
-                        plane.fill(cells.iter_mut().map(|cell| {
-                            let value = cell[0];
-                            *cell = [cell[1], 0.0];
-                            value
-                        }));
+                        let slot = bin % 2;
+                        plane.fill(cells.iter_mut().map(|cell| std::mem::take(&mut cell[slot])));
                     })
                 })
                 .collect();
@@ -794,12 +809,15 @@ impl<'a> BinSegments<'a> {
         Some(BinSegments { events, starts, t0, scale, threads: threads_for(events) })
     }
 
-    /// Adds the events whose frame pixel lies in
-    /// `first..first + cells.len()` into `cells`, bin by bin, the bins' bilinear weights as in
-    /// [`FrameBuilder::voxel_grid`] and in its order. As each bin becomes final (held in each
-    /// cell's `[0]`, the next bin in `[1]`), `finish(bin, cells)` takes it and shifts every
-    /// cell down to `[cell[1], 0]`. Returns how many events were
-    /// added, or `None` where this thread's share of the blocks is out of time order.
+    /// Adds the events whose frame pixel lies in `first..first + cells.len()` into `cells`,
+    /// bin by bin, the bins' bilinear weights as in [`FrameBuilder::voxel_grid`] and in its
+    /// order. Bin `b` is held in each cell's `[b % 2]`; as it becomes final, `finish(b, cells,
+    /// touched)` takes it and must leave that slot 0 in every cell. Where `sparse` and the
+    /// segments of bins `b - 1` and `b` are short next to the cells (under an eighth),
+    /// `touched` lists the local pixels of their events (with repeats): no other cell can
+    /// hold bin `b`, so finishing need not pass over all of them (a window of 220 k events on
+    /// 1280 x 720 was bound by those passes). Returns how many events were added, or `None`
+    /// where this thread's share of the blocks is out of time order.
     ///
     /// Only two bins per pixel are live at a time: a bin receives its last addition before
     /// the segment after next starts. A block goes through three passes: the events of this
@@ -809,7 +827,15 @@ impl<'a> BinSegments<'a> {
     /// misses must be a few instructions an event and branch-free (measured on this
     /// project's VM: one loop doing it all ran at 50 M events/s on one core, the additions
     /// alone at 375).
-    fn add(&self, thread: usize, first: usize, cells: &mut [[f32; 2]], pixel: &PixelMap, mut finish: impl FnMut(usize, &mut [[f32; 2]])) -> Option<usize> {
+    fn add(
+        &self,
+        thread: usize,
+        first: usize,
+        cells: &mut [[f32; 2]],
+        pixel: &PixelMap,
+        sparse: bool,
+        mut finish: impl FnMut(usize, &mut [[f32; 2]], Option<[&[u32]; 2]>),
+    ) -> Option<usize> {
         let events = self.events;
         let len = cells.len();
         let bins = self.starts.len() - 1;
@@ -818,9 +844,20 @@ impl<'a> BinSegments<'a> {
         let mut staged_event = [0u32; BLOCK];
         let mut staged_cell = [0u32; BLOCK];
         let mut staged_weights = [[0f32; 2]; BLOCK];
+        // The local pixels of the events of the last segment, where recorded (there are none
+        // before the first), and a buffer to record the next one in.
+        let mut touched_before: Option<Vec<u32>> = Some(Vec::new());
+        let mut spare = Vec::new();
         for (bin, segment) in self.starts.windows(2).enumerate() {
             let low = bin as f32;
             let last = bin + 1 == bins;
+            let this_slot_first = bin % 2 == 0;
+            let recording = sparse && (segment[1] - segment[0]) * 8 < len;
+            let mut touched = recording.then(|| {
+                let mut t: Vec<u32> = std::mem::take(&mut spare);
+                t.clear();
+                t
+            });
             for (block_index, block) in (segment[0]..segment[1]).step_by(BLOCK).enumerate() {
                 let end = (block + BLOCK).min(segment[1]);
                 if (block_index + bin) % self.threads == thread % self.threads {
@@ -829,6 +866,9 @@ impl<'a> BinSegments<'a> {
                 }
                 let staged = stage(&events.x[block..end], &events.y[block..end], pixel, first, len, &mut staged_event, &mut staged_cell);
                 count += staged;
+                if let Some(touched) = &mut touched {
+                    touched.extend_from_slice(&staged_cell[..staged]);
+                }
                 let (ts, ps) = (&events.t[block..end], &events.p[block..end]);
                 for (&i, weights) in staged_event[..staged].iter().zip(&mut staged_weights[..staged]) {
                     let i = i as usize;
@@ -836,7 +876,8 @@ impl<'a> BinSegments<'a> {
                     let s = if ps[i] == 1 { 1.0f32 } else { -1.0 };
                     // The last bin's second weight is 0: adding it to that cell's +0 changes
                     // nothing, and keeps the next loop branch-free.
-                    *weights = [s * (1.0 - d), if last { 0.0 } else { s * d }];
+                    let (this_bin, next_bin) = (s * (1.0 - d), if last { 0.0 } else { s * d });
+                    *weights = if this_slot_first { [this_bin, next_bin] } else { [next_bin, this_bin] };
                 }
                 for (&local, &[w0, w1]) in staged_cell[..staged].iter().zip(&staged_weights[..staged]) {
                     let cell = &mut cells[local as usize];
@@ -844,9 +885,26 @@ impl<'a> BinSegments<'a> {
                     cell[1] += w1;
                 }
             }
-            finish(bin, cells);
+            match (&touched_before, &touched) {
+                (Some(before), Some(now)) => finish(bin, cells, Some([before, now])),
+                _ => finish(bin, cells, None),
+            }
+            if let Some(old) = std::mem::replace(&mut touched_before, touched) {
+                spare = old;
+            }
         }
         in_order.then_some(count)
+    }
+}
+
+/// Tencode's finish of a bin held in every cell's `[SLOT]` ([`BinSegments::add`]): where it is
+/// non-zero, the pixel's code becomes `set` and the sign; the slot is cleared. (The slot is a
+/// constant so that the loop vectorises.)
+fn finish_codes<const SLOT: usize>(cells: &mut [[f32; 2]], codes: &mut [u16], set: u16) {
+    for (cell, code) in cells.iter_mut().zip(codes.iter_mut()) {
+        // A select, not a branch: with random pixels about half the cells are set.
+        *code = if cell[SLOT] != 0.0 { set | (cell[SLOT] < 0.0) as u16 } else { *code };
+        cell[SLOT] = 0.0;
     }
 }
 
@@ -1322,6 +1380,39 @@ mod tests {
             let mut normalized = builder.voxel_grid(&disordered, 5);
             normalize_nonzero(&mut normalized);
             assert_eq!(voxel_builder.build(&disordered, 0, 1 << 30).data, normalized, "voxel, moved to {at}");
+        }
+    }
+
+    /// On a large frame with few events a bin is finished from its events' pixels instead of
+    /// a pass over every cell: still the grid's Tencode bit for bit, through both maps, with
+    /// every bin sparse and with dense bins before and after sparse ones.
+    #[test]
+    fn sparse_bins_give_the_grids_tencode() {
+        let (w, h) = (1280usize, 720usize);
+        let (uniform, maps) = random_events_and_maps(w, h);
+        // 150 k events in the first fifth of the window, 60 k over the rest, 90 k at the end.
+        let mut skewed = EventBatch::default();
+        let mut s = 99u64;
+        for i in 0..300_000i64 {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let t = if i < 150_000 {
+                i
+            } else if i < 210_000 {
+                150_000 + (i - 150_000) * 10
+            } else {
+                750_000 + (i - 210_000)
+            };
+            skewed.push(t, ((s >> 33) as usize % w) as u16, ((s >> 13) as usize % h) as u16, ((s >> 7) & 1) as u8);
+        }
+        for map in maps {
+            for (what, batch) in [("uniform", &uniform), ("skewed", &skewed)] {
+                for bins in [2, 5] {
+                    let mut builder = FrameBuilder::new(Representation::Tencode { bins }, map.clone());
+                    let want = tencode_from_voxel(&builder.voxel_grid(batch, bins), bins, map.width * map.height);
+                    assert!(builder.build(batch, 0, 1 << 30).data == want, "{what}, {bins} bins, identity {}", map.is_identity());
+                    assert!(builder.build(batch, 0, 1 << 30).data == want, "{what} again, {bins} bins, identity {}", map.is_identity());
+                }
+            }
         }
     }
 
