@@ -245,14 +245,7 @@ impl Vggt {
     pub fn set_precision(&mut self, precision: Precision) -> Result<(), ModelError> {
         self.precision = precision;
         let kernel = bf16::Kernel::best();
-        let blocks = self
-            .aggregator
-            .frame_blocks
-            .iter_mut()
-            .chain(self.aggregator.global_blocks.iter_mut())
-            .chain(self.aggregator.patch_embed.blocks.iter_mut())
-            .chain(self.camera_head.trunk.iter_mut());
-        for block in blocks {
+        for block in self.blocks_mut() {
             block.use_bf16(precision == Precision::Bf16, kernel)?;
         }
         self.depth_head.set_bf16(precision == Precision::Bf16)?;
@@ -268,18 +261,21 @@ impl Vggt {
     /// keeps [`Vggt::set_precision`]'s format.
     pub fn set_training_precision(&mut self, precision: Precision) {
         let kernel = (precision == Precision::Bf16).then(bf16::Kernel::best);
-        let blocks = self
-            .aggregator
-            .frame_blocks
-            .iter_mut()
-            .chain(self.aggregator.global_blocks.iter_mut())
-            .chain(self.aggregator.patch_embed.blocks.iter_mut())
-            .chain(self.camera_head.trunk.iter_mut());
-        for block in blocks {
+        for block in self.blocks_mut() {
             for (_, linear) in block.linears_mut() {
                 linear.train_in_bf16(kernel);
             }
         }
+    }
+
+    /// Every transformer block: the patch embed's, the aggregator's and the camera trunk's.
+    fn blocks_mut(&mut self) -> impl Iterator<Item = &mut layers::Block> {
+        self.aggregator
+            .frame_blocks
+            .iter_mut()
+            .chain(self.aggregator.global_blocks.iter_mut())
+            .chain(self.aggregator.patch_embed.blocks.iter_mut())
+            .chain(self.camera_head.trunk.iter_mut())
     }
 
     /// The number format of the Linear layers ([`Vggt::set_precision`]).
