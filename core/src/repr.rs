@@ -301,8 +301,8 @@ impl FrameBuilder {
     /// Events come in time order, so the events of bin `b` (those whose scaled time falls in
     /// `[b, b + 1)`) are one contiguous segment, found by binary search, and bin `b` receives
     /// its last addition before bin `b + 1`'s segment starts: only two bins per pixel are live
-    /// at a time, held pixel-major (`[pixel][2]`: an event touches one 8-byte cell, one cache
-    /// miss at most). At 1280 x 720 that is 7.4 MB against the whole 5-bin grid's 18 MB, which
+    /// at a time, held pixel-major (`[pixel][2]`, bin `b` in slot `b % 2`: an event touches one
+    /// 8-byte cell, one cache miss at most). At 1280 x 720 that is 7.4 MB against the whole 5-bin grid's 18 MB, which
     /// with the 11 MB output did not fit beside the streamed events in this machine's 32 MB
     /// L3. When a segment ends, its bin is final: where it is non-zero, a 2-byte code per
     /// pixel notes the bin and its sign (later bins overwrite), and the three planes are
@@ -311,7 +311,7 @@ impl FrameBuilder {
     /// (which no [`EventStream`] gives) goes through the grid itself.
     ///
     /// The pixels are split into one range per thread, each thread passing over all events
-    /// ([`TencodeSegments::add`]). (Tried and not kept: partitioning the events into L2-sized
+    /// ([`BinSegments::add`], which also finishes a bin of few events from their pixels alone). (Tried and not kept: partitioning the events into L2-sized
     /// blocks of cells first, +12 % on random pixels and 2x slower on real recordings, whose
     /// events are already local; sorting them into per-range buckets; a software prefetch;
     /// 2 MB pages for the cells, level within this VM's drift.)
@@ -412,6 +412,8 @@ impl FrameBuilder {
             })
             .sum();
         unzeroed_frame(3 * pixels, |out| {
+            // The three planes in one pass, unlike Tencode's: each pixel's event is looked up
+            // in the window (a random access) once, not once a plane.
             out.plane_parts(pixels, chunk).into_par_iter().zip(last.par_chunks(chunk)).for_each(|(planes, last)| {
                 fill_planes(
                     planes,

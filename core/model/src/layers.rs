@@ -141,8 +141,8 @@ impl Linear {
             let rows: usize = dims[..dims.len() - 1].iter().product();
             let x2 = x.reshape((rows, in_dim))?.contiguous()?;
             let mut y = x2.apply_op2(&self.weight.contiguous()?, Bf16Product { kernel })?;
-            if let Some(l) = &self.lora {
-                y = (y + (x2.matmul(&l.a.t()?)?.matmul(&l.b.t()?)? * l.scale)?)?;
+            if let Some(low) = self.lora_term(&x2)? {
+                y = (y + low)?;
             }
             if let Some(b) = &self.bias {
                 y = y.broadcast_add(b)?;
@@ -154,6 +154,12 @@ impl Linear {
             y.reshape(dims)
         };
         Some(run())
+    }
+
+    /// The unmerged LoRA pair's `s (x A^T) B^T` for `x` [rows, in], in f32 (where there is one).
+    fn lora_term(&self, x: &Tensor) -> Result<Option<Tensor>> {
+        let Some(l) = &self.lora else { return Ok(None) };
+        Ok(Some((x.matmul(&l.a.t()?)?.matmul(&l.b.t()?)? * l.scale)?))
     }
 
     /// `x W^T + b` for `x` [rows, in] through `blas` ([`crate::blas`]) where this is an f32
@@ -187,9 +193,8 @@ impl Linear {
         // (another dtype, a training graph) multiplies it in its own dtype.
         let weight = if self.weight.dtype() == x.dtype() { self.weight.clone() } else { self.weight.to_dtype(x.dtype())? };
         let mut y = x.matmul(&weight.t()?)?;
-        if let Some(l) = &self.lora {
-            let low = x.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
-            y = (y + (low * l.scale)?)?;
+        if let Some(low) = self.lora_term(x)? {
+            y = (y + low)?;
         }
         let Some(b) = &self.bias else { return epilogue_in_place(y, epilogue) };
         if host_f32_inference(&y) && host_f32_inference(b) && b.rank() == 1 && b.dim(0)? > 0 && y.rank() == 2 && y.dim(1)? == b.dim(0)? {
